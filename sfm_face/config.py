@@ -1,0 +1,190 @@
+"""Typed stage configurations and their presets.
+
+Every config is a frozen, keyword-only dataclass; every field says what it does and where its
+default comes from. Configs are hashed (:func:`config_hash`) so that a stage whose recorded hash
+matches is skipped on a rerun. Config files (JSON) are read with :func:`config_from_dict`, which
+rejects unknown keys.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import hashlib
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+from sfm_face.errors import ConfigError
+
+T = TypeVar("T")
+
+
+class CameraMode(enum.StrEnum):
+    """How images are grouped into shared intrinsics (COLMAP cameras)."""
+
+    AUTO = "auto"  # one camera per (EXIF make/model, image size); same-model phones share one
+    SINGLE = "single"  # all images share one camera (must all have the same size)
+    PER_IMAGE = "per-image"  # every image gets its own intrinsics
+
+
+class PairMode(enum.StrEnum):
+    """Which image pairs are matched."""
+
+    AUTO = "auto"  # exhaustive up to `max_exhaustive_images`, else sequential + retrieval
+    EXHAUSTIVE = "exhaustive"  # every pair: n (n - 1) / 2
+    SEQUENTIAL = "sequential"  # each image with the next `sequential_window` (video order)
+    RETRIEVAL = "retrieval"  # sequential window plus the `retrieval_top_k` most similar images
+
+
+@dataclass(frozen=True, kw_only=True)
+class FeatureConfig:
+    """Feature detection (stage `features`)."""
+
+    sift: bool = True  # detect SIFT (Lowe 2004) keypoints
+    orb: bool = True  # detect ORB (Rublee et al. 2011) keypoints too; fused with SIFT in matching (seed 002)
+    max_sift_features: int = 8000  # SIFT keypoints kept per image (strongest first); COLMAP's default is 8192
+    max_orb_features: int = 3000  # ORB keypoints per image; 3000 adds matches on low texture without doubling cost (measured)
+    sift_contrast_threshold: float = 0.02  # OpenCV default 0.04 loses faint skin/plaster texture; 0.02 measured on temple/kermit
+    max_image_size: int = 2000  # longest side used for detection (larger images are downscaled, keypoints scaled back); 0 = never
+    root_sift: bool = True  # RootSIFT (Arandjelovic & Zisserman 2012): L1-normalise then sqrt; better matching at no cost
+
+
+@dataclass(frozen=True, kw_only=True)
+class MatchConfig:
+    """Descriptor matching and pair selection (stage `matching`)."""
+
+    pair_mode: PairMode = PairMode.AUTO  # pair selection strategy
+    max_exhaustive_images: int = 80  # AUTO switches from exhaustive to retrieval above this many images
+    sequential_window: int = 10  # neighbours in file order matched by SEQUENTIAL / RETRIEVAL
+    retrieval_top_k: int = 15  # most similar images per image added by RETRIEVAL
+    ratio: float = 0.8  # Lowe's ratio test threshold (Lowe 2004 uses 0.8)
+    mutual: bool = True  # keep only matches that are nearest neighbours in both directions
+    flann_trees: int = 4  # KD-trees of the SIFT FLANN index (Muja & Lowe 2009; OpenCV samples use 4-5)
+    flann_checks: int = 32  # leaves visited per query; 32 halves the time of 64 for ~3% fewer SIFT matches (templeSparseRing)
+    lsh_tables: int = 4  # LSH hash tables of the ORB index; 4 x 16 bits is 4x faster than OpenCV's 6 x 12 for 9% fewer matches (measured)
+    lsh_key_size: int = 16  # LSH key bits (see lsh_tables)
+    lsh_multi_probe: int = 1  # LSH multi-probe level (OpenCV's recommended 1)
+    orb_max_hamming: int = 64  # ORB matches further than this many bits are dropped (of 256)
+    min_matches: int = 15  # pairs with fewer putative matches are not verified (COLMAP min_num_matches)
+    num_threads: int = 2  # worker threads for matching/verification (OpenCV releases the GIL)
+
+
+@dataclass(frozen=True, kw_only=True)
+class VerifyConfig:
+    """Geometric verification with our AC-RANSAC (part of stage `matching`)."""
+
+    max_iterations: int = 1024  # AC-RANSAC iterations per model (OpenMVG's default 1024)
+    max_threshold_px: float = 8.0  # upper bound of the adaptive threshold in pixels (guards against wrong models)
+    min_inliers: int = 15  # verified pairs need this many inliers (COLMAP min_num_inliers 15)
+    planar_ratio: float = 0.85  # H inliers / F inliers above this marks the pair PLANAR (COLMAP uses 0.8 on ratios)
+    seed: int = 0  # random seed of the sampling
+
+
+@dataclass(frozen=True, kw_only=True)
+class MapperConfig:
+    """Incremental mapping through pycolmap (stage `mapping`).
+
+    COLMAP's defaults (init_min_num_inliers 100, init_min_tri_angle 16, ignore_two_view_tracks)
+    assume many images; for 3-16 photos they leave images unregistered. Our defaults were chosen
+    by measurement with `scripts/bench_sparse.py` (see docs/sparse.md).
+    """
+
+    camera_mode: CameraMode = CameraMode.AUTO  # grouping of images into shared intrinsics
+    camera_model: str = "SIMPLE_RADIAL"  # COLMAP camera model of new cameras (COLMAP's default)
+    camera_params: str = ""  # force intrinsics, COLMAP order for camera_model (e.g. "1520,320,240,0"); "" = from EXIF/prior
+    focal_length_factor: float = 1.2  # prior focal = factor * max(w, h) without EXIF (COLMAP default 1.2)
+    init_min_num_inliers: int = 50  # COLMAP: 100
+    init_min_tri_angle: float = 8.0  # degrees; COLMAP: 16
+    init_num_trials: int = 200  # initial pairs tried (COLMAP default)
+    abs_pose_min_num_inliers: int = 20  # COLMAP: 30
+    abs_pose_min_inlier_ratio: float = 0.15  # COLMAP: 0.25
+    ignore_two_view_tracks: bool = False  # COLMAP: True; with few views two-view tracks carry much of the geometry
+    min_model_size: int = 3  # smallest model kept (COLMAP: 10, too many for 4 phones)
+    multiple_models: bool = True  # keep disconnected models in sparse/1, sparse/2, ...
+    ba_refine_focal_length: bool = True  # refine focal lengths in bundle adjustment
+    ba_refine_principal_point: bool = False  # principal points are poorly constrained with few views
+    ba_refine_extra_params: bool = True  # refine radial distortion
+    num_threads: int = -1  # pycolmap threads (-1: all cores)
+    seed: int = 0  # pycolmap random seed, for repeatable runs
+
+
+@dataclass(frozen=True, kw_only=True)
+class SparseConfig:
+    """Everything `sfm-face sparse` does, in one place."""
+
+    features: FeatureConfig = field(default_factory=FeatureConfig)  # stage `features`
+    matching: MatchConfig = field(default_factory=MatchConfig)  # stage `matching`
+    verify: VerifyConfig = field(default_factory=VerifyConfig)  # verification inside `matching`
+    mapper: MapperConfig = field(default_factory=MapperConfig)  # stage `mapping`
+
+
+def _to_jsonable(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _to_jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, enum.Enum):
+        return value.value
+    if isinstance(value, tuple | list):
+        return [_to_jsonable(v) for v in value]
+    return value
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """A JSON-ready dict of a config dataclass (enums as their values)."""
+    out = _to_jsonable(config)
+    if not isinstance(out, dict):
+        raise ConfigError(f"config_to_dict expects a dataclass, got {type(config).__name__}")
+    return out
+
+
+def config_hash(*configs: Any) -> str:
+    """A short stable hash of one or more configs (and plain JSON values)."""
+    payload = json.dumps([_to_jsonable(c) for c in configs], sort_keys=True)
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+def _coerce(tp: Any, value: Any, where: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table of options, got {value!r}")
+        return config_from_dict(tp, value, where=where)
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        try:
+            return tp(value)
+        except ValueError:
+            choices = ", ".join(str(m.value) for m in tp)
+            raise ConfigError(f"{where}: {value!r} is not one of {choices}") from None
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        return _coerce(args[0], value, where)
+    if tp is float and isinstance(value, int | float) and not isinstance(value, bool):
+        return float(value)
+    if tp in (int, str, bool) and not isinstance(value, tp):
+        raise ConfigError(f"{where}: expected {tp.__name__}, got {value!r}")
+    if tp is int and isinstance(value, bool):
+        raise ConfigError(f"{where}: expected int, got {value!r}")
+    return value
+
+
+def config_from_dict(cls: type[T], data: dict[str, Any], *, where: str = "config") -> T:
+    """Build config `cls` from a dict, rejecting unknown keys and wrong types.
+
+    Raises:
+        ConfigError: naming the offending key and the accepted ones.
+    """
+    if not dataclasses.is_dataclass(cls):
+        raise ConfigError(f"{cls!r} is not a config dataclass")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown option(s) {', '.join(unknown)}; accepted: {', '.join(sorted(names))}"
+        )
+    kwargs = {k: _coerce(hints[k], v, f"{where}.{k}") for k, v in data.items()}
+    return cls(**kwargs)  # type: ignore[return-value]

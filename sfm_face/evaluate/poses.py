@@ -1,0 +1,155 @@
+"""Camera pose errors against ground truth, after a similarity alignment of camera centres.
+
+Conventions: ``cam_from_world`` = (R, t) maps world points into the camera, x_cam = R x_world + t;
+camera centre ``C = -R^T t``. Alignment: Umeyama (1991) similarity ``gt_from_est`` minimising the
+squared distance of the estimated centres to the GT centres.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sfm_face.errors import InputError
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, kw_only=True)
+class CameraPose:
+    """One camera's ``cam_from_world`` pose (and optional intrinsics matrix)."""
+
+    R: np.ndarray  # (3, 3) rotation cam_from_world
+    t: np.ndarray  # (3,) translation cam_from_world
+    K: np.ndarray | None = None  # (3, 3) intrinsics, when known
+
+    @property
+    def center(self) -> np.ndarray:
+        """(3,) camera centre in world coordinates."""
+        return -self.R.T @ self.t
+
+
+def read_middlebury_par(path: str | Path) -> dict[str, CameraPose]:
+    """Read a Middlebury ``*_par.txt`` (``name k11..k33 r11..r33 t1 t2 t3``, P = K[R|t])."""
+    path = Path(path)
+    try:
+        lines = path.read_text().split("\n")
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read the ground-truth file ({exc.strerror})") from None
+    poses: dict[str, CameraPose] = {}
+    for line in lines[1:]:
+        parts = line.split()
+        if len(parts) != 22:
+            continue
+        vals = np.array([float(v) for v in parts[1:]])
+        poses[parts[0]] = CameraPose(K=vals[:9].reshape(3, 3), R=vals[9:18].reshape(3, 3), t=vals[18:21])
+    if not poses:
+        raise InputError(f"{path}: no camera lines found; expected 'name k11..k33 r11..r33 t1 t2 t3' per line")
+    return poses
+
+
+def poses_from_reconstruction(rec: object) -> dict[str, CameraPose]:
+    """``cam_from_world`` of every registered image of a pycolmap.Reconstruction, by image name."""
+    out: dict[str, CameraPose] = {}
+    for img in rec.images.values():  # type: ignore[attr-defined]
+        if not img.has_pose:
+            continue
+        pose = img.cam_from_world()
+        m = pose.matrix()
+        out[img.name] = CameraPose(R=np.array(m[:, :3]), t=np.array(m[:, 3]), K=np.array(img.camera.calibration_matrix()))
+    return out
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (s, R, t) minimising sum |dst - (s R src + t)|^2 (Umeyama 1991).
+
+    Args:
+        src: (N, 3) points, N >= 3 not collinear.
+        dst: (N, 3) points.
+    Returns:
+        scale s, rotation R (3, 3), translation t (3,).
+    """
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or src.shape[0] < 3:
+        raise InputError(f"umeyama needs two (N, 3) arrays with N >= 3, got {src.shape} and {dst.shape}")
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    cov = b.T @ a / len(src)
+    U, S, Vt = np.linalg.svd(cov)
+    D = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2, 2] = -1
+    R = U @ D @ Vt
+    var_s = (a**2).sum() / len(src)
+    s = float(np.trace(np.diag(S) @ D) / var_s) if var_s > 0 else 1.0
+    t = mu_d - s * R @ mu_s
+    return s, R, t
+
+
+@dataclass(frozen=True, kw_only=True)
+class PoseErrors:
+    """Pose errors of the cameras common to estimate and ground truth."""
+
+    names: list[str]  # images compared
+    rotation_deg: np.ndarray  # (N,) angle of R_gt R_est_aligned^T, degrees
+    center_error: np.ndarray  # (N,) |C_gt - C_est_aligned|, GT units
+    scene_radius: float  # median distance of GT centres to their centroid
+    registered: int  # images in the estimate
+    total: int  # images in the ground truth
+
+    @property
+    def rotation_median_deg(self) -> float:
+        return float(np.median(self.rotation_deg)) if len(self.rotation_deg) else float("nan")
+
+    @property
+    def rotation_max_deg(self) -> float:
+        return float(np.max(self.rotation_deg)) if len(self.rotation_deg) else float("nan")
+
+    @property
+    def center_median_rel(self) -> float:
+        return float(np.median(self.center_error) / self.scene_radius) if len(self.center_error) else float("nan")
+
+    @property
+    def center_max_rel(self) -> float:
+        return float(np.max(self.center_error) / self.scene_radius) if len(self.center_error) else float("nan")
+
+    def as_dict(self) -> dict[str, float | int]:
+        return {
+            "registered": self.registered,
+            "total": self.total,
+            "rotation_median_deg": self.rotation_median_deg,
+            "rotation_max_deg": self.rotation_max_deg,
+            "center_median_rel": self.center_median_rel,
+            "center_max_rel": self.center_max_rel,
+        }
+
+
+def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+    """Angle of rotation matrices (..., 3, 3) in degrees."""
+    tr = np.trace(R, axis1=-2, axis2=-1)
+    return np.degrees(np.arccos(np.clip((tr - 1) / 2, -1.0, 1.0)))
+
+
+def pose_errors(est: dict[str, CameraPose], gt: dict[str, CameraPose]) -> PoseErrors:
+    """Align ``est`` to ``gt`` by a similarity of camera centres, then compare every common camera.
+
+    A name in ``est`` is matched to ``gt`` by its base name (folders dropped).
+    """
+    gt_by_base = {Path(k).name: v for k, v in gt.items()}
+    names = sorted(n for n in est if Path(n).name in gt_by_base)
+    radius_all = np.array([p.center for p in gt.values()])
+    radius = float(np.median(np.linalg.norm(radius_all - radius_all.mean(0), axis=1)))
+    if len(names) < 3:
+        return PoseErrors(names=names, rotation_deg=np.zeros(0), center_error=np.zeros(0), scene_radius=radius, registered=len(est), total=len(gt))
+    c_est = np.array([est[n].center for n in names])
+    c_gt = np.array([gt_by_base[Path(n).name].center for n in names])
+    s, R_al, t_al = umeyama(c_est, c_gt)
+    c_aligned = (s * (R_al @ c_est.T)).T + t_al
+    # est world -> gt world: x_gt = s R_al x_est + t_al, so R_cam_from_gtworld = R_est R_al^T.
+    R_est_aligned = np.array([est[n].R @ R_al.T for n in names])
+    R_gt = np.array([gt_by_base[Path(n).name].R for n in names])
+    rot = rotation_angle_deg(R_gt @ np.transpose(R_est_aligned, (0, 2, 1)))
+    cerr = np.linalg.norm(c_aligned - c_gt, axis=1)
+    return PoseErrors(names=names, rotation_deg=rot, center_error=cerr, scene_radius=radius, registered=len(est), total=len(gt))

@@ -1,0 +1,374 @@
+"""Stage `matching`: pair selection, FLANN matching of SIFT and ORB, fusion, AC-RANSAC verification.
+
+SIFT descriptors (RootSIFT by default) are matched with a FLANN KD-tree forest, ORB descriptors
+with FLANN LSH (Muja & Lowe 2009); both pass Lowe's ratio test and a mutual nearest-neighbour
+check, then the two match sets of a pair are fused (seed 002: SIFT + ORB). Each pair is verified
+with our AC-RANSAC (:mod:`sfm_face.features.acransac`): a fundamental matrix, plus a homography
+to label planar pairs.
+
+Output ``matches.npz`` (never pickled; P pairs, offsets index the concatenated arrays)::
+
+    names            (I,) str      image names
+    pairs            (P, 2) int32  indices into names, i < j
+    putative         (M, 2) uint32 keypoint indices (SIFT rows then ORB rows of features/*.npz)
+    putative_offsets (P + 1,) int64
+    inliers          (K, 2) uint32 verified matches
+    inlier_offsets   (P + 1,) int64
+    num_sift         (P,) int32    putative matches that came from SIFT (the rest from ORB)
+    verified         (P,) bool
+    config           (P,) int32    pycolmap.TwoViewGeometryConfiguration value
+    F, H             (P, 3, 3) float64 (zeros when not estimated)
+    threshold_px     (P,) float64  AC-RANSAC's adaptive threshold of F
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from sfm_face.config import FeatureConfig, MatchConfig, PairMode, VerifyConfig, config_hash
+from sfm_face.errors import InputError
+from sfm_face.features import acransac
+from sfm_face.features.extract import STAGE as FEATURES_STAGE
+from sfm_face.features.extract import ImageFeatures, load_features
+from sfm_face.progress import Progress
+from sfm_face.workspace import Workspace
+
+logger = logging.getLogger(__name__)
+
+STAGE = "matching"
+
+
+def root_sift(desc: np.ndarray) -> np.ndarray:
+    """RootSIFT (Arandjelovic & Zisserman 2012): L1-normalise, then element-wise sqrt.
+
+    Args:
+        desc: (N, 128) SIFT descriptors (any numeric dtype).
+    Returns:
+        (N, 128) float32 with unit L2 norm.
+    """
+    d = desc.astype(np.float32)
+    d /= d.sum(axis=1, keepdims=True) + 1e-12
+    return np.sqrt(d)
+
+
+class DescriptorIndex:
+    """FLANN indices of one image: KD-tree forest on SIFT, LSH on ORB (built once, queried per pair)."""
+
+    def __init__(self, feats: ImageFeatures, config: MatchConfig, *, use_root_sift: bool) -> None:
+        self.sift = root_sift(feats.sift) if use_root_sift else feats.sift.astype(np.float32)
+        self.orb = np.ascontiguousarray(feats.orb)
+        self.sift_index = (
+            cv2.flann_Index(self.sift, {"algorithm": 1, "trees": config.flann_trees}) if len(self.sift) >= 2 else None
+        )
+        self.orb_index = (
+            cv2.flann_Index(
+                self.orb,
+                {
+                    "algorithm": 6,
+                    "table_number": config.lsh_tables,
+                    "key_size": config.lsh_key_size,
+                    "multi_probe_level": config.lsh_multi_probe,
+                },
+            )
+            if len(self.orb) >= 2
+            else None
+        )
+
+
+def _knn(index: cv2.flann_Index | None, query: np.ndarray, k: int, checks: int) -> tuple[np.ndarray, np.ndarray]:
+    if index is None or len(query) == 0:
+        return np.full((len(query), k), -1, np.int64), np.full((len(query), k), np.inf, np.float64)
+    idx, dist = index.knnSearch(query, k, params={"checks": checks})
+    idx = np.asarray(idx, np.int64).reshape(len(query), k)
+    dist = np.asarray(dist, np.float64).reshape(len(query), k)
+    dist[idx < 0] = np.inf
+    return idx, dist
+
+
+def ratio_mutual_matches(
+    idx12: np.ndarray, dist12: np.ndarray, idx21: np.ndarray, *, ratio_sq: float, mutual: bool, max_dist: float = np.inf
+) -> np.ndarray:
+    """Lowe's ratio test on forward 2-NN, then the mutual nearest-neighbour check.
+
+    Args:
+        idx12: (N1, 2) nearest and second-nearest neighbour in image 2 of each image-1 descriptor (-1: none).
+        dist12: (N1, 2) their distances, in the unit the ratio applies to (squared L2 for SIFT).
+        idx21: (N2,) nearest neighbour in image 1 of each image-2 descriptor.
+        ratio_sq: threshold on dist1 / dist2 (square the ratio when distances are squared).
+        mutual: require idx21[idx12[i]] == i.
+        max_dist: absolute bound on dist1.
+
+    Returns:
+        (M, 2) int64 index pairs (i1, i2).
+    """
+    n1 = idx12.shape[0]
+    if n1 == 0:
+        return np.zeros((0, 2), np.int64)
+    i2 = idx12[:, 0]
+    ok = (i2 >= 0) & (dist12[:, 0] <= max_dist)
+    second = dist12[:, 1]
+    ok &= np.where(np.isfinite(second), dist12[:, 0] < ratio_sq * second, True)
+    if mutual:
+        back = np.full(n1, -2, np.int64)
+        back[ok] = idx21[i2[ok]]
+        ok &= back == np.arange(n1)
+    i1 = np.nonzero(ok)[0]
+    return np.stack([i1, i2[i1]], axis=1)
+
+
+def match_pair(a: DescriptorIndex, b: DescriptorIndex, num_sift_a: int, num_sift_b: int, config: MatchConfig) -> tuple[np.ndarray, int]:
+    """Fused SIFT + ORB matches of one image pair.
+
+    Returns:
+        ((M, 2) int64 keypoint indices into the images' keypoint arrays, number of SIFT matches
+        (the first rows)).
+    """
+    out = []
+    fwd, dfwd = _knn(b.sift_index, a.sift, 2, config.flann_checks)
+    back, _ = _knn(a.sift_index, b.sift, 1, config.flann_checks)
+    sift_m = ratio_mutual_matches(fwd, dfwd, back[:, 0], ratio_sq=config.ratio**2, mutual=config.mutual)
+    out.append(sift_m)
+    fwd, dfwd = _knn(b.orb_index, a.orb, 2, config.flann_checks)
+    back, _ = _knn(a.orb_index, b.orb, 1, config.flann_checks)
+    orb_m = ratio_mutual_matches(
+        fwd, dfwd, back[:, 0], ratio_sq=config.ratio, mutual=config.mutual, max_dist=config.orb_max_hamming
+    )
+    orb_m = orb_m + np.array([num_sift_a, num_sift_b])
+    out.append(orb_m)
+    return np.concatenate(out), len(sift_m)
+
+
+def dedupe_fused(matches: np.ndarray, kp1: np.ndarray, kp2: np.ndarray, num_first: int, radius: float = 1.5) -> np.ndarray:
+    """Drop later matches (ORB) that repeat an earlier one (SIFT) within ``radius`` px in both images.
+
+    Also enforces one match per keypoint location, so fused tracks do not fork.
+
+    Returns:
+        (M,) bool keep mask.
+    """
+    keep = np.ones(len(matches), bool)
+    if len(matches) == 0 or num_first == len(matches):
+        return keep
+    xy = np.concatenate([kp1[matches[:, 0], :2], kp2[matches[:, 1], :2]], axis=1)
+    cells = np.floor(xy / radius).astype(np.int64)
+    key1 = cells[:, 0] * 1_000_003 + cells[:, 1]
+    key2 = cells[:, 2] * 1_000_003 + cells[:, 3]
+    # A later match whose image-1 cell or image-2 cell is already used is a duplicate.
+    for key in (key1, key2):
+        _, first = np.unique(key, return_index=True)
+        unique_mask = np.zeros(len(matches), bool)
+        unique_mask[first] = True
+        keep &= unique_mask | (np.arange(len(matches)) < num_first)
+    return keep
+
+
+@dataclass(frozen=True, kw_only=True)
+class PairResult:
+    """Matching and verification outcome of one pair."""
+
+    putative: np.ndarray  # (M, 2) int64
+    num_sift: int
+    inliers: np.ndarray  # (K, 2) int64
+    verified: bool
+    config: int
+    F: np.ndarray  # (3, 3)
+    H: np.ndarray  # (3, 3)
+    threshold_px: float
+
+
+def verify_pair(
+    kp1: np.ndarray, kp2: np.ndarray, size1: tuple[int, int], size2: tuple[int, int], putative: np.ndarray, config: VerifyConfig
+) -> tuple[np.ndarray, bool, int, np.ndarray, np.ndarray, float]:
+    """AC-RANSAC verification of one pair's putative matches.
+
+    Returns:
+        (inlier matches (K, 2), verified, pycolmap config value, F, H, threshold in px).
+    """
+    zeros = np.zeros((3, 3))
+    undefined = int(pycolmap.TwoViewGeometryConfiguration.UNDEFINED.value)
+    if len(putative) < max(8, config.min_inliers):
+        return np.zeros((0, 2), np.int64), False, undefined, zeros, zeros, 0.0
+    x1 = kp1[putative[:, 0], :2].astype(np.float64)
+    x2 = kp2[putative[:, 1], :2].astype(np.float64)
+    rconf = acransac.AcRansacConfig(
+        max_iterations=config.max_iterations,
+        max_threshold_px=config.max_threshold_px,
+        min_inliers=config.min_inliers,
+        seed=config.seed,
+    )
+    f_res = acransac.estimate_fundamental(x1, x2, size1, size2, rconf)
+    if f_res is None or not f_res.meaningful:
+        return np.zeros((0, 2), np.int64), False, undefined, zeros, zeros, 0.0
+    inliers = putative[f_res.inliers]
+    h_res = acransac.estimate_homography(x1, x2, size1, size2, rconf)
+    H = zeros
+    cfg = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+    if h_res is not None and h_res.meaningful:
+        H = h_res.model
+        if h_res.num_inliers >= config.planar_ratio * f_res.num_inliers:
+            cfg = pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC
+    return inliers, True, int(cfg.value), f_res.model, H, float(f_res.threshold_px)
+
+
+def select_pairs(names: list[str], feats: list[ImageFeatures], config: MatchConfig) -> list[tuple[int, int]]:
+    """Image pairs to match, i < j.
+
+    AUTO: exhaustive up to ``max_exhaustive_images``; above, a sequential window plus the top-k
+    most similar images by a bag-of-visual-words (tf-idf) comparison of SIFT descriptors.
+    """
+    n = len(names)
+    mode = config.pair_mode
+    if mode is PairMode.AUTO:
+        mode = PairMode.EXHAUSTIVE if n <= config.max_exhaustive_images else PairMode.RETRIEVAL
+    if mode is PairMode.EXHAUSTIVE:
+        return [(i, j) for i in range(n) for j in range(i + 1, n)]
+    pairs = {(i, j) for i in range(n) for j in range(i + 1, min(n, i + 1 + config.sequential_window))}
+    if mode is PairMode.RETRIEVAL:
+        sim = _bow_similarity(feats)
+        np.fill_diagonal(sim, -np.inf)
+        k = min(config.retrieval_top_k, n - 1)
+        top = np.argsort(-sim, axis=1)[:, :k]
+        for i in range(n):
+            for j in top[i]:
+                a, b = (i, int(j)) if i < j else (int(j), i)
+                pairs.add((a, b))
+    return sorted(pairs)
+
+
+def _bow_similarity(feats: list[ImageFeatures], vocab_size: int = 256, seed: int = 0) -> np.ndarray:
+    """(I, I) cosine similarity of tf-idf visual-word histograms (Sivic & Zisserman 2003)."""
+    rng = np.random.default_rng(seed)
+    descs = [root_sift(f.sift) for f in feats]
+    sample = np.concatenate([d[rng.choice(len(d), min(len(d), 500), replace=False)] for d in descs if len(d)])
+    k = min(vocab_size, len(sample))
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 1e-3)
+    cv2.setRNGSeed(seed)
+    _, _, centers = cv2.kmeans(sample.astype(np.float32), k, None, criteria, 1, cv2.KMEANS_PP_CENTERS)
+    index = cv2.flann_Index(centers, {"algorithm": 1, "trees": 4})
+    hist = np.zeros((len(feats), k))
+    for i, d in enumerate(descs):
+        if len(d):
+            words, _ = _knn(index, d, 1, 32)
+            hist[i] = np.bincount(words[:, 0], minlength=k)
+    df = (hist > 0).sum(axis=0)
+    idf = np.log(len(feats) / np.maximum(df, 1))
+    tfidf = hist * idf
+    tfidf /= np.linalg.norm(tfidf, axis=1, keepdims=True) + 1e-12
+    return tfidf @ tfidf.T
+
+
+def run(
+    workspace: Workspace,
+    config: MatchConfig,
+    verify: VerifyConfig,
+    *,
+    features: FeatureConfig,
+    overwrite: bool = False,
+    progress: Progress | None = None,
+) -> Path:
+    """Match and verify image pairs; writes ``matches.npz``.
+
+    Args:
+        workspace: with the `features` stage done.
+        config: matching options.
+        verify: AC-RANSAC options.
+        features: the feature config (RootSIFT choice; part of the cache key).
+
+    Returns:
+        Path of ``matches.npz``.
+    """
+    progress = progress or Progress()
+    names = workspace.image_names()
+    features_manifest = workspace.read_json(workspace.manifest_path(FEATURES_STAGE))
+    if not features_manifest:
+        raise InputError(f"{workspace.root}: no features yet; run the features stage first (`sfm-face sparse`)")
+    digest = config_hash(config, verify, features_manifest.get("config_hash"), names)
+    if not overwrite and workspace.stage_is_current(STAGE, digest, [workspace.matches_path]):
+        logger.info("matching: up to date, skipped")
+        return workspace.matches_path
+    workspace.invalidate_stage(STAGE)
+    t0 = time.perf_counter()
+    feats = [load_features(workspace, n) for n in names]
+    pairs = select_pairs(names, feats, config)
+
+    indices: dict[int, DescriptorIndex] = {}
+    lock = threading.Lock()
+
+    def index_of(i: int) -> DescriptorIndex:
+        with lock:
+            if i not in indices:
+                indices[i] = DescriptorIndex(feats[i], config, use_root_sift=features.root_sift)
+            return indices[i]
+
+    def one(pair: tuple[int, int]) -> PairResult:
+        i, j = pair
+        fi, fj = feats[i], feats[j]
+        putative, n_sift = match_pair(index_of(i), index_of(j), fi.num_sift, fj.num_sift, config)
+        keep = dedupe_fused(putative, fi.keypoints, fj.keypoints, n_sift)
+        putative = putative[keep]
+        to_verify = putative if len(putative) >= config.min_matches else putative[:0]
+        inl, ok, cfg, F, H, thr = verify_pair(fi.keypoints, fj.keypoints, fi.image_size, fj.image_size, to_verify, verify)
+        return PairResult(putative=putative, num_sift=int(keep[:n_sift].sum()), inliers=inl, verified=ok, config=cfg, F=F, H=H, threshold_px=thr)
+
+    results: list[PairResult] = []
+    with progress.task("matching", total=len(pairs)) as task, ThreadPoolExecutor(max_workers=max(1, config.num_threads)) as pool:
+        for res in pool.map(one, pairs):
+            results.append(res)
+            task.advance()
+    indices.clear()
+    arrays = pack_results(names, pairs, results)
+    workspace.write_npz(workspace.matches_path, **arrays)
+    seconds = time.perf_counter() - t0
+    verified = arrays["verified"]
+    n_inl = np.diff(arrays["inlier_offsets"])
+    n_put = np.diff(arrays["putative_offsets"])
+    figures = {
+        "seconds": round(seconds, 3),
+        "pairs_tried": len(pairs),
+        "pairs_verified": int(verified.sum()),
+        "putative_per_pair_mean": float(n_put.mean()) if len(pairs) else 0.0,
+        "sift_share_of_putative": float(arrays["num_sift"].sum() / max(1, n_put.sum())),
+        "inliers_per_verified_pair_mean": float(n_inl[verified].mean()) if verified.any() else 0.0,
+        "inliers_per_verified_pair_max": int(n_inl.max()) if len(pairs) else 0,
+        "threshold_px_median": float(np.median(arrays["threshold_px"][verified])) if verified.any() else 0.0,
+    }
+    workspace.update_report(STAGE, figures)
+    workspace.mark_stage_done(STAGE, digest)
+    logger.info("matching: %d/%d pairs verified in %.1f s", verified.sum(), len(pairs), seconds)
+    return workspace.matches_path
+
+
+def pack_results(names: list[str], pairs: list[tuple[int, int]], results: list[PairResult]) -> dict[str, np.ndarray]:
+    """Concatenate per-pair results into the ``matches.npz`` arrays (see module docstring)."""
+
+    def offsets(arrs: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate([[0], np.cumsum([len(a) for a in arrs])]).astype(np.int64)
+
+    def cat(arrs: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate(arrs).astype(np.uint32) if arrs else np.zeros((0, 2), np.uint32)
+
+    put = [r.putative.reshape(-1, 2) for r in results]
+    inl = [r.inliers.reshape(-1, 2) for r in results]
+    return {
+        "names": np.array(names, dtype=str),
+        "pairs": np.array(pairs, dtype=np.int32).reshape(-1, 2),
+        "putative": cat(put),
+        "putative_offsets": offsets(put),
+        "inliers": cat(inl),
+        "inlier_offsets": offsets(inl),
+        "num_sift": np.array([r.num_sift for r in results], np.int32),
+        "verified": np.array([r.verified for r in results], bool),
+        "config": np.array([r.config for r in results], np.int32),
+        "F": np.array([r.F for r in results], np.float64).reshape(-1, 3, 3),
+        "H": np.array([r.H for r in results], np.float64).reshape(-1, 3, 3),
+        "threshold_px": np.array([r.threshold_px for r in results], np.float64),
+    }

@@ -1,0 +1,126 @@
+"""Writing our keypoints, matches and verified two-view geometries into a COLMAP database.
+
+Cameras: images are grouped into shared intrinsics (``CameraMode``): by default one camera per
+(EXIF camera model, image size), so same-model phones share one; images without EXIF share one
+camera per image size. Rigs and frames are created by pycolmap's own image import (one trivial
+rig per camera, one frame per image), so the database is exactly what COLMAP would make.
+Keypoints get +0.5 px (OpenCV pixel centres at integers, COLMAP's at +0.5; docs/conventions.md).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from sfm_face.config import CameraMode, MapperConfig
+from sfm_face.errors import ConfigError, InputError
+from sfm_face.features.extract import load_features
+from sfm_face.workspace import Workspace, atomic_path
+
+logger = logging.getLogger(__name__)
+
+
+def camera_groups(workspace: Workspace, names: list[str], mode: CameraMode) -> list[list[str]]:
+    """Group image names into shared-intrinsics groups (see module docstring)."""
+    if mode is CameraMode.PER_IMAGE:
+        return [[n] for n in names]
+    groups: dict[str, list[str]] = defaultdict(list)
+    sizes = set()
+    for name in names:
+        bitmap = pycolmap.Bitmap.read(str(workspace.images_dir / name), False)
+        if bitmap is None or bitmap.is_empty:
+            raise InputError(f"{workspace.images_dir / name}: pycolmap cannot read this image; re-export it as JPEG/PNG")
+        sizes.add((bitmap.width, bitmap.height))
+        if mode is CameraMode.SINGLE:
+            key = "single"
+        else:
+            model = bitmap.exif_camera_model() or ""
+            key = model if model else f"no-exif-{bitmap.width}x{bitmap.height}"
+        groups[key].append(name)
+    if mode is CameraMode.SINGLE and len(sizes) > 1:
+        desc = ", ".join(f"{w}x{h}" for w, h in sorted(sizes))
+        raise ConfigError(f"--camera-mode single needs images of one size, found {desc}; use --camera-mode auto")
+    return list(groups.values())
+
+
+def _make_camera(path: Path, config: MapperConfig) -> pycolmap.Camera:
+    opts = pycolmap.ImageReaderOptions()
+    opts.camera_model = config.camera_model
+    opts.default_focal_length_factor = config.focal_length_factor
+    if config.camera_params:
+        opts.camera_params = config.camera_params
+    try:
+        camera = pycolmap.infer_camera_from_image(str(path), opts)
+    except (ValueError, RuntimeError) as exc:
+        raise ConfigError(
+            f"camera model {config.camera_model!r} with params {config.camera_params!r} rejected by COLMAP ({exc}); "
+            "see COLMAP's camera models (e.g. SIMPLE_RADIAL: f,cx,cy,k)"
+        ) from None
+    return camera
+
+
+def write_database(workspace: Workspace, config: MapperConfig) -> tuple[Path, dict[str, int]]:
+    """Build ``database.db`` from ``features/`` and ``matches.npz`` (atomically).
+
+    Returns:
+        (database path, figures: cameras, images, verified pairs).
+    """
+    data = workspace.read_npz(workspace.matches_path)
+    names = [str(n) for n in data["names"]]
+    groups = camera_groups(workspace, names, config.camera_mode)
+    with atomic_path(workspace.database_path, suffix=".db") as tmp:
+        tmp.unlink()
+        db = pycolmap.Database.open(str(tmp))
+        camera_ids: list[int] = []
+        for group in groups:
+            camera_ids.append(db.write_camera(_make_camera(workspace.images_dir / group[0], config)))
+        db.close()
+        for cam_id, group in zip(camera_ids, groups, strict=True):
+            opts = pycolmap.ImageReaderOptions()
+            opts.existing_camera_id = cam_id
+            pycolmap.import_images(str(tmp), str(workspace.images_dir), pycolmap.CameraMode.SINGLE, image_names=group, options=opts)
+        db = pycolmap.Database.open(str(tmp))
+        image_ids = {img.name: img.image_id for img in db.read_all_images()}
+        missing = [n for n in names if n not in image_ids]
+        if missing:
+            raise InputError(f"{workspace.images_dir / missing[0]}: COLMAP could not import this image; re-export it as JPEG/PNG")
+        with pycolmap.DatabaseTransaction(db):
+            for name in names:
+                kp = load_features(workspace, name).keypoints.astype(np.float32).copy()
+                kp[:, :2] += 0.5
+                db.write_keypoints(image_ids[name], kp)
+            pairs = data["pairs"]
+            po, io = data["putative_offsets"], data["inlier_offsets"]
+            n_verified = 0
+            for p, (i, j) in enumerate(pairs):
+                put = data["putative"][po[p] : po[p + 1]]
+                id1, id2 = image_ids[names[i]], image_ids[names[j]]
+                if id1 > id2:  # COLMAP stores pairs with image_id1 < image_id2
+                    id1, id2 = id2, id1
+                    put = put[:, ::-1]
+                    swap = True
+                else:
+                    swap = False
+                if len(put):
+                    db.write_matches(id1, id2, np.ascontiguousarray(put, dtype=np.uint32))
+                if not data["verified"][p]:
+                    continue
+                inl = data["inliers"][io[p] : io[p + 1]]
+                F, H = data["F"][p], data["H"][p]
+                if swap:
+                    inl = inl[:, ::-1]
+                    F = F.T
+                    H = np.linalg.inv(H) if np.abs(np.linalg.det(H)) > 1e-12 else H
+                tvg = pycolmap.TwoViewGeometry()
+                tvg.config = pycolmap.TwoViewGeometryConfiguration(int(data["config"][p]))
+                tvg.F = F
+                tvg.H = H
+                tvg.inlier_matches = np.ascontiguousarray(inl, dtype=np.uint32)
+                db.write_two_view_geometry(id1, id2, tvg)
+                n_verified += 1
+        db.close()
+    return workspace.database_path, {"cameras": len(camera_ids), "images": len(names), "verified_pairs": n_verified}

@@ -1,0 +1,168 @@
+"""Stage `mapping`: COLMAP database from our matches, then pycolmap's incremental mapping.
+
+pycolmap runs the incremental mapper with bundle adjustment on our keypoints and verified
+matches; its log goes to ``logs/pycolmap.log``. Models are written largest first to
+``sparse/0``, ``sparse/1``, ... (COLMAP binary), atomically: the old ``sparse/`` stays until the
+new one is complete.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pycolmap
+
+from sfm_face.config import MapperConfig, config_hash
+from sfm_face.errors import InputError, ReconstructionError
+from sfm_face.features.match import STAGE as MATCHING_STAGE
+from sfm_face.progress import Progress
+from sfm_face.sfm.database import write_database
+from sfm_face.workspace import Workspace, atomic_dir
+
+logger = logging.getLogger(__name__)
+
+STAGE = "mapping"
+
+
+def pipeline_options(config: MapperConfig) -> pycolmap.IncrementalPipelineOptions:
+    """pycolmap options from our config (see MapperConfig for why each default differs)."""
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.min_model_size = config.min_model_size
+    opts.multiple_models = config.multiple_models
+    opts.init_num_trials = config.init_num_trials
+    opts.ba_refine_focal_length = config.ba_refine_focal_length
+    opts.ba_refine_principal_point = config.ba_refine_principal_point
+    opts.ba_refine_extra_params = config.ba_refine_extra_params
+    opts.num_threads = config.num_threads
+    opts.random_seed = config.seed
+    opts.mapper.init_min_num_inliers = config.init_min_num_inliers
+    opts.mapper.init_min_tri_angle = config.init_min_tri_angle
+    opts.mapper.abs_pose_min_num_inliers = config.abs_pose_min_num_inliers
+    opts.mapper.abs_pose_min_inlier_ratio = config.abs_pose_min_inlier_ratio
+    opts.mapper.random_seed = config.seed
+    opts.triangulation.ignore_two_view_tracks = config.ignore_two_view_tracks
+    opts.triangulation.random_seed = config.seed
+    return opts
+
+
+def explain_failure(workspace: Workspace, config: MapperConfig, registered: set[str] | None = None) -> str:
+    """Plain words on why mapping made no model (or left images out), from the matches."""
+    data = workspace.read_npz(workspace.matches_path)
+    names = [str(n) for n in data["names"]]
+    n_inl = np.diff(data["inlier_offsets"])
+    n_inl = np.where(data["verified"], n_inl, 0)
+    pairs = data["pairs"]
+    if len(pairs) == 0 or n_inl.max(initial=0) == 0:
+        return (
+            "no image pair has verified matches: the photos do not overlap or show too little texture; "
+            "take photos with more overlap (each point of the subject in 3+ photos) and texture in view"
+        )
+    best = int(np.argmax(n_inl))
+    a, b = names[pairs[best][0]], names[pairs[best][1]]
+    if registered is None:
+        if n_inl[best] < config.init_min_num_inliers:
+            return (
+                f"no image pair with enough verified matches: the best pair ({a}, {b}) had {n_inl[best]} inliers, "
+                f"mapping starts from {config.init_min_num_inliers}; add photos with more overlap or pass "
+                f"--init-min-inliers {max(15, int(n_inl[best] * 0.8))}"
+            )
+        return (
+            f"no image pair could start the model: pairs have matches (best: {a}, {b} with {n_inl[best]} inliers) "
+            f"but too small a baseline (triangulation angle under {config.init_min_tri_angle} degrees) or "
+            "inconsistent geometry; move the cameras further apart or lower --init-min-tri-angle"
+        )
+    per_image = np.zeros(len(names), int)
+    for p, (i, j) in enumerate(pairs):
+        per_image[i] = max(per_image[i], n_inl[p])
+        per_image[j] = max(per_image[j], n_inl[p])
+    missing = [f"{n} (best pair {per_image[k]} inliers)" for k, n in enumerate(names) if n not in registered]
+    return "not registered: " + ", ".join(missing[:8]) + ("" if len(missing) <= 8 else f" and {len(missing) - 8} more")
+
+
+def reconstruction_figures(rec: pycolmap.Reconstruction) -> dict[str, Any]:
+    """Registered images, points, mean track length and reprojection error of one model."""
+    return {
+        "registered_images": int(rec.num_reg_images()),
+        "points": int(rec.num_points3D()),
+        "mean_track_length": float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0,
+        "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else 0.0,
+    }
+
+
+def run(workspace: Workspace, config: MapperConfig, *, overwrite: bool = False, progress: Progress | None = None) -> Path:
+    """Write the COLMAP database and run incremental mapping.
+
+    Returns:
+        ``sparse/0`` (the largest model).
+
+    Raises:
+        ReconstructionError: no model could be made, with the reason in plain words.
+    """
+    progress = progress or Progress()
+    match_manifest = workspace.read_json(workspace.manifest_path(MATCHING_STAGE))
+    if not match_manifest or not workspace.matches_path.exists():
+        raise InputError(f"{workspace.root}: no verified matches yet; run `sfm-face sparse IMAGES -o {workspace.root}`")
+    digest = config_hash(config, match_manifest.get("config_hash"))
+    if not overwrite and workspace.stage_is_current(STAGE, digest, [workspace.database_path, workspace.sparse_model_dir(0)]):
+        logger.info("mapping: up to date, skipped")
+        return workspace.sparse_model_dir(0)
+    workspace.invalidate_stage(STAGE)
+    t0 = time.perf_counter()
+    _, db_figures = write_database(workspace, config)
+    t_db = time.perf_counter() - t0
+
+    log_path = workspace.logs_dir / "pycolmap.log"
+    workspace.logs_dir.mkdir(parents=True, exist_ok=True)
+    pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(log_path))
+    pycolmap.logging.logtostderr = False
+    pycolmap.logging.alsologtostderr = False
+    opts = pipeline_options(config)
+    n_images = db_figures["images"]
+    t1 = time.perf_counter()
+    with progress.task("mapping (images registered)", total=n_images) as task, atomic_dir(workspace.sparse_dir) as tmp:
+        raw_dir = tmp / "raw"
+        raw_dir.mkdir()
+        recs = pycolmap.incremental_mapping(
+            str(workspace.database_path),
+            str(workspace.images_dir),
+            str(raw_dir),
+            opts,
+            initial_image_pair_callback=lambda: task.advance(2),
+            next_image_callback=lambda: task.advance(1),
+        )
+        models = sorted(recs.values(), key=lambda r: r.num_reg_images(), reverse=True)
+        if not models:
+            raise ReconstructionError(f"mapping failed: {explain_failure(workspace, config)}")
+        for k, rec in enumerate(models):
+            out = tmp / str(k)
+            out.mkdir()
+            rec.write(str(out))
+        shutil.rmtree(raw_dir)
+    t_map = time.perf_counter() - t1
+    best = models[0]
+    registered = {img.name for img in best.images.values() if img.has_pose}
+    figures: dict[str, Any] = {
+        "seconds": round(time.perf_counter() - t0, 3),
+        "database_seconds": round(t_db, 3),
+        "mapping_seconds": round(t_map, 3),
+        "cameras": db_figures["cameras"],
+        "images": n_images,
+        "models": len(models),
+        **reconstruction_figures(best),
+        "models_registered_images": [int(m.num_reg_images()) for m in models],
+    }
+    if len(registered) < n_images:
+        figures["unregistered"] = explain_failure(workspace, config, registered)
+        logger.warning("%d of %d images registered; %s", len(registered), n_images, figures["unregistered"])
+    workspace.update_report(STAGE, figures)
+    workspace.mark_stage_done(STAGE, digest)
+    logger.info(
+        "mapping: %d/%d images registered, %d points, reprojection error %.2f px",
+        figures["registered_images"], n_images, figures["points"], figures["mean_reprojection_error_px"],
+    )
+    return workspace.sparse_model_dir(0)
