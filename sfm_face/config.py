@@ -60,7 +60,7 @@ class MatchConfig:
     max_exhaustive_images: int = 80  # AUTO switches from exhaustive to retrieval above this many images
     sequential_window: int = 10  # neighbours in file order matched by SEQUENTIAL / RETRIEVAL
     retrieval_top_k: int = 15  # most similar images per image added by RETRIEVAL
-    ratio: float = 0.8  # Lowe's ratio test threshold (Lowe 2004 uses 0.8)
+    ratio: float = 0.85  # Lowe's ratio test (Lowe 2004: 0.8); AC-RANSAC absorbs the extra outliers, weak wide-baseline pairs gain (templeSparseRing 13 -> 16 registered)
     mutual: bool = True  # keep only matches that are nearest neighbours in both directions
     flann_trees: int = 4  # KD-trees of the SIFT FLANN index (Muja & Lowe 2009; OpenCV samples use 4-5)
     flann_checks: int = 32  # leaves visited per query; 32 halves the time of 64 for ~3% fewer SIFT matches (templeSparseRing)
@@ -99,11 +99,15 @@ class MapperConfig:
     init_min_num_inliers: int = 50  # COLMAP: 100
     init_min_tri_angle: float = 8.0  # degrees; COLMAP: 16
     init_num_trials: int = 200  # initial pairs tried (COLMAP default)
-    abs_pose_min_num_inliers: int = 20  # COLMAP: 30
+    abs_pose_min_num_inliers: int = 15  # COLMAP: 30
     abs_pose_min_inlier_ratio: float = 0.15  # COLMAP: 0.25
     ignore_two_view_tracks: bool = False  # COLMAP: True; with few views two-view tracks carry much of the geometry
     min_model_size: int = 3  # smallest model kept (COLMAP: 10, too many for 4 phones)
     multiple_models: bool = True  # keep disconnected models in sparse/1, sparse/2, ...
+    retry_relaxed: bool = True  # when images are left out, map again with relaxed registration thresholds and keep the better model
+    relaxed_abs_pose_min_num_inliers: int = 10  # registration inliers of the retry
+    relaxed_abs_pose_min_inlier_ratio: float = 0.08  # registration inlier ratio of the retry
+    relaxed_init_min_num_inliers: int = 30  # initial-pair inliers of the retry
     ba_refine_focal_length: bool = True  # refine focal lengths in bundle adjustment
     ba_refine_principal_point: bool = False  # principal points are poorly constrained with few views
     ba_refine_extra_params: bool = True  # refine radial distortion

@@ -24,7 +24,6 @@ Output ``matches.npz`` (never pickled; P pairs, offsets index the concatenated a
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -125,6 +124,31 @@ def ratio_mutual_matches(
     return np.stack([i1, i2[i1]], axis=1)
 
 
+def _one_type(
+    query: np.ndarray,
+    query_index: cv2.flann_Index | None,
+    target: np.ndarray,
+    target_index: cv2.flann_Index | None,
+    config: MatchConfig,
+    *,
+    ratio_sq: float,
+    max_dist: float = np.inf,
+) -> np.ndarray:
+    """Ratio-tested (and mutual) matches of one descriptor type; (M, 2) int64."""
+    fwd, dfwd = _knn(target_index, query, 2, config.flann_checks)
+    if not config.mutual:
+        return ratio_mutual_matches(fwd, dfwd, np.zeros(0, np.int64), ratio_sq=ratio_sq, mutual=False, max_dist=max_dist)
+    # The mutual check only needs the backward neighbours of targets that passed the ratio test.
+    cand = ratio_mutual_matches(fwd, dfwd, np.zeros(0, np.int64), ratio_sq=ratio_sq, mutual=False, max_dist=max_dist)
+    if len(cand) == 0:
+        return cand
+    targets = np.unique(cand[:, 1])
+    back_t, _ = _knn(query_index, np.ascontiguousarray(target[targets]), 1, config.flann_checks)
+    back = np.full(len(target), -1, np.int64)
+    back[targets] = back_t[:, 0]
+    return cand[back[cand[:, 1]] == cand[:, 0]]
+
+
 def match_pair(a: DescriptorIndex, b: DescriptorIndex, num_sift_a: int, num_sift_b: int, config: MatchConfig) -> tuple[np.ndarray, int]:
     """Fused SIFT + ORB matches of one image pair.
 
@@ -132,19 +156,10 @@ def match_pair(a: DescriptorIndex, b: DescriptorIndex, num_sift_a: int, num_sift
         ((M, 2) int64 keypoint indices into the images' keypoint arrays, number of SIFT matches
         (the first rows)).
     """
-    out = []
-    fwd, dfwd = _knn(b.sift_index, a.sift, 2, config.flann_checks)
-    back, _ = _knn(a.sift_index, b.sift, 1, config.flann_checks)
-    sift_m = ratio_mutual_matches(fwd, dfwd, back[:, 0], ratio_sq=config.ratio**2, mutual=config.mutual)
-    out.append(sift_m)
-    fwd, dfwd = _knn(b.orb_index, a.orb, 2, config.flann_checks)
-    back, _ = _knn(a.orb_index, b.orb, 1, config.flann_checks)
-    orb_m = ratio_mutual_matches(
-        fwd, dfwd, back[:, 0], ratio_sq=config.ratio, mutual=config.mutual, max_dist=config.orb_max_hamming
-    )
+    sift_m = _one_type(a.sift, a.sift_index, b.sift, b.sift_index, config, ratio_sq=config.ratio**2)
+    orb_m = _one_type(a.orb, a.orb_index, b.orb, b.orb_index, config, ratio_sq=config.ratio, max_dist=config.orb_max_hamming)
     orb_m = orb_m + np.array([num_sift_a, num_sift_b])
-    out.append(orb_m)
-    return np.concatenate(out), len(sift_m)
+    return np.concatenate([sift_m, orb_m]), len(sift_m)
 
 
 def dedupe_fused(matches: np.ndarray, kp1: np.ndarray, kp2: np.ndarray, num_first: int, radius: float = 1.5) -> np.ndarray:
@@ -300,14 +315,16 @@ def run(
     feats = [load_features(workspace, n) for n in names]
     pairs = select_pairs(names, feats, config)
 
-    indices: dict[int, DescriptorIndex] = {}
-    lock = threading.Lock()
+    # FLANN draws its random trees and hash functions from the C library's global rand(): build
+    # every index here, serially and in a fixed order, so that runs are repeatable.
+    with progress.task("matching: indexing", total=len(names)) as task:
+        indices: dict[int, DescriptorIndex] = {}
+        for i in sorted({k for p in pairs for k in p}):
+            indices[i] = DescriptorIndex(feats[i], config, use_root_sift=features.root_sift)
+            task.advance()
 
     def index_of(i: int) -> DescriptorIndex:
-        with lock:
-            if i not in indices:
-                indices[i] = DescriptorIndex(feats[i], config, use_root_sift=features.root_sift)
-            return indices[i]
+        return indices[i]
 
     def one(pair: tuple[int, int]) -> PairResult:
         i, j = pair

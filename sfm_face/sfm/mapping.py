@@ -8,6 +8,7 @@ new one is complete.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import shutil
 import time
@@ -94,6 +95,33 @@ def reconstruction_figures(rec: pycolmap.Reconstruction) -> dict[str, Any]:
     }
 
 
+def _better(a: pycolmap.Reconstruction, b: pycolmap.Reconstruction) -> bool:
+    """More registered images wins; then more points."""
+    return (a.num_reg_images(), a.num_points3D()) > (b.num_reg_images(), b.num_points3D())
+
+
+def _map_once(
+    workspace: Workspace,
+    opts: pycolmap.IncrementalPipelineOptions,
+    out_dir: Path,
+    progress: Progress,
+    n_images: int,
+    label: str,
+) -> list[pycolmap.Reconstruction]:
+    """One pycolmap incremental mapping run; models sorted largest first."""
+    out_dir.mkdir(parents=True)
+    with progress.task(f"{label} (images registered)", total=n_images) as task:
+        recs = pycolmap.incremental_mapping(
+            str(workspace.database_path),
+            str(workspace.images_dir),
+            str(out_dir),
+            opts,
+            initial_image_pair_callback=lambda: task.advance(2),
+            next_image_callback=lambda: task.advance(1),
+        )
+    return sorted(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()), reverse=True)
+
+
 def run(workspace: Workspace, config: MapperConfig, *, overwrite: bool = False, progress: Progress | None = None) -> Path:
     """Write the COLMAP database and run incremental mapping.
 
@@ -121,28 +149,33 @@ def run(workspace: Workspace, config: MapperConfig, *, overwrite: bool = False, 
     pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(log_path))
     pycolmap.logging.logtostderr = False
     pycolmap.logging.alsologtostderr = False
-    opts = pipeline_options(config)
     n_images = db_figures["images"]
     t1 = time.perf_counter()
-    with progress.task("mapping (images registered)", total=n_images) as task, atomic_dir(workspace.sparse_dir) as tmp:
-        raw_dir = tmp / "raw"
-        raw_dir.mkdir()
-        recs = pycolmap.incremental_mapping(
-            str(workspace.database_path),
-            str(workspace.images_dir),
-            str(raw_dir),
-            opts,
-            initial_image_pair_callback=lambda: task.advance(2),
-            next_image_callback=lambda: task.advance(1),
-        )
-        models = sorted(recs.values(), key=lambda r: r.num_reg_images(), reverse=True)
+    attempts = 0
+    with atomic_dir(workspace.sparse_dir) as tmp:
+        models = _map_once(workspace, pipeline_options(config), tmp / "raw0", progress, n_images, "mapping")
+        attempts = 1
+        if config.retry_relaxed and (not models or models[0].num_reg_images() < n_images):
+            relaxed = dataclasses.replace(
+                config,
+                abs_pose_min_num_inliers=config.relaxed_abs_pose_min_num_inliers,
+                abs_pose_min_inlier_ratio=config.relaxed_abs_pose_min_inlier_ratio,
+                init_min_num_inliers=min(config.init_min_num_inliers, config.relaxed_init_min_num_inliers),
+            )
+            logger.info("mapping: %s of %d images registered; retrying with relaxed thresholds",
+                        models[0].num_reg_images() if models else 0, n_images)
+            retry = _map_once(workspace, pipeline_options(relaxed), tmp / "raw1", progress, n_images, "mapping (relaxed retry)")
+            attempts = 2
+            if retry and (not models or _better(retry[0], models[0])):
+                models = retry
         if not models:
             raise ReconstructionError(f"mapping failed: {explain_failure(workspace, config)}")
         for k, rec in enumerate(models):
             out = tmp / str(k)
             out.mkdir()
             rec.write(str(out))
-        shutil.rmtree(raw_dir)
+        for raw in tmp.glob("raw*"):
+            shutil.rmtree(raw)
     t_map = time.perf_counter() - t1
     best = models[0]
     registered = {img.name for img in best.images.values() if img.has_pose}
@@ -153,6 +186,7 @@ def run(workspace: Workspace, config: MapperConfig, *, overwrite: bool = False, 
         "cameras": db_figures["cameras"],
         "images": n_images,
         "models": len(models),
+        "mapping_attempts": attempts,
         **reconstruction_figures(best),
         "models_registered_images": [int(m.num_reg_images()) for m in models],
     }
