@@ -23,7 +23,12 @@ import pycolmap
 
 from sfm_face import sparse
 from sfm_face.config import SparseConfig
-from sfm_face.evaluate.poses import CameraPose, pose_errors, poses_from_reconstruction, read_middlebury_par
+from sfm_face.evaluate.poses import (
+    CameraPose,
+    pose_errors,
+    poses_from_reconstruction,
+    read_middlebury_par,
+)
 from sfm_face.images import collect_images
 from sfm_face.sfm.mapping import reconstruction_figures
 from sfm_face.workspace import Workspace

@@ -53,11 +53,11 @@ class RichProgress(Progress):
         from rich.progress import (
             BarColumn,
             MofNCompleteColumn,
-            Progress as _Progress,
             TextColumn,
             TimeElapsedColumn,
             TimeRemainingColumn,
         )
+        from rich.progress import Progress as _Progress
 
         self._progress = _Progress(
             TextColumn("[bold]{task.description}"),

@@ -9,7 +9,13 @@ import numpy as np
 from sfm_face.config import FeatureConfig, MatchConfig, VerifyConfig
 from sfm_face.evaluate.poses import read_middlebury_par
 from sfm_face.features.extract import detect
-from sfm_face.features.match import DescriptorIndex, dedupe_fused, match_pair, ratio_mutual_matches, verify_pair
+from sfm_face.features.match import (
+    DescriptorIndex,
+    dedupe_fused,
+    match_pair,
+    ratio_mutual_matches,
+    verify_pair,
+)
 from sfm_face.images import read_image
 
 
