@@ -19,6 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2  # noqa: F401  (OpenCV before pycolmap, see sfm_face/__init__.py)
 import pycolmap
 
 from sfm_face import sparse

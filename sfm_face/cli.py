@@ -151,6 +151,109 @@ def sparse(
     _print_sparse_summary(ws, model)
 
 
+@app.command()
+def synth(
+    mesh: Annotated[Path, typer.Argument(help="Textured mesh to photograph: OBJ+MTL (map_Kd), PLY with vertex colours, or glTF.")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Output folder: images/ (stills), videos/ (with --videos) and gt/ (ground truth).")],
+    texture: Annotated[Path | None, typer.Option(help="Image replacing the mesh's own texture (the mesh needs UVs).")] = None,
+    phones: Annotated[int, typer.Option(help="Number of virtual phones on the arc.")] = 4,
+    width: Annotated[int, typer.Option(help="Image width in pixels.")] = 960,
+    height: Annotated[int, typer.Option(help="Image height in pixels.")] = 540,
+    arc: Annotated[float, typer.Option(help="Total angle of the arc of phones around the subject, degrees.")] = 90.0,
+    hfov: Annotated[float, typer.Option(help="Horizontal field of view of every phone, degrees.")] = 60.0,
+    distance: Annotated[float | None, typer.Option(help="Phone-to-subject distance in mesh units (default: the subject fills 60% of the frame height).")] = None,
+    height_jitter: Annotated[float, typer.Option(help="Random phone heights, +- this fraction of the distance.")] = 0.05,
+    detail: Annotated[bool, typer.Option(help="Bake high-frequency detail into the texture so features can be found (cartoon textures have none).")] = True,
+    videos: Annotated[bool, typer.Option("--videos", help="Render videos of the subject turning in front of static phones instead of stills.")] = False,
+    duration: Annotated[float, typer.Option(help="Video length in seconds.")] = 3.0,
+    fps: Annotated[float, typer.Option(help="Video frame rate.")] = 30.0,
+    turn: Annotated[float, typer.Option(help="Total yaw of the subject over the clip, degrees.")] = 40.0,
+    nod: Annotated[float, typer.Option(help="Nod amplitude, degrees.")] = 8.0,
+    no_audio: Annotated[str, typer.Option(help="Comma-separated phone numbers (1-based) recorded without audio, e.g. '2,4'.")] = "",
+    vfr: Annotated[bool, typer.Option("--vfr", help="Variable frame rate: jittered real timestamps.")] = False,
+    seed: Annotated[int, typer.Option(help="Seed of noise, offsets and clap time.")] = 0,
+) -> None:
+    """Render a synthetic multi-phone capture of a textured mesh with exact ground truth."""
+    _setup_logging(_state["verbose"])
+    from sfm_face.synthetic.camera import PhoneRigConfig
+    from sfm_face.synthetic.mesh import DetailConfig
+    from sfm_face.synthetic.stills import StillsConfig, render_stills
+    from sfm_face.synthetic.video import VideoConfig, render_videos
+
+    def build_and_render() -> Path:
+        rig = PhoneRigConfig(num_phones=phones, width=width, height=height, arc_deg=arc, hfov_deg=hfov, distance=distance, height_jitter=height_jitter, seed=seed)
+        det = DetailConfig(seed=seed) if detail else None
+        tex = str(texture) if texture else None
+        if not videos:
+            return render_stills(mesh, output, StillsConfig(rig=rig, detail=det, texture=tex, seed=seed))
+        try:
+            dropped = tuple(int(v) for v in no_audio.split(",") if v.strip())
+        except ValueError:
+            raise ConfigError(f"--no-audio {no_audio!r}: expected phone numbers like '2,4'") from None
+        cfg = VideoConfig(rig=rig, detail=det, texture=tex, duration_s=duration, fps=fps, turn_deg=turn, nod_deg=nod,
+                          drop_audio_phones=dropped, variable_frame_rate=vfr, seed=seed)
+        return render_videos(mesh, output, cfg)
+
+    with console.status("rendering"):
+        out = _guard(build_and_render)
+    console.print(f"[bold green]capture[/] {out}: {'videos/' if videos else 'images/'} and gt/ (ground truth)", highlight=False)
+
+
+@app.command()
+def demo(
+    output: Annotated[Path, typer.Option("--output", "-o", help="Workspace of the demo (the rendered sample is cached in WS/capture).")] = Path("work/demo"),
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Render and reconstruct again from scratch.")] = False,
+) -> None:
+    """Render the embedded sample (a procedural head, 4 phones), reconstruct it and print how close it came to the truth."""
+    from sfm_face import demo as demo_stage
+
+    ws = Workspace(output)
+    _guard(ws.create)
+    _setup_logging(_state["verbose"], ws)
+    with RichProgress(console) as progress:
+        figures = _guard(demo_stage.run, ws, demo_stage.DemoConfig(), overwrite=overwrite, progress=progress)
+    _print_sparse_summary(ws, ws.sparse_model_dir(0))
+    _print_evaluation(figures)
+
+
+@app.command()
+def evaluate(
+    workspace: Annotated[Path, typer.Argument(help="Workspace to evaluate.")],
+    gt: Annotated[Path, typer.Option("--gt", help="Ground truth: the gt/ folder of `sfm-face synth` (cameras + surface), a COLMAP model folder, or a Middlebury *_par.txt.")],
+    icp: Annotated[bool, typer.Option("--icp", help="Refine the camera-centre alignment by ICP on the surface.")] = False,
+    geometry: Annotated[str, typer.Option(help="Geometry to score: auto (dense, else mesh, else sparse points), dense, mesh, sparse.")] = "auto",
+    threshold: Annotated[float, typer.Option(help="Completeness threshold as a fraction of the GT bounding-box diagonal.")] = 0.006,
+) -> None:
+    """Compare a reconstruction with ground truth: camera errors, accuracy and completeness."""
+    from sfm_face.evaluate.run import EvaluateConfig
+    from sfm_face.evaluate.run import run as evaluate_stage
+
+    ws = Workspace(workspace)
+    _setup_logging(_state["verbose"])
+    if geometry not in ("auto", "dense", "mesh", "sparse"):
+        _fail(ConfigError(f"--geometry {geometry!r}: choose auto, dense, mesh or sparse"), 3)
+    figures = _guard(evaluate_stage, ws, gt, EvaluateConfig(icp=icp, geometry=geometry, threshold_rel=threshold))
+    _print_evaluation(figures)
+
+
+def _print_evaluation(figures: dict[str, Any]) -> None:
+    cams = figures["cameras"]
+    console.print(
+        f"[bold]cameras[/] {cams['registered']}/{cams['total']} registered; after alignment rotation error "
+        f"median {cams['rotation_median_deg']:.3f} deg (max {cams['rotation_max_deg']:.3f}), centre error "
+        f"median {100 * cams['center_median_rel']:.2f}% of the scene radius (max {100 * cams['center_max_rel']:.2f}%); "
+        f"relative rotations median {figures['relative_rotation_median_deg']:.3f} deg (max {figures['relative_rotation_max_deg']:.3f})",
+        highlight=False,
+    )
+    if "surface" in figures:
+        s = figures["surface"]
+        console.print(
+            f"[bold]{figures['geometry']} geometry[/] {s['num_points']} points: accuracy (90%) {100 * s['accuracy_rel']:.3f}% of the "
+            f"GT diagonal, completeness {100 * s['completeness']:.1f}% within {100 * s['threshold_rel']:.2f}% of the diagonal",
+            highlight=False,
+        )
+
+
 def _print_sparse_summary(ws: Workspace, model: Path) -> None:
     report = ws.read_report().get("stages", {})
     m = report.get("mapping", {})
@@ -164,6 +267,181 @@ def _print_sparse_summary(ws: Workspace, model: Path) -> None:
     if m.get("unregistered"):
         console.print(f"[yellow]warning:[/] {m['unregistered']}", highlight=False)
     console.print(f"figures: {ws.report_path}", highlight=False)
+
+
+def _parse_offsets(text: str | None) -> tuple[float, ...]:
+    if not text:
+        return ()
+    try:
+        return tuple(float(x) for x in text.replace(" ", "").split(",") if x)
+    except ValueError:
+        raise ConfigError(f"--offsets {text!r}: give comma-separated seconds, one per video, e.g. 0,0.42,-1.3") from None
+
+
+@app.command("sync")
+def sync_cmd(
+    videos: Annotated[list[Path], typer.Argument(help="Phone videos, phone1..phoneN in this order (offsets are against the first).")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Workspace folder (created); writes WS/sync.json.")],
+    method: Annotated[str, typer.Option(help="auto (audio, motion where audio is missing or weak), audio, visual.")] = "auto",
+    offsets: Annotated[str | None, typer.Option(help="Give the offsets by hand: comma-separated seconds, world = offset + local time, e.g. 0,0.42,-1.3.")] = None,
+    max_offset: Annotated[float, typer.Option(help="Largest |offset| searched in seconds; 0: any leaving --min-overlap of common time.")] = 0.0,
+    min_overlap: Annotated[float, typer.Option(help="Seconds of common time the clips must share (default 0.5).")] = 0.5,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo even if sync.json is current.")] = False,
+) -> None:
+    """Time offsets of hand-started phone videos from their audio (GCC-PHAT) or motion: WS/sync.json."""
+    from sfm_face.capture import sync as sync_stage
+    from sfm_face.capture.config import SyncConfig, SyncMethod
+
+    ws = Workspace(output)
+    _guard(ws.create)
+    _setup_logging(_state["verbose"], ws)
+
+    def build() -> SyncConfig:
+        try:
+            m = SyncMethod(method)
+        except ValueError:
+            raise ConfigError(f"--method {method!r}: use auto, audio or visual") from None
+        return SyncConfig(method=m, offsets_s=_parse_offsets(offsets), max_offset_s=max_offset, min_overlap_s=min_overlap)
+
+    cfg = _guard(build)
+    with RichProgress(console) as progress:
+        path = _guard(sync_stage.run, videos, ws, cfg, overwrite=overwrite, progress=progress)
+    data = ws.read_json(path) or {}
+    for name, p in data.get("phones", {}).items():
+        c = p.get("confidence")
+        console.print(f"{name}: offset {p['offset_s']:+.5f} s ({p['method']}, confidence {'-' if c is None else f'{c:.2f}'})  {p['video']}", highlight=False)
+    for w in data.get("warnings", []):
+        console.print(f"[yellow]warning:[/] {w}", highlight=False)
+    console.print(f"[bold green]sync[/] {path}", highlight=False)
+
+
+@app.command("keyframes")
+def keyframes_cmd(
+    videos: Annotated[list[Path], typer.Argument(help="Phone videos, in the same order as for `sfm-face sync`.")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Workspace folder; writes WS/images/phoneK/frame_NNNN.png and WS/keyframes.json.")],
+    num_keyframes: Annotated[int, typer.Option("--num-keyframes", "-n", help="Instants kept (K-means clusters); 0: every candidate instant.")] = 24,
+    every: Annotated[float, typer.Option("--every", help="Spacing of candidate instants in seconds; 0: every frame of the slowest video.")] = 0.0,
+    analysis_size: Annotated[int, typer.Option(help="Longest side of the frames analysed (features, sharpness).")] = 320,
+    offsets: Annotated[str | None, typer.Option(help="Offsets by hand when WS/sync.json is missing (see `sfm-face sync --offsets`).")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo even if the keyframes are current.")] = False,
+) -> None:
+    """Synchronised keyframes (one image per phone per instant) in COLMAP's rig layout; runs `sync` first if needed."""
+    from sfm_face.capture import keyframes as kf_stage
+    from sfm_face.capture.config import KeyframeConfig, SyncConfig
+
+    ws = Workspace(output)
+    _guard(ws.create)
+    _setup_logging(_state["verbose"], ws)
+    cfg = KeyframeConfig(num_keyframes=num_keyframes, every_s=every, analysis_max_size=analysis_size)
+    scfg = _guard(lambda: SyncConfig(offsets_s=_parse_offsets(offsets))) if offsets else None
+    with RichProgress(console) as progress:
+        path = _guard(kf_stage.run, videos, ws, cfg, sync_config=scfg, overwrite=overwrite, progress=progress)
+    fig = ws.read_report().get("stages", {}).get("keyframes", {})
+    console.print(
+        f"[bold green]keyframes[/] {fig.get('keyframes', '?')} instants x {len(videos)} phones in {ws.images_dir} "
+        f"(max residual {fig.get('max_residual_ms', float('nan')):.1f} ms); {path}",
+        highlight=False,
+    )
+
+
+@app.command("stereo")
+def stereo_cmd(
+    left: Annotated[Path, typer.Argument(help="Left image (the cloud is in this camera's frame).")],
+    right: Annotated[Path, typer.Argument(help="Right image.")],
+    calib: Annotated[Path, typer.Option("--calib", help="Calibration: COLMAP model folder (images matched by name), or JSON/YAML with K1 dist1 K2 dist2 R t (docs/stereo.md).")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Output folder: stereo_left.ply/.pcd (+ stereo_world.* with world poses), stereo_report.json.")],
+    method: Annotated[str, typer.Option(help="Disparity: sgbm (semi-global) or ncc (area correlation + parabola + left-right check).")] = "sgbm",
+    preset: Annotated[str, typer.Option(help="SGBM parameters: default (range from depths/features) or seed003 (seed 003 Table 4.3).")] = "default",
+    window: Annotated[int, typer.Option(help="Matching window side, odd px (NCC window, SGBM blockSize).")] = 7,
+    min_depth: Annotated[float | None, typer.Option(help="Nearest expected depth (calibration units); sets the largest disparity.")] = None,
+    max_depth: Annotated[float | None, typer.Option(help="Farthest expected depth; sets the smallest disparity.")] = None,
+    min_disparity: Annotated[float | None, typer.Option(help="Smallest disparity searched (px, rectified); overrides --max-depth.")] = None,
+    max_disparity: Annotated[float | None, typer.Option(help="Largest disparity searched (px); overrides --min-depth.")] = None,
+    ncc_min_score: Annotated[float, typer.Option(help="NCC: reject matches scoring below this.")] = 0.5,
+    roi: Annotated[Path | None, typer.Option(help="Mask image of the left view (non-zero = keep).")] = None,
+    non_black: Annotated[bool, typer.Option("--non-black", help="Keep only non-black left pixels (object on a black background).")] = False,
+) -> None:
+    """A calibrated stereo pair to a coloured point cloud (PLY + PCD): rectify, SGBM or NCC disparity, back-project."""
+    from sfm_face import stereo as stereo_stage
+
+    _setup_logging(_state["verbose"])
+
+    def build() -> stereo_stage.StereoConfig:
+        try:
+            m, p = stereo_stage.StereoMethod(method), stereo_stage.SgbmPreset(preset)
+        except ValueError:
+            raise ConfigError(f"--method {method!r} / --preset {preset!r}: choose sgbm|ncc and default|seed003") from None
+        return stereo_stage.StereoConfig(method=m, sgbm_preset=p, window=window, min_depth=min_depth, max_depth=max_depth,
+                                         min_disparity=min_disparity, max_disparity=max_disparity, ncc_min_score=ncc_min_score)
+
+    cfg = _guard(build)
+    rep = _guard(stereo_stage.run, left, right, calib, output, cfg, roi=roi, roi_non_black=non_black)
+    console.print(
+        f"[bold green]stereo[/] {rep['points']} points ({rep['method']}, window {rep['window']}, disparity "
+        f"{rep['disparity_range_px'][0]:.0f}-{rep['disparity_range_px'][1]:.0f} px, {rep['seconds_matching']:.2f} s); "
+        f"median depth {rep['depth_median']:.4g}; {output}",
+        highlight=False,
+    )
+
+
+@app.command("calibrate")
+def calibrate_cmd(
+    photos: Annotated[list[Path], typer.Argument(help="Checkerboard photos; one camera per parent folder.")],
+    board: Annotated[str, typer.Option(help="Inner corners COLSxROWS, e.g. 4x7.")],
+    square: Annotated[float, typer.Option(help="Square side in the unit wanted (e.g. 0.06 for 60 mm in metres).")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="JSON file of per-camera intrinsics (K, dist, rms_px).")],
+) -> None:
+    """Per-camera intrinsics from checkerboard photos (findChessboardCorners + cornerSubPix + calibrateCamera)."""
+    from sfm_face import stereo as stereo_stage
+
+    _setup_logging(_state["verbose"])
+    b = _guard(stereo_stage.parse_board, board)
+    cams = _guard(stereo_stage.calibrate_cameras, photos, board=b, square=square)
+    _guard(stereo_stage.write_intrinsics_json, cams, output, board=b, square=square)
+    for name, c in cams.items():
+        console.print(
+            f"[bold green]{name}[/]: f = {c.K[0, 0]:.1f}, {c.K[1, 1]:.1f} px, c = ({c.K[0, 2]:.1f}, {c.K[1, 2]:.1f}); "
+            f"RMS reprojection {c.rms_px:.3f} px from {len(c.images_used)} photos ({len(c.images_rejected)} rejected)",
+            highlight=False,
+        )
+    console.print(f"intrinsics: {output}", highlight=False)
+
+
+@app.command("compare")
+def compare_cmd(
+    cloud: Annotated[Path, typer.Argument(help="Cloud or mesh to evaluate (.ply, .pcd).")],
+    reference: Annotated[Path, typer.Argument(help="Reference cloud or mesh (.ply, .pcd).")],
+    align: Annotated[str, typer.Option(help="none | icp | cameras (similarity of camera centres, needs both camera options).")] = "none",
+    output: Annotated[Path | None, typer.Option("--output", "-o", help="Folder for compare.json and profile.png.")] = None,
+    threshold_rel: Annotated[float, typer.Option(help="Completeness threshold / reference diagonal.")] = 0.006,
+    grid: Annotated[int, typer.Option(help="Grid cells per side (seed 003: 200).")] = 200,
+    interpolation: Annotated[str, typer.Option(help="auto (best hold-out MAE per cloud) | nearest | linear | cubic.")] = "auto",
+    cloud_cameras: Annotated[Path | None, typer.Option(help="Cameras of the cloud: COLMAP model folder or Middlebury *_par.txt.")] = None,
+    reference_cameras: Annotated[Path | None, typer.Option(help="Cameras of the reference (same formats).")] = None,
+) -> None:
+    """Accuracy / completeness / Chamfer of a cloud against a reference, and seed 003's grid RMSE + profile plot."""
+    from sfm_face.evaluate import compare as cmp
+
+    _setup_logging(_state["verbose"])
+
+    def build() -> cmp.CompareConfig:
+        try:
+            a, i = cmp.AlignMode(align), cmp.Interpolation(interpolation)
+        except ValueError:
+            raise ConfigError(f"--align {align!r} / --interpolation {interpolation!r}: choose none|icp|cameras and auto|nearest|linear|cubic") from None
+        return cmp.CompareConfig(align=a, threshold_rel=threshold_rel, grid_size=grid, interpolation=i)
+
+    cfg = _guard(build)
+    rep = _guard(cmp.run, cloud, reference, cfg, output=output, cloud_cameras=cloud_cameras, reference_cameras=reference_cameras)
+    s, g = rep.distances.scores, rep.grid
+    console.print(
+        f"[bold green]compare[/] accuracy {s.accuracy:.4g} ({100 * s.accuracy_rel:.2f}% of diagonal), completeness "
+        f"{100 * s.completeness:.1f}% at {s.threshold:.4g}, Chamfer {s.chamfer:.4g}, RMSE {rep.distances.rmse:.4g}, "
+        f"MAE {rep.distances.mae:.4g}; grid RMSE {g.rmse:.4g} ({g.method_cloud}/{g.method_reference}, {g.cells} cells)",
+        highlight=False,
+    )
+    if output is not None:
+        console.print(f"figures: {output / 'compare.json'}, {output / 'profile.png'}", highlight=False)
 
 
 def main() -> None:

@@ -46,6 +46,7 @@ class FeatureConfig:
     sift: bool = True  # detect SIFT (Lowe 2004) keypoints
     orb: bool = True  # detect ORB (Rublee et al. 2011) keypoints too; fused with SIFT in matching (seed 002)
     max_sift_features: int = 8000  # SIFT keypoints kept per image (strongest first); COLMAP's default is 8192
+    orb_subpixel: bool = True  # refine ORB's integer FAST corners to sub-pixel (cv2.cornerSubPix); see docs/sparse.md
     max_orb_features: int = 3000  # ORB keypoints per image; 3000 adds matches on low texture without doubling cost (measured)
     sift_contrast_threshold: float = 0.02  # OpenCV default 0.04 loses faint skin/plaster texture; 0.02 measured on temple/kermit
     max_image_size: int = 2000  # longest side used for detection (larger images are downscaled, keypoints scaled back); 0 = never

@@ -153,3 +153,38 @@ def pose_errors(est: dict[str, CameraPose], gt: dict[str, CameraPose]) -> PoseEr
     rot = rotation_angle_deg(R_gt @ np.transpose(R_est_aligned, (0, 2, 1)))
     cerr = np.linalg.norm(c_aligned - c_gt, axis=1)
     return PoseErrors(names=names, rotation_deg=rot, center_error=cerr, scene_radius=radius, registered=len(est), total=len(gt))
+
+
+def relative_rotation_errors_deg(est: dict[str, CameraPose], gt: dict[str, CameraPose]) -> np.ndarray:
+    """Alignment-free pose check: for every pair (a, b) of common cameras, the angle between the
+    estimated and true relative rotations ``R_b R_a^T``.
+
+    Returns:
+        (M,) degrees, one per pair (empty with fewer than two common cameras).
+    """
+    gt_by_base = {Path(k).name: v for k, v in gt.items()}
+    names = sorted(n for n in est if Path(n).name in gt_by_base)
+    if len(names) < 2:
+        return np.zeros(0)
+    R_e = np.array([est[n].R for n in names])
+    R_g = np.array([gt_by_base[Path(n).name].R for n in names])
+    ia, ib = np.triu_indices(len(names), k=1)
+    rel_e = R_e[ib] @ np.transpose(R_e[ia], (0, 2, 1))
+    rel_g = R_g[ib] @ np.transpose(R_g[ia], (0, 2, 1))
+    return rotation_angle_deg(rel_g @ np.transpose(rel_e, (0, 2, 1)))
+
+
+def read_gt_poses(path: str | Path) -> dict[str, CameraPose]:
+    """Ground-truth cameras from a COLMAP model folder (text or binary) or a Middlebury par file."""
+    import pycolmap
+
+    path = Path(path)
+    if path.is_file():
+        return read_middlebury_par(path)
+    if not path.is_dir():
+        raise InputError(f"{path}: no such ground truth; give a gt/ folder (COLMAP model) or a *_par.txt file")
+    try:
+        rec = pycolmap.Reconstruction(str(path))
+    except (ValueError, RuntimeError) as exc:
+        raise InputError(f"{path}: not a COLMAP model ({exc}); give the gt/ folder written by `sfm-face synth`") from None
+    return poses_from_reconstruction(rec)

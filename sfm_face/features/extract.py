@@ -77,6 +77,24 @@ def _keypoints_to_array(kps: list[cv2.KeyPoint] | tuple[cv2.KeyPoint, ...], scal
     return arr.astype(np.float32)
 
 
+def _refine_corners(gray: np.ndarray, kps: list[cv2.KeyPoint], max_shift: float = 1.0) -> list[cv2.KeyPoint]:
+    """Sub-pixel corner positions for ORB's FAST corners (cv2.cornerSubPix, Foerstner-style).
+
+    ORB reports corners at integer positions of its pyramid levels, i.e. up to several pixels of
+    quantisation at coarse levels; bundle adjustment then sees that as noise. A refined position
+    that moves more than ``max_shift`` px (a different corner) keeps the original.
+    """
+    pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 1, 2)
+    refined = cv2.cornerSubPix(
+        gray, pts.copy(), (3, 3), (-1, -1), (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 20, 0.01)
+    )
+    shift = np.linalg.norm((refined - pts).reshape(-1, 2), axis=1)
+    out = []
+    for k, p, d in zip(kps, refined.reshape(-1, 2), shift, strict=True):
+        out.append(cv2.KeyPoint(float(p[0]), float(p[1]), k.size, k.angle, k.response, k.octave) if d <= max_shift else k)
+    return out
+
+
 def detect(gray: np.ndarray, config: FeatureConfig, mask: np.ndarray | None = None) -> ImageFeatures:
     """Detect SIFT and ORB features on a grayscale image.
 
@@ -116,6 +134,8 @@ def detect(gray: np.ndarray, config: FeatureConfig, mask: np.ndarray | None = No
         if desc is not None and len(kp):
             orb_kp = list(kp)
             orb_desc = desc.astype(np.uint8)
+            if config.orb_subpixel:
+                orb_kp = _refine_corners(work, orb_kp)
     keypoints = np.concatenate([_keypoints_to_array(sift_kp, scale), _keypoints_to_array(orb_kp, scale)])
     return ImageFeatures(keypoints=keypoints, num_sift=len(sift_kp), sift=sift_desc, orb=orb_desc, image_size=(w, h))
 

@@ -51,15 +51,23 @@ def _make_camera(path: Path, config: MapperConfig) -> pycolmap.Camera:
     opts = pycolmap.ImageReaderOptions()
     opts.camera_model = config.camera_model
     opts.default_focal_length_factor = config.focal_length_factor
-    if config.camera_params:
-        opts.camera_params = config.camera_params
     try:
         camera = pycolmap.infer_camera_from_image(str(path), opts)
     except (ValueError, RuntimeError) as exc:
-        raise ConfigError(
-            f"camera model {config.camera_model!r} with params {config.camera_params!r} rejected by COLMAP ({exc}); "
-            "see COLMAP's camera models (e.g. SIMPLE_RADIAL: f,cx,cy,k)"
-        ) from None
+        raise ConfigError(f"camera model {config.camera_model!r} rejected by COLMAP ({exc}); see COLMAP's camera models") from None
+    if config.camera_params:
+        try:
+            params = [float(v) for v in config.camera_params.replace(" ", "").split(",")]
+        except ValueError:
+            raise ConfigError(f"--camera-params {config.camera_params!r}: expected comma-separated numbers, e.g. 1520,320,240,0") from None
+        expected = len(camera.params)
+        if len(params) != expected:
+            raise ConfigError(
+                f"--camera-params {config.camera_params!r}: {config.camera_model} takes {expected} parameters "
+                f"({camera.params_info}), got {len(params)}"
+            )
+        camera.params = params
+        camera.has_prior_focal_length = True
     return camera
 
 
@@ -75,15 +83,18 @@ def write_database(workspace: Workspace, config: MapperConfig) -> tuple[Path, di
     with atomic_path(workspace.database_path, suffix=".db") as tmp:
         tmp.unlink()
         db = pycolmap.Database.open(str(tmp))
-        camera_ids: list[int] = []
-        for group in groups:
-            camera_ids.append(db.write_camera(_make_camera(workspace.images_dir / group[0], config)))
+        cameras = [_make_camera(workspace.images_dir / group[0], config) for group in groups]
+        camera_ids = [db.write_camera(cam) for cam in cameras]
         db.close()
         for cam_id, group in zip(camera_ids, groups, strict=True):
             opts = pycolmap.ImageReaderOptions()
             opts.existing_camera_id = cam_id
             pycolmap.import_images(str(tmp), str(workspace.images_dir), pycolmap.CameraMode.SINGLE, image_names=group, options=opts)
         db = pycolmap.Database.open(str(tmp))
+        # pycolmap's import resets an existing camera's parameters to its own prior: put ours back.
+        for cam_id, cam in zip(camera_ids, cameras, strict=True):
+            cam.camera_id = cam_id
+            db.update_camera(cam)
         image_ids = {img.name: img.image_id for img in db.read_all_images()}
         missing = [n for n in names if n not in image_ids]
         if missing:

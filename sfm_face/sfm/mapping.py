@@ -1,7 +1,7 @@
 """Stage `mapping`: COLMAP database from our matches, then pycolmap's incremental mapping.
 
 pycolmap runs the incremental mapper with bundle adjustment on our keypoints and verified
-matches; its log goes to ``logs/pycolmap.log``. Models are written largest first to
+matches; its log goes to ``logs/pycolmap.log.<date>-<time>.<pid>``. Models are written largest first to
 ``sparse/0``, ``sparse/1``, ... (COLMAP binary), atomically: the old ``sparse/`` stays until the
 new one is complete.
 """
@@ -144,11 +144,11 @@ def run(workspace: Workspace, config: MapperConfig, *, overwrite: bool = False, 
     _, db_figures = write_database(workspace, config)
     t_db = time.perf_counter() - t0
 
-    log_path = workspace.logs_dir / "pycolmap.log"
     workspace.logs_dir.mkdir(parents=True, exist_ok=True)
-    pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(log_path))
+    # glog: the flags must be off before the destination is set; files are <prefix><time>.<pid>.
     pycolmap.logging.logtostderr = False
     pycolmap.logging.alsologtostderr = False
+    pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(workspace.logs_dir / "pycolmap.log."))
     n_images = db_figures["images"]
     t1 = time.perf_counter()
     attempts = 0

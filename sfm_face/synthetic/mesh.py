@@ -174,7 +174,7 @@ def _load_with_open3d(path: Path) -> TexturedMesh:
     return TexturedMesh(vertices=vertices, triangles=triangles, vertex_colors=colors)
 
 
-def load_mesh(path: Path | str) -> TexturedMesh:
+def load_mesh(path: Path | str, *, texture: Path | str | None = None) -> TexturedMesh:
     """Load a textured mesh: OBJ+MTL (map_Kd), PLY with vertex colours, or glTF/GLB.
 
     OBJ is parsed here (per-corner UVs and the map_Kd image); PLY, glTF and other formats go
@@ -182,6 +182,7 @@ def load_mesh(path: Path | str) -> TexturedMesh:
 
     Args:
         path: Mesh file.
+        texture: Optional image that replaces the mesh's own texture (the mesh needs UVs).
 
     Returns:
         The mesh in its file's frame and units.
@@ -198,6 +199,13 @@ def load_mesh(path: Path | str) -> TexturedMesh:
         mesh = _load_with_open3d(path)
     else:
         raise InputError(f"{path}: unsupported mesh format {path.suffix!r}; use .obj, .ply or .gltf")
+    if texture is not None:
+        tex_path = Path(texture)
+        if not tex_path.is_file():
+            raise InputError(f"{tex_path}: texture image does not exist; pass a PNG or JPEG file")
+        if mesh.corner_uvs is None:
+            raise InputError(f"{path}: the mesh has no texture coordinates (vt), so --texture cannot apply; use an OBJ with UVs")
+        mesh = dataclasses.replace(mesh, texture=_read_image_rgb(tex_path), vertex_colors=None)
     logger.info(
         "loaded %s: %d vertices, %d triangles, texture %s",
         path.name,

@@ -47,8 +47,9 @@ class RenderConfig:
     noise_sigma: float = 2.0  # std of additive Gaussian sensor noise in 8-bit levels
     backdrop: bool = True  # whether to surround the scene with a textured box (barn)
     backdrop_scale: float = 2.5  # box half-size as a multiple of the camera distance
-    backdrop_tile: float = 0.6  # texture tile size as a multiple of the camera distance
-    backdrop_texture_px: int = 1024  # side of the procedural wall/floor textures
+    backdrop_tile: float = 5.0  # texture tile size as a multiple of the camera distance; one
+    # tile per wall (2 x backdrop_scale): a repeating texture gives SfM false matches between walls
+    backdrop_texture_px: int = 2048  # side of the procedural wall/floor textures
     background_rgb: tuple[float, float, float] = (0.5, 0.55, 0.6)  # colour of rays that miss
     seed: int = 0  # seed of the backdrop textures
 
@@ -118,8 +119,10 @@ def make_backdrop(
     normals: list[tuple[int, int, int]] = []
     floor: list[bool] = []
     n_side = 2 * s / tile
-    quad_uv = [(0.0, 0.0), (n_side, 0.0), (n_side, n_side), (0.0, n_side)]
     for qi, (corners, normal) in enumerate(quads):
+        # Each wall starts at its own (irrational) place in the texture, so no two walls look alike.
+        du, dv = (qi * 0.6180339887) % 1.0, (qi * 0.4142135624) % 1.0
+        quad_uv = [(du, dv), (du + n_side, dv), (du + n_side, dv + n_side), (du, dv + n_side)]
         base = len(verts)
         verts.extend(corners)
         for a, b, c in ((0, 1, 2), (0, 2, 3)):

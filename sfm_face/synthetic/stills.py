@@ -65,6 +65,7 @@ class StillsConfig:
     detail: DetailConfig | None = field(default_factory=DetailConfig)  # None: texture as is
     subject_yaw_deg: float | None = None  # turn about +y so the face looks at +z; None: 180
     # for a file named cow.obj (Spot), else 0
+    texture: str | None = None  # image replacing the mesh's own texture (mesh needs UVs); None: the mesh's
     num_surface_samples: int = 100_000  # P, ground-truth surface points in visibility.npz
     seed: int = 0  # seed of sensor noise and surface sampling
 
@@ -102,6 +103,7 @@ def prepare_subject(
     render: RenderConfig,
     detail: DetailConfig | None,
     subject_yaw_deg: float | None,
+    texture: Path | str | None = None,
 ) -> SubjectSetup:
     """Load the mesh, centre and orient it, place the phones and build the scene.
 
@@ -117,12 +119,13 @@ def prepare_subject(
         detail: Detail texture options, or None.
         subject_yaw_deg: Yaw of the rest pose in degrees, or None for the default (see
             `StillsConfig`).
+        texture: Optional image replacing the mesh's texture.
 
     Returns:
         The setup.
     """
     mesh_path = Path(mesh_path)
-    mesh = with_detail(load_mesh(mesh_path), detail)
+    mesh = with_detail(load_mesh(mesh_path, texture=texture), detail)
     if subject_yaw_deg is None:
         subject_yaw_deg = SPOT_YAW_DEG if mesh_path.name.lower() == "cow.obj" else 0.0
     lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
@@ -206,6 +209,7 @@ def render_stills(mesh_path: Path | str, out_dir: Path | str, config: StillsConf
         render=config.render,
         detail=config.detail,
         subject_yaw_deg=config.subject_yaw_deg,
+        texture=config.texture,
     )
     world_from_subject = setup.world_from_subject_rest
     names = phone_names(len(setup.cameras))

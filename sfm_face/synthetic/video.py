@@ -77,6 +77,7 @@ class VideoConfig:
     render: RenderConfig = field(default_factory=RenderConfig)  # shading, noise, backdrop
     detail: DetailConfig | None = field(default_factory=DetailConfig)  # None: texture as is
     subject_yaw_deg: float | None = None  # rest yaw; None: 180 for cow.obj (Spot), else 0
+    texture: str | None = None  # image replacing the mesh's own texture (mesh needs UVs); None: the mesh's
     duration_s: float = 3.0  # length of every recording in seconds
     fps: float = 30.0  # nominal frame rate
     max_offset_s: float = 1.0  # start offsets are uniform in [0, max_offset_s)
@@ -294,6 +295,7 @@ def render_videos(mesh_path: Path | str, out_dir: Path | str, config: VideoConfi
         render=config.render,
         detail=config.detail,
         subject_yaw_deg=config.subject_yaw_deg,
+        texture=config.texture,
     )
     rest = setup.world_from_subject_rest
     n = len(setup.cameras)

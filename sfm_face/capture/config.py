@@ -1,0 +1,51 @@
+"""Typed options of the capture stages (`sync`, `keyframes`)."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+
+class SyncMethod(enum.StrEnum):
+    """How the time offsets between videos are found."""
+
+    AUTO = "auto"  # audio where both videos have a confident audio match, motion energy elsewhere
+    AUDIO = "audio"  # audio only (GCC-PHAT); pairs without audio on both sides are left out
+    VISUAL = "visual"  # motion energy only (the audio is ignored)
+    MANUAL = "manual"  # offsets given by hand (`SyncConfig.offsets_s`)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SyncConfig:
+    """Time synchronisation of hand-started phone videos (stage `sync`)."""
+
+    method: SyncMethod = SyncMethod.AUTO  # see SyncMethod
+    offsets_s: tuple[float, ...] = ()  # manual offsets, one per video (world = offset + local); sets method MANUAL
+    max_offset_s: float = 0.0  # largest |offset| searched; 0: any that leaves min_overlap_s of common time
+    min_overlap_s: float = 0.5  # clips must share at least this much time (shorter overlaps are not searched)
+    audio_band_hz: tuple[float, float] = (200.0, 8000.0)  # band kept before GCC-PHAT: claps and voices, no hum/hiss
+    audio_min_psr: float = 12.0  # audio pairs below this peak-to-sidelobe ratio are weak (noise-only PSR ~ 4-5, measured)
+    visual_max_size: int = 160  # longest side of the grey frames of the motion signal (160 px: 3 ms/frame at 1080p)
+    visual_upsample: int = 20  # grid step of the motion signal = 1 / (upsample * highest fps): sub-frame lags
+    visual_min_ncc: float = 0.5  # visual pairs whose peak correlation is below this are weak
+    max_fps_ratio: float = 4.0  # videos whose frame rates differ by more than this factor are refused
+    warn_confidence: float = 1.0  # a pair with confidence (PSR / audio_min_psr or NCC / visual_min_ncc) below this is logged
+    audio_scale_s: float = 0.0005  # residual scale of audio pairs in the robust solve (0.5 ms: AAC frame jitter, measured)
+    visual_scale_frames: float = 0.25  # residual scale of visual pairs, in frames of the slower video
+
+
+@dataclass(frozen=True, kw_only=True)
+class KeyframeConfig:
+    """Choice and export of synchronised keyframes (stage `keyframes`)."""
+
+    num_keyframes: int = 24  # instants kept (K-means clusters, seed 002); 0: every candidate instant
+    every_s: float = 0.0  # spacing of candidate instants in seconds; 0: every frame of the slowest video
+    analysis_max_size: int = 320  # longest side of the frames used for features, sharpness and motion
+    hist_bins: tuple[int, int, int] = (8, 4, 4)  # HSV colour histogram bins (hue, saturation, value)
+    orb_features: int = 300  # ORB keypoints per analysis frame (Rublee et al. 2011) for descriptor statistics
+    time_weight: float = 0.5  # weight of the instant's time among the K-means features (spreads keyframes over time)
+    min_sharpness_ratio: float = 0.5  # instants whose variance of Laplacian is below this x the video's median are rejected (Pech-Pacheco 2000)
+    max_motion_ratio: float = 3.0  # instants whose frame difference exceeds this x the video's median are rejected as motion-blurred
+    kmeans_attempts: int = 5  # cv2.kmeans restarts (k-means++ seeding, Arthur & Vassilvitskii 2007)
+    seed: int = 0  # random seed of K-means
+    image_format: str = "png"  # written image format (png: lossless, what COLMAP reads)

@@ -1,0 +1,312 @@
+"""Pure signal functions of the sync stage: cross-correlation, peak interpolation, offset solve.
+
+Naming: for two recordings a and b, ``delay_ab = local_a(event) - local_b(event)``, the time an
+event appears on a's clock minus the time it appears on b's clock. With
+``world_time = offset_k + local_time_k`` this is ``offset_b - offset_a``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import fft as sfft
+
+
+@dataclass(frozen=True, kw_only=True)
+class Peak:
+    """A correlation peak."""
+
+    lag: float  # lag in samples, sub-sample (x[n] ~ y[n - lag])
+    value: float  # correlation at the peak
+    psr: float  # peak-to-sidelobe ratio: (peak - mean) / std of the correlation outside the main lobe
+    second_ratio: float  # peak / highest value outside the main lobe (>= 1 for a clear peak)
+
+
+def parabolic_offset(ym1: float, y0: float, yp1: float) -> float:
+    """Vertex of the parabola through (-1, ym1), (0, y0), (1, yp1), in [-0.5, 0.5]."""
+    den = ym1 - 2.0 * y0 + yp1
+    if den >= 0.0 or not np.isfinite(den):
+        return 0.0
+    return float(np.clip(0.5 * (ym1 - yp1) / den, -0.5, 0.5))
+
+
+def _peak(corr: NDArray[np.float64], lags: NDArray[np.int64], valid: NDArray[np.bool_], lobe: int) -> Peak:
+    c = np.where(valid, corr, -np.inf)
+    i = int(np.argmax(c))
+    if not np.isfinite(c[i]):
+        return Peak(lag=0.0, value=0.0, psr=0.0, second_ratio=0.0)
+    d = 0.0
+    if 0 < i < len(c) - 1 and np.isfinite(c[i - 1]) and np.isfinite(c[i + 1]):
+        d = parabolic_offset(float(c[i - 1]), float(c[i]), float(c[i + 1]))
+    side = valid.copy()
+    side[max(0, i - lobe) : i + lobe + 1] = False
+    if side.sum() < 3:
+        return Peak(lag=float(lags[i]) + d, value=float(c[i]), psr=0.0, second_ratio=1.0)
+    s = corr[side]
+    std = float(s.std())
+    psr = (float(c[i]) - float(s.mean())) / std if std > 0 else 0.0
+    top = float(s.max())
+    ratio = float(c[i]) / top if top > 0 else float("inf")
+    return Peak(lag=float(lags[i]) + d, value=float(c[i]), psr=psr, second_ratio=ratio)
+
+
+def gcc_phat(
+    x: NDArray[np.floating],
+    y: NDArray[np.floating],
+    *,
+    min_lag: int,
+    max_lag: int,
+    lobe: int,
+    band: tuple[float, float] | None = None,
+    rate: float = 1.0,
+) -> Peak:
+    """Generalised cross-correlation with phase transform (Knapp & Carter 1976).
+
+    ``R(l) = IFFT(X Y* / |X Y*|)``: whitening keeps only the phase, so a broadband transient
+    (a clap) gives a one-sample-wide peak whatever the room's spectrum; the peak is refined by a
+    parabola through its neighbours (sub-sample resolution).
+
+    Args:
+        x: (N,) signal a.
+        y: (M,) signal b, same sample rate.
+        min_lag: Smallest lag searched (samples; may be negative).
+        max_lag: Largest lag searched.
+        lobe: Half width (samples) of the main lobe excluded from the sidelobe statistics.
+        band: (low, high) Hz kept after whitening; None: all frequencies.
+        rate: Sample rate in Hz (for ``band``).
+
+    Returns:
+        Peak with ``lag`` such that ``x[n] ~ y[n - lag]``.
+    """
+    n = len(x) + len(y)
+    nfft = sfft.next_fast_len(n, real=True)
+    xf = sfft.rfft(np.asarray(x, np.float64) - np.mean(x), nfft)
+    yf = sfft.rfft(np.asarray(y, np.float64) - np.mean(y), nfft)
+    cross = xf * np.conj(yf)
+    mag = np.abs(cross)
+    cross /= np.maximum(mag, 1e-12 * max(float(mag.max()), 1e-30))
+    if band is not None:
+        freq = sfft.rfftfreq(nfft, 1.0 / rate)
+        cross[(freq < band[0]) | (freq > band[1])] = 0.0
+    r = sfft.irfft(cross, nfft)
+    lags = np.arange(min_lag, max_lag + 1)
+    corr = r[lags % nfft]
+    valid = np.ones(len(lags), dtype=bool)
+    return _peak(corr, lags, valid, lobe)
+
+
+def masked_ncc(
+    x: NDArray[np.floating],
+    y: NDArray[np.floating],
+    *,
+    min_lag: int,
+    max_lag: int,
+    min_overlap: int,
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]]:
+    """Normalised cross-correlation (Pearson over the overlap) at every lag, by FFT.
+
+    Each lag uses only the overlapping samples and their own means and variances, so a short
+    overlap is not penalised and a slow trend does not bias it (Padfield 2012, masked FFT NCC).
+    NaN samples are treated as missing.
+
+    Args:
+        x: (N,) signal a on a regular grid.
+        y: (M,) signal b on the same grid spacing.
+        min_lag: Smallest lag (samples).
+        max_lag: Largest lag.
+        min_overlap: Lags with fewer overlapping valid samples are marked invalid.
+
+    Returns:
+        (L,) lags, (L,) correlation in [-1, 1], (L,) validity; ``x[n] ~ y[n - lag]``.
+    """
+    mx = np.isfinite(x).astype(np.float64)
+    my = np.isfinite(y).astype(np.float64)
+    xv = np.where(mx > 0, x, 0.0).astype(np.float64)
+    yv = np.where(my > 0, y, 0.0).astype(np.float64)
+    nfft = sfft.next_fast_len(len(x) + len(y), real=True)
+
+    def xc(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+        return sfft.irfft(sfft.rfft(a, nfft) * np.conj(sfft.rfft(b, nfft)), nfft)
+
+    n = xc(mx, my)
+    sx = xc(xv, my)
+    sy = xc(mx, yv)
+    sxy = xc(xv, yv)
+    sxx = xc(xv * xv, my)
+    syy = xc(mx, yv * yv)
+    lags = np.arange(min_lag, max_lag + 1)
+    idx = lags % nfft
+    n, sx, sy, sxy, sxx, syy = (a[idx] for a in (n, sx, sy, sxy, sxx, syy))
+    n = np.round(n)
+    valid = n >= max(min_overlap, 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        nn = np.maximum(n, 1.0)
+        cov = sxy - sx * sy / nn
+        vx = sxx - sx * sx / nn
+        vy = syy - sy * sy / nn
+        den = np.sqrt(np.maximum(vx, 0.0) * np.maximum(vy, 0.0))
+        corr = np.where(den > 1e-12 * np.maximum(np.abs(sxx) + np.abs(syy), 1e-30), cov / den, 0.0)
+    valid &= den > 0
+    return lags, np.clip(corr, -1.0, 1.0), valid
+
+
+def ncc_peak(
+    x: NDArray[np.floating],
+    y: NDArray[np.floating],
+    *,
+    min_lag: int,
+    max_lag: int,
+    min_overlap: int,
+    lobe: int,
+) -> Peak:
+    """Best lag of :func:`masked_ncc` with parabolic refinement; see there for the arguments."""
+    lags, corr, valid = masked_ncc(x, y, min_lag=min_lag, max_lag=max_lag, min_overlap=min_overlap)
+    return _peak(corr, lags, valid, lobe)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Solution:
+    """Offsets solved from pairwise delays."""
+
+    offsets: NDArray[np.float64]  # (N,) seconds, offsets[0] = 0
+    weights: NDArray[np.float64]  # (P,) final weight of each pair (0: rejected)
+    residuals: NDArray[np.float64]  # (P,) delay - (offset_b - offset_a), seconds
+
+
+def solve_offsets(
+    n: int,
+    pairs: NDArray[np.int64],
+    delays: NDArray[np.float64],
+    weights: NDArray[np.float64],
+    scales: NDArray[np.float64],
+    *,
+    iterations: int = 20,
+) -> Solution:
+    """Weighted least squares of offsets from pairwise delays, with Cauchy reweighting (IRLS).
+
+    Minimises ``sum_p w_p rho((d_p - (o_b - o_a)) / s_p)`` with ``o_0 = 0``; the Cauchy weights
+    ``1 / (1 + (r / s)^2)`` let consistent pairs outvote one bad pair (a loop of three is enough).
+
+    Args:
+        n: Number of recordings.
+        pairs: (P, 2) indices (a, b).
+        delays: (P,) ``local_a - local_b`` of the same event, seconds (= o_b - o_a).
+        weights: (P,) prior weights (confidence / variance); 0 drops a pair.
+        scales: (P,) residual scale of each pair in seconds (its expected precision).
+        iterations: IRLS iterations.
+
+    Returns:
+        Solution.
+    """
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    p = len(pairs)
+    a = np.zeros((p, n))
+    a[np.arange(p), pairs[:, 1]] = 1.0
+    a[np.arange(p), pairs[:, 0]] -= 1.0
+    a = a[:, 1:]  # offset 0 is fixed
+    d = np.asarray(delays, dtype=np.float64)
+    w0 = np.asarray(weights, dtype=np.float64)
+    s = np.asarray(scales, dtype=np.float64)
+    w = w0.copy()
+    x = np.zeros(n - 1)
+    for _ in range(iterations):
+        sw = np.sqrt(w)
+        x, *_ = np.linalg.lstsq(a * sw[:, None], d * sw, rcond=None)
+        r = d - a @ x
+        w_new = w0 / (1.0 + (r / s) ** 2)
+        if np.allclose(w_new, w, rtol=1e-6, atol=1e-12):
+            w = w_new
+            break
+        w = w_new
+    offsets = np.concatenate([[0.0], x])
+    return Solution(offsets=offsets, weights=w, residuals=d - a @ x)
+
+
+def masked_cca(
+    x: NDArray[np.floating],
+    y: NDArray[np.floating],
+    *,
+    min_lag: int,
+    max_lag: int,
+    min_overlap: int,
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]]:
+    """Mean canonical correlation of two multichannel signals at every lag, by FFT.
+
+    Two phones filming the same rigid motion see image velocities that are (to first order)
+    the *same* angular velocity seen through a different linear map per view; the canonical
+    correlations (Hotelling 1936) are invariant to that map, so the score peaks at the true lag
+    whatever the viewpoints. Means and covariances use only the overlap of each lag (masked FFT
+    sums as in :func:`masked_ncc`); NaN rows are missing.
+
+    Args:
+        x: (N, C) signal a on a regular grid.
+        y: (M, C) signal b, same spacing.
+        min_lag: Smallest lag (samples).
+        max_lag: Largest lag.
+        min_overlap: Lags with fewer overlapping valid samples are invalid.
+
+    Returns:
+        (L,) lags, (L,) mean canonical correlation in [0, 1], (L,) validity; ``x[n] ~ y[n - lag]``.
+    """
+    x = np.asarray(x, np.float64).reshape(len(x), -1)
+    y = np.asarray(y, np.float64).reshape(len(y), -1)
+    c = x.shape[1]
+    mx = np.all(np.isfinite(x), axis=1).astype(np.float64)
+    my = np.all(np.isfinite(y), axis=1).astype(np.float64)
+    xv = np.where(mx[:, None] > 0, x, 0.0)
+    yv = np.where(my[:, None] > 0, y, 0.0)
+    # Standardise globally so that the covariance sums are well conditioned.
+    xv = np.where(mx[:, None] > 0, (xv - xv[mx > 0].mean(0)) / (xv[mx > 0].std(0) + 1e-12), 0.0)
+    yv = np.where(my[:, None] > 0, (yv - yv[my > 0].mean(0)) / (yv[my > 0].std(0) + 1e-12), 0.0)
+    nfft = sfft.next_fast_len(len(x) + len(y), real=True)
+    lags = np.arange(min_lag, max_lag + 1)
+    idx = lags % nfft
+    fmx, fmy = sfft.rfft(mx, nfft), sfft.rfft(my, nfft)
+    fx = sfft.rfft(xv, nfft, axis=0)
+    fy = sfft.rfft(yv, nfft, axis=0)
+    fxx = sfft.rfft(xv[:, :, None] * xv[:, None, :], nfft, axis=0)
+    fyy = sfft.rfft(yv[:, :, None] * yv[:, None, :], nfft, axis=0)
+
+    def back(spec: NDArray[np.complex128]) -> NDArray[np.float64]:
+        return sfft.irfft(spec, nfft, axis=0)[idx]
+
+    n = np.round(back(fmx * np.conj(fmy)))
+    sx = back(fx * np.conj(fmy)[:, None])  # (L, C)
+    sy = back(fmx[:, None] * np.conj(fy))
+    sxx = back(fxx * np.conj(fmy)[:, None, None])  # (L, C, C)
+    syy = back(fmx[:, None, None] * np.conj(fyy))
+    sxy = back(fx[:, :, None] * np.conj(fy)[:, None, :])
+    nn = np.maximum(n, 1.0)[:, None, None]
+    cxx = sxx - sx[:, :, None] * sx[:, None, :] / nn
+    cyy = syy - sy[:, :, None] * sy[:, None, :] / nn
+    cxy = sxy - sx[:, :, None] * sy[:, None, :] / nn
+    eye = np.eye(c) * 1e-9
+    valid = n >= max(min_overlap, c + 2)
+    score = np.zeros(len(lags))
+    if valid.any():
+        v = np.flatnonzero(valid)
+        scale = np.maximum(n[v], 1.0)[:, None, None]
+        lx = np.linalg.cholesky(cxx[v] / scale + eye)
+        ly = np.linalg.cholesky(cyy[v] / scale + eye)
+        ix = np.linalg.inv(lx)
+        iy = np.linalg.inv(ly)
+        m = ix @ (cxy[v] / scale) @ np.swapaxes(iy, 1, 2)
+        s = np.linalg.svd(m, compute_uv=False)
+        score[v] = np.clip(s, 0.0, 1.0).mean(axis=1)
+    return lags, score, valid
+
+
+def cca_peak(
+    x: NDArray[np.floating],
+    y: NDArray[np.floating],
+    *,
+    min_lag: int,
+    max_lag: int,
+    min_overlap: int,
+    lobe: int,
+) -> Peak:
+    """Best lag of :func:`masked_cca` with parabolic refinement; see there for the arguments."""
+    lags, corr, valid = masked_cca(x, y, min_lag=min_lag, max_lag=max_lag, min_overlap=min_overlap)
+    return _peak(corr, lags, valid, lobe)

@@ -1,0 +1,456 @@
+"""Stage `sync`: time offsets of hand-started phone videos, from their audio or their motion.
+
+Convention (as in :mod:`sfm_face.synthetic.video`): ``world_time = offset_k + local_time_k``,
+where ``local_time_k`` is the PTS in seconds of a frame (or audio sample) of video k on its own
+container clock, and the world clock is the first video's clock (``offset_1 = 0``). A positive
+offset means the video started *later* than the first one.
+
+Audio: GCC-PHAT (Knapp & Carter 1976) of every pair, peak refined by a parabola (sub-sample,
+i.e. ~10 us at 48 kHz), confidence = peak-to-sidelobe ratio. Visual fallback: normalised
+cross-correlation of per-frame motion energy (mean absolute difference of consecutive
+downscaled grey frames), resampled from each video's own timestamps onto a fine common grid.
+All pairs enter one weighted least-squares solve with Cauchy reweighting
+(:func:`sfm_face.capture.signals.solve_offsets`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.signal import resample_poly
+
+from sfm_face.capture.config import SyncConfig, SyncMethod
+from sfm_face.capture.decode import VideoInfo, iter_frames, probe, read_audio
+from sfm_face.capture.signals import Peak, gcc_phat, ncc_peak, solve_offsets
+from sfm_face.config import config_hash, config_to_dict
+from sfm_face.errors import ConfigError, InputError
+from sfm_face.progress import Progress
+from sfm_face.workspace import FORMAT_VERSION, Workspace
+
+logger = logging.getLogger(__name__)
+
+STAGE = "sync"
+CONVENTION = "world_time = offset_s + local_time (local = PTS seconds of the video's own clock); offset of phone1 = 0"
+
+
+@dataclass(frozen=True, kw_only=True)
+class PairResult:
+    """The delay measured between two videos."""
+
+    a: int  # index of the first video
+    b: int  # index of the second video
+    method: str  # "audio" or "visual"
+    delay_s: float  # local_a(event) - local_b(event) = offset_b - offset_a, seconds
+    confidence: float  # normalised: >= 1 is a confident match (PSR / audio_min_psr, NCC / visual_min_ncc)
+    psr: float  # peak-to-sidelobe ratio of the correlation
+    peak: float  # correlation value at the peak
+
+
+def phone_names(n: int) -> list[str]:
+    """``phone1`` .. ``phoneN``: the rig folder names of the videos, in the order given."""
+    return [f"phone{k + 1}" for k in range(n)]
+
+
+def probe_videos(videos: list[Path], config: SyncConfig) -> list[VideoInfo]:
+    """Probe every video and check that they can be used together.
+
+    Raises:
+        InputError: fewer than one video, an unreadable one, or frame rates too far apart.
+    """
+    if not videos:
+        raise InputError("no videos given; pass two or more phone videos (VIDEO...)")
+    infos = [probe(v) for v in videos]
+    lo = min(infos, key=lambda i: i.fps)
+    hi = max(infos, key=lambda i: i.fps)
+    if lo.fps <= 0 or hi.fps / lo.fps > config.max_fps_ratio:
+        raise InputError(
+            f"{hi.path}: {hi.fps:.1f} fps against {lo.fps:.1f} fps in {lo.path} (more than "
+            f"{config.max_fps_ratio:g}x apart); record at similar frame rates or re-encode, e.g. ffmpeg -i IN -r 30 OUT"
+        )
+    return infos
+
+
+def _lag_window(ia: VideoInfo, ib: VideoInfo, config: SyncConfig) -> tuple[float, float]:
+    """Delays (offset_b - offset_a) that leave ``min_overlap_s`` of common time."""
+    m = config.min_overlap_s
+    lo = ia.start_s - ib.end_s + m
+    hi = ia.end_s - ib.start_s - m
+    if config.max_offset_s > 0:
+        lo, hi = max(lo, -config.max_offset_s), min(hi, config.max_offset_s)
+    return lo, hi
+
+
+def _audio_pair(
+    a: int, b: int, tracks: list[tuple[NDArray[np.float32], int, float] | None], infos: list[VideoInfo], config: SyncConfig
+) -> PairResult | None:
+    ta, tb = tracks[a], tracks[b]
+    if ta is None or tb is None:
+        return None
+    xa, rate, sa = ta
+    xb, _, sb = tb
+    lo, hi = _lag_window(infos[a], infos[b], config)
+    if hi < lo:
+        return None
+    # delay = (sa - sb) + lag / rate
+    lmin = int(math.floor((lo - (sa - sb)) * rate))
+    lmax = int(math.ceil((hi - (sa - sb)) * rate))
+    lobe = max(2, int(0.002 * rate))
+    pk: Peak = gcc_phat(xa, xb, min_lag=lmin, max_lag=lmax, lobe=lobe, band=config.audio_band_hz, rate=rate)
+    delay = (sa - sb) + pk.lag / rate
+    return PairResult(a=a, b=b, method="audio", delay_s=delay, confidence=pk.psr / config.audio_min_psr, psr=pk.psr, peak=pk.value)
+
+
+def motion_signal(path: Path, max_size: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Motion energy of a video: mean |I_j - I_{j-1}| / (t_j - t_{j-1}) of blurred grey frames.
+
+    Dividing by the frame interval makes it a rate, comparable across variable frame rates; the
+    blur (sigma 1 px) keeps sensor and compression noise out of it.
+
+    Args:
+        path: Video file.
+        max_size: Longest side of the grey frames.
+
+    Returns:
+        (F-1,) times (midpoints of consecutive frame PTS, seconds) and (F-1,) energies.
+    """
+    times: list[float] = []
+    energy: list[float] = []
+    prev: NDArray[np.float32] | None = None
+    t_prev = 0.0
+    for fr in iter_frames(path, max_size=max_size, grey=True):
+        cur = cv2.GaussianBlur(fr.image, (0, 0), 1.0).astype(np.float32)
+        if prev is not None and prev.shape == cur.shape:
+            times.append(0.5 * (t_prev + fr.time_s))
+            energy.append(float(np.abs(cur - prev).mean()) / (fr.time_s - t_prev))
+        prev, t_prev = cur, fr.time_s
+    return np.asarray(times), np.asarray(energy)
+
+
+def _grid_signal(times: NDArray[np.float64], values: NDArray[np.float64], step: float) -> tuple[NDArray[np.float64], float]:
+    """Linear resampling onto ``g0 + i * step`` covering the samples; returns (signal, g0)."""
+    g0 = math.floor(times[0] / step) * step
+    n = int(math.floor((times[-1] - g0) / step)) + 1
+    grid = g0 + np.arange(n) * step
+    sig = np.interp(grid, times, values)
+    sig[(grid < times[0]) | (grid > times[-1])] = np.nan
+    return sig, g0
+
+
+def _visual_pair(
+    a: int, b: int, signals: dict[int, tuple[NDArray[np.float64], float]], step: float, infos: list[VideoInfo], config: SyncConfig
+) -> PairResult | None:
+    xa, ga = signals[a]
+    xb, gb = signals[b]
+    lo, hi = _lag_window(infos[a], infos[b], config)
+    if hi < lo or len(xa) < 4 or len(xb) < 4:
+        return None
+    lmin = int(math.floor((lo - (ga - gb)) / step))
+    lmax = int(math.ceil((hi - (ga - gb)) / step))
+    min_overlap = max(4, int(config.min_overlap_s / step))
+    lobe = max(2, int(round(config.visual_upsample)))
+    pk = ncc_peak(xa, xb, min_lag=lmin, max_lag=lmax, min_overlap=min_overlap, lobe=lobe)
+    delay = (ga - gb) + pk.lag * step
+    return PairResult(a=a, b=b, method="visual", delay_s=delay, confidence=pk.value / config.visual_min_ncc, psr=pk.psr, peak=pk.value)
+
+
+def _prepare_motion(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    # The derivative of the motion energy: its changes (starts, stops, reversals) are the events;
+    # the level itself depends on each phone's view and texture.
+    out = np.full_like(x, np.nan)
+    out[1:] = np.diff(x)
+    return out
+
+
+def measure_offsets(
+    videos: list[Path], config: SyncConfig, *, progress: Progress | None = None
+) -> dict[str, Any]:
+    """Find the offset of every video against the first (see the module doc for the sign).
+
+    Args:
+        videos: N >= 1 video files, phone1..phoneN in this order.
+        config: Options.
+        progress: Optional progress reporting.
+
+    Returns:
+        The content of ``sync.json`` (see docs/capture_sync.md).
+
+    Raises:
+        InputError: unusable videos, clips that do not overlap, no usable signal for a video.
+        ConfigError: manual offsets of the wrong length.
+    """
+    progress = progress or Progress()
+    videos = [Path(v) for v in videos]
+    infos = probe_videos(videos, config)
+    n = len(videos)
+    names = phone_names(n)
+    method = SyncMethod.MANUAL if config.offsets_s else config.method
+    warnings: list[str] = []
+    pairs: list[PairResult] = []
+    if method == SyncMethod.MANUAL:
+        if len(config.offsets_s) != n:
+            raise ConfigError(
+                f"--offsets has {len(config.offsets_s)} values for {n} videos; give one offset per video, e.g. 0,{','.join(['0.0'] * (n - 1))}"
+            )
+        offsets = np.asarray(config.offsets_s, dtype=np.float64) - config.offsets_s[0]
+        conf = np.full(n, np.inf)
+        per_method = ["manual"] * n
+    else:
+        todo = list(itertools.combinations(range(n), 2))
+        if method in (SyncMethod.AUTO, SyncMethod.AUDIO) and n > 1:
+            tracks: list[tuple[NDArray[np.float32], int, float] | None] = []
+            with progress.task("sync: audio", total=n) as task:
+                rate0 = 0
+                for v in videos:
+                    tr = read_audio(v)
+                    if tr is None or tr.samples.size < 16:
+                        tracks.append(None)
+                    else:
+                        rate0 = rate0 or tr.rate
+                        x = tr.samples if tr.rate == rate0 else resample_poly(tr.samples, rate0, tr.rate).astype(np.float32)
+                        tracks.append((x, rate0, tr.start_s))
+                    task.advance()
+            missing = [names[k] for k in range(n) if tracks[k] is None]
+            if missing:
+                logger.info("no audio in %s", ", ".join(missing))
+            for a, b in todo:
+                r = _audio_pair(a, b, tracks, infos, config)
+                if r is not None:
+                    pairs.append(r)
+                    logger.info("%s-%s audio: delay %.5f s, PSR %.1f", names[a], names[b], r.delay_s, r.psr)
+        if method in (SyncMethod.AUTO, SyncMethod.VISUAL) and n > 1:
+            strong = {(p.a, p.b) for p in pairs if p.confidence >= 1.0}
+            need = [(a, b) for a, b in todo if (a, b) not in strong]
+            if method == SyncMethod.AUTO and _connected(n, strong):
+                need = []
+            if need:
+                fps_max = max(i.fps for i in infos)
+                step = 1.0 / (fps_max * config.visual_upsample)
+                want = sorted({k for ab in need for k in ab})
+                signals: dict[int, tuple[NDArray[np.float64], float]] = {}
+                with progress.task("sync: motion", total=len(want)) as task:
+                    for k in want:
+                        t, e = motion_signal(videos[k], config.visual_max_size)
+                        if len(t) < 4:
+                            raise InputError(
+                                f"{videos[k]}: only {len(t) + 1} frames, too few to sync by motion; give longer clips or --offsets"
+                            )
+                        sig, g0 = _grid_signal(t, e, step)
+                        signals[k] = (_prepare_motion(sig), g0)
+                        task.advance()
+                for a, b in need:
+                    r = _visual_pair(a, b, signals, step, infos, config)
+                    if r is not None:
+                        pairs.append(r)
+                        logger.info("%s-%s visual: delay %.5f s, NCC %.3f", names[a], names[b], r.delay_s, r.peak)
+        offsets, conf, per_method = _solve(n, pairs, infos, config, videos, warnings)
+    _check_overlap(videos, infos, offsets)
+    for k in range(1, n):
+        if conf[k] < config.warn_confidence:
+            msg = (
+                f"{videos[k]}: low sync confidence {conf[k]:.2f} (< {config.warn_confidence:g}); check the offset "
+                f"{offsets[k]:+.4f} s or give --offsets by hand (a clap at the start makes audio sync reliable)"
+            )
+            warnings.append(msg)
+            logger.warning(msg)
+    methods_used = sorted(set(per_method[1:])) or ["none"]
+    return {
+        "format_version": FORMAT_VERSION,
+        "convention": CONVENTION,
+        "reference": names[0],
+        "method": methods_used[0] if len(methods_used) == 1 else "mixed",
+        "low_confidence": bool(warnings),
+        "warnings": warnings,
+        "phones": {
+            names[k]: {
+                "video": str(videos[k].absolute()),
+                "offset_s": float(offsets[k]),
+                "method": per_method[k],
+                "confidence": None if not np.isfinite(conf[k]) else float(conf[k]),
+                "fps": infos[k].fps,
+                "num_frames": infos[k].num_frames,
+                "start_s": infos[k].start_s,
+                "end_s": infos[k].end_s,
+                "width": infos[k].width,
+                "height": infos[k].height,
+                "rotation": infos[k].rotation,
+                "codec": infos[k].codec,
+                "has_audio": infos[k].has_audio,
+            }
+            for k in range(n)
+        },
+        "pairs": [
+            {
+                "a": names[p.a],
+                "b": names[p.b],
+                "method": p.method,
+                "delay_s": p.delay_s,
+                "confidence": p.confidence,
+                "psr": p.psr,
+                "peak": p.peak,
+                "residual_s": float(p.delay_s - (offsets[p.b] - offsets[p.a])),
+            }
+            for p in pairs
+        ],
+        "config": config_to_dict(config),
+    }
+
+
+def _connected(n: int, edges: set[tuple[int, int]]) -> bool:
+    seen = {0}
+    frontier = [0]
+    while frontier:
+        k = frontier.pop()
+        for a, b in edges:
+            for u, v in ((a, b), (b, a)):
+                if u == k and v not in seen:
+                    seen.add(v)
+                    frontier.append(v)
+    return len(seen) == n
+
+
+def _solve(
+    n: int, pairs: list[PairResult], infos: list[VideoInfo], config: SyncConfig, videos: list[Path], warnings: list[str]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], list[str]]:
+    if n == 1:
+        return np.zeros(1), np.full(1, np.inf), ["reference"]
+    usable = [p for p in pairs if p.confidence > 0]
+    for k in range(1, n):
+        if not any(k in (p.a, p.b) for p in usable):
+            what = "audio" if config.method == SyncMethod.AUDIO else "sound or motion"
+            raise InputError(
+                f"{videos[k]}: no {what} in common with the other videos (no audio track, or clips that do not overlap "
+                "in time); record overlapping clips, use --method auto, or give --offsets by hand"
+            )
+    if not _connected(n, {(p.a, p.b) for p in usable}):
+        raise InputError(
+            f"{videos[0]}: the videos fall into groups with no common signal; give --offsets by hand"
+        )
+    idx = np.asarray([(p.a, p.b) for p in usable], dtype=np.int64)
+    delays = np.asarray([p.delay_s for p in usable])
+    scales = np.asarray(
+        [
+            config.audio_scale_s if p.method == "audio" else config.visual_scale_frames / min(infos[p.a].fps, infos[p.b].fps)
+            for p in usable
+        ]
+    )
+    conf = np.asarray([min(p.confidence, 10.0) for p in usable])
+    # Weak pairs keep a small weight: enough to connect the graph, never enough to outvote.
+    prior = np.where(conf >= 1.0, conf, 1e-3 * conf) / scales**2
+    sol = solve_offsets(n, idx, delays, prior, scales)
+    per_conf = np.zeros(n)
+    per_conf[0] = np.inf
+    per_method = ["reference"] + ["none"] * (n - 1)
+    for p, r in zip(usable, sol.residuals, strict=True):
+        # A pair that the solve rejected (large residual) does not vouch for its videos.
+        c = p.confidence if abs(r) < 3.0 * (config.audio_scale_s if p.method == "audio" else config.visual_scale_frames / min(infos[p.a].fps, infos[p.b].fps)) else 0.0
+        for k in (p.a, p.b):
+            if k and c > per_conf[k]:
+                per_conf[k] = c
+                per_method[k] = p.method
+    for k in range(1, n):
+        if per_method[k] == "none":
+            per_method[k] = max((p for p in usable if k in (p.a, p.b)), key=lambda p: p.confidence).method
+    return sol.offsets, per_conf, per_method
+
+
+def _check_overlap(videos: list[Path], infos: list[VideoInfo], offsets: NDArray[np.float64]) -> None:
+    starts = np.asarray([o + i.start_s for o, i in zip(offsets, infos, strict=True)])
+    ends = np.asarray([o + i.end_s for o, i in zip(offsets, infos, strict=True)])
+    if ends.min() <= starts.max():
+        k = int(np.argmax(starts))
+        j = int(np.argmin(ends))
+        raise InputError(
+            f"{videos[k]}: starts at world time {starts[k]:.3f} s, after {videos[j]} ends ({ends[j]:.3f} s): the clips do not "
+            "overlap in time; record overlapping clips or fix --offsets"
+        )
+
+
+def read_sync(workspace: Workspace) -> dict[str, Any]:
+    """Read ``WS/sync.json``.
+
+    Raises:
+        InputError: when it is missing.
+    """
+    data = workspace.read_json(sync_path(workspace))
+    if not data or "phones" not in data:
+        raise InputError(f"{sync_path(workspace)}: no sync result; run `sfm-face sync VIDEO... -o {workspace.root}` first")
+    return data
+
+
+def sync_path(workspace: Workspace) -> Path:
+    """``WS/sync.json``."""
+    return workspace.root / "sync.json"
+
+
+def video_signature(videos: list[Path]) -> list[list[Any]]:
+    """(path, size, mtime) of each video: part of the stage hash, so a changed input reruns it."""
+    out = []
+    for v in videos:
+        p = Path(v).absolute()
+        try:
+            st = p.stat()
+            out.append([str(p), st.st_size, st.st_mtime_ns])
+        except OSError:
+            out.append([str(p), -1, -1])
+    return out
+
+
+def run(
+    videos: list[Path],
+    workspace: Workspace,
+    config: SyncConfig | None = None,
+    *,
+    overwrite: bool = False,
+    progress: Progress | None = None,
+) -> Path:
+    """Stage `sync`: measure the offsets and write ``WS/sync.json`` (skipped when current).
+
+    Args:
+        videos: Video files, phone1..phoneN in this order.
+        workspace: Workspace (created when missing).
+        config: Options (default :class:`SyncConfig`).
+        overwrite: Redo even when the output is current.
+        progress: Optional progress reporting.
+
+    Returns:
+        Path of ``sync.json``.
+    """
+    config = config or SyncConfig()
+    if config.offsets_s and config.method not in (SyncMethod.AUTO, SyncMethod.MANUAL):
+        raise ConfigError(f"--offsets with --method {config.method.value}: give one or the other")
+    if config.offsets_s:
+        config = replace(config, method=SyncMethod.MANUAL)
+    elif config.method == SyncMethod.MANUAL:
+        raise ConfigError("--method manual needs --offsets with one value per video, e.g. --offsets 0,0.42,1.3")
+    videos = [Path(v) for v in videos]
+    workspace.create()
+    out = sync_path(workspace)
+    digest = config_hash(config, video_signature(videos))
+    if not overwrite and workspace.stage_is_current(STAGE, digest, [out]):
+        logger.info("sync: current, skipped (%s)", out)
+        return out
+    t0 = time.perf_counter()
+    result = measure_offsets(videos, config, progress=progress)
+    result["seconds"] = time.perf_counter() - t0
+    workspace.write_json(out, result)
+    workspace.mark_stage_done(STAGE, digest, {"outputs": [str(out)]})
+    workspace.update_report(
+        STAGE,
+        {
+            "seconds": result["seconds"],
+            "method": result["method"],
+            "low_confidence": result["low_confidence"],
+            "offsets_s": {k: v["offset_s"] for k, v in result["phones"].items()},
+            "confidence": {k: v["confidence"] for k, v in result["phones"].items()},
+        },
+    )
+    return out

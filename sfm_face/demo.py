@@ -1,0 +1,68 @@
+"""`sfm-face demo`: the whole pipeline on the embedded sample, with its distance to the truth.
+
+The repository ships no third-party data, so the sample is generated: a procedural head
+(:func:`sfm_face.synthetic.sample.make_sample_head`) photographed by 4 virtual phones on a 90
+degree arc (:func:`sfm_face.synthetic.stills.render_stills`), with exact ground truth. The
+render is cached in ``WS/capture/`` (reused while its config is unchanged); then every pipeline
+stage that exists runs on it, and :mod:`sfm_face.evaluate.run` compares the result with the truth.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sfm_face.config import SparseConfig, config_hash
+from sfm_face.evaluate.run import EvaluateConfig
+from sfm_face.evaluate.run import run as evaluate
+from sfm_face.progress import Progress
+from sfm_face.synthetic.camera import PhoneRigConfig
+from sfm_face.synthetic.sample import make_sample_head
+from sfm_face.synthetic.stills import StillsConfig, render_stills
+from sfm_face.workspace import Workspace
+
+logger = logging.getLogger(__name__)
+
+STAGE = "demo_capture"
+
+
+@dataclass(frozen=True, kw_only=True)
+class DemoConfig:
+    """What the demo renders and runs."""
+
+    stills: StillsConfig = field(
+        default_factory=lambda: StillsConfig(rig=PhoneRigConfig(num_phones=4, width=960, height=540, arc_deg=90.0, height_jitter=0.05))
+    )  # the capture: 4 phones, 960x540 (a phone video frame at qHD), 90 degree arc
+    sparse: SparseConfig = field(default_factory=SparseConfig)  # the sparse stage, defaults
+    evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)  # the comparison with the truth
+
+
+def capture(workspace: Workspace, config: DemoConfig, *, overwrite: bool = False, progress: Progress | None = None) -> Path:
+    """Render (or reuse) the sample capture in ``WS/capture``; returns that folder."""
+    progress = progress or Progress()
+    out = workspace.root / "capture"
+    digest = config_hash(config.stills)
+    outputs = [out / "images", out / "gt" / "images.txt", out / "gt" / "visibility.npz"]
+    if not overwrite and workspace.stage_is_current(STAGE, digest, outputs):
+        logger.info("demo: capture up to date, reused")
+        return out
+    with progress.task("demo: rendering the sample capture", total=2) as task:
+        mesh = make_sample_head(out / "subject")
+        task.advance()
+        render_stills(mesh, out, config.stills)
+        task.advance()
+    workspace.mark_stage_done(STAGE, digest)
+    return out
+
+
+def run(workspace: Workspace, config: DemoConfig, *, overwrite: bool = False, progress: Progress | None = None) -> dict[str, Any]:
+    """Render the sample, reconstruct it, evaluate; returns the evaluation figures."""
+    from sfm_face import sparse
+
+    progress = progress or Progress()
+    workspace.create()
+    cap = capture(workspace, config, overwrite=overwrite, progress=progress)
+    sparse.run(cap / "images", workspace, config.sparse, overwrite=overwrite, progress=progress)
+    return evaluate(workspace, cap / "gt", config.evaluate)

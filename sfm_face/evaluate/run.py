@@ -1,0 +1,106 @@
+"""`sfm-face evaluate WS --gt GT`: how close a reconstruction came to the ground truth.
+
+Aligns the sparse model to the GT cameras (similarity of camera centres, Umeyama 1991), reports
+registered cameras, rotation and centre errors, then scores the best available geometry of the
+workspace (dense cloud, else mesh vertices, else sparse points) with accuracy and completeness
+(:mod:`sfm_face.evaluate.surface`), optionally after an ICP refinement on the surface. Figures
+are written into ``report.json`` under ``evaluate``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sfm_face.errors import InputError
+from sfm_face.evaluate.poses import (
+    pose_errors,
+    poses_from_reconstruction,
+    read_gt_poses,
+    relative_rotation_errors_deg,
+    umeyama,
+)
+from sfm_face.evaluate.surface import apply_similarity, icp_refine, load_surface_gt, score_points
+from sfm_face.workspace import Workspace
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, kw_only=True)
+class EvaluateConfig:
+    """Options of `sfm-face evaluate`."""
+
+    icp: bool = False  # refine the camera-centre alignment by point-to-plane ICP on the surface
+    threshold_rel: float = 0.006  # completeness threshold, fraction of the GT diagonal (0.6%, issue 8)
+    accuracy_quantile: float = 0.9  # accuracy = distance covering this share of points (Middlebury: 90%)
+    min_views: int = 2  # GT points seen by fewer cameras do not count in completeness
+    geometry: str = "auto"  # which geometry to score: auto (dense, else mesh, else sparse), dense, mesh, sparse
+    crop_margin_rel: float = 0.05  # score only points inside the GT subject's box grown by this fraction of its
+    # diagonal (the backdrop is not the subject; DTU and Middlebury also crop to the object)
+
+
+def _geometry_points(ws: Workspace, which: str, rec: Any) -> tuple[str, np.ndarray]:
+    import open3d as o3d
+
+    dense = ws.root / "dense" / "points.ply"
+    meshes = sorted((ws.root / "mesh").glob("*.ply")) if (ws.root / "mesh").is_dir() else []
+    if which in ("auto", "dense") and dense.exists():
+        pts = np.asarray(o3d.io.read_point_cloud(str(dense)).points, np.float64)
+        return "dense", pts
+    if which == "dense":
+        raise InputError(f"{dense}: no dense cloud; run `sfm-face dense {ws.root}` first")
+    if which in ("auto", "mesh") and meshes:
+        pts = np.asarray(o3d.io.read_triangle_mesh(str(meshes[-1])).vertices, np.float64)
+        return "mesh", pts
+    if which == "mesh":
+        raise InputError(f"{ws.root / 'mesh'}: no mesh; run `sfm-face mesh {ws.root}` first")
+    pts = np.array([p.xyz for p in rec.points3D.values()], np.float64).reshape(-1, 3)
+    return "sparse", pts
+
+
+def run(workspace: Workspace, gt_dir: str | Path, config: EvaluateConfig) -> dict[str, Any]:
+    """Evaluate ``workspace`` against ``gt_dir``; returns (and stores in report.json) the figures."""
+    import pycolmap
+
+    workspace.require()
+    model_dir = workspace.sparse_model_dir(0)
+    if not (model_dir / "images.bin").exists() and not (model_dir / "images.txt").exists():
+        raise InputError(f"{model_dir}: no sparse model; run `sfm-face sparse IMAGES -o {workspace.root}` first")
+    rec = pycolmap.Reconstruction(str(model_dir))
+    est = poses_from_reconstruction(rec)
+    gt_poses = read_gt_poses(gt_dir)
+    errs = pose_errors(est, gt_poses)
+    rel = relative_rotation_errors_deg(est, gt_poses)
+    figures: dict[str, Any] = {
+        "cameras": errs.as_dict(),
+        "relative_rotation_median_deg": float(np.median(rel)) if len(rel) else float("nan"),
+        "relative_rotation_max_deg": float(np.max(rel)) if len(rel) else float("nan"),
+    }
+    gt_path = Path(gt_dir)
+    if gt_path.is_dir() and (gt_path / "mesh_world.ply").exists() and len(errs.names) >= 3:
+        gt = load_surface_gt(gt_path)
+        c_est = np.array([est[n].center for n in errs.names])
+        gt_by_base = {Path(k).name: v for k, v in gt_poses.items()}
+        c_gt = np.array([gt_by_base[Path(n).name].center for n in errs.names])
+        s, R, t = umeyama(c_est, c_gt)
+        kind, pts = _geometry_points(workspace, config.geometry, rec)
+        pts = apply_similarity(pts, s, R, t)
+        margin = config.crop_margin_rel * gt.diagonal
+        inside = np.all((pts >= gt.vertices.min(0) - margin) & (pts <= gt.vertices.max(0) + margin), axis=1)
+        figures["points_outside_crop"] = int((~inside).sum())
+        pts = pts[inside]
+        if config.icp and len(pts) >= 10:
+            T = icp_refine(pts, gt, max_distance=0.02 * gt.diagonal)
+            pts = pts @ T[:3, :3].T + T[:3, 3]
+        scores = score_points(
+            pts, gt, threshold_rel=config.threshold_rel, accuracy_quantile=config.accuracy_quantile, min_views=config.min_views
+        )
+        figures["geometry"] = kind
+        figures["surface"] = scores.as_dict()
+        figures["gt_diagonal"] = gt.diagonal
+    workspace.update_report("evaluate", figures)
+    return figures

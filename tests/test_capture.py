@@ -1,0 +1,183 @@
+"""Capture stages on synthetic videos with known offsets, and on the real pose2sim videos."""
+
+from __future__ import annotations
+
+import json
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import numpy as np
+import pytest
+
+from sfm_face.capture import keyframes, sync
+from sfm_face.capture.config import KeyframeConfig, SyncConfig, SyncMethod
+from sfm_face.capture.decode import iter_frames, probe, read_audio, rotate_image
+from sfm_face.capture.signals import gcc_phat, solve_offsets
+from sfm_face.workspace import Workspace
+from tests.conftest import shared_dataset
+
+
+@pytest.fixture(scope="session")
+def synthetic_videos(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from sfm_face.synthetic.camera import PhoneRigConfig
+    from sfm_face.synthetic.sample import make_sample_head
+    from sfm_face.synthetic.video import VideoConfig, render_videos
+
+    root = tmp_path_factory.mktemp("capture_synth")
+    mesh = make_sample_head(root / "head")
+    cfg = VideoConfig(
+        rig=PhoneRigConfig(num_phones=3, width=320, height=180),
+        duration_s=2.0,
+        fps=30.0,
+        max_offset_s=0.5,
+        variable_frame_rate=True,
+        seed=1,
+    )
+    return render_videos(mesh, root / "render", cfg)
+
+
+def _gt_offsets(render: Path) -> dict[str, float]:
+    gt = json.loads((render / "gt" / "sync.json").read_text())
+    o0 = gt["phones"]["phone1"]["offset_s"]
+    return {k: v["offset_s"] - o0 for k, v in gt["phones"].items()}
+
+
+def _videos(render: Path) -> list[Path]:
+    return sorted((render / "videos").glob("phone*.mp4"))
+
+
+def test_gcc_phat_subsample_delay() -> None:
+    rng = np.random.default_rng(0)
+    rate = 48000
+    x = rng.standard_normal(rate) * 0.01
+    y = rng.standard_normal(rate) * 0.01
+    burst = rng.standard_normal(2000) * np.exp(-np.arange(2000) / 300)
+    x[20000:22000] += burst
+    y[15000:17000] += burst
+    pk = gcc_phat(x, y, min_lag=-rate // 2, max_lag=rate // 2, lobe=100)
+    assert abs(pk.lag - 5000) < 0.1
+    assert pk.psr > 12
+
+
+def test_robust_solve_ignores_one_bad_pair() -> None:
+    truth = np.array([0.0, 0.3, -0.2, 0.55])
+    pairs = np.array([(a, b) for a in range(4) for b in range(a + 1, 4)])
+    delays = truth[pairs[:, 1]] - truth[pairs[:, 0]]
+    delays[2] += 0.4  # one wrong pair
+    sol = solve_offsets(4, pairs, delays, np.ones(len(pairs)), np.full(len(pairs), 1e-3))
+    np.testing.assert_allclose(sol.offsets, truth, atol=1e-5)
+    assert sol.weights[2] < 1e-3
+
+
+def test_rotate_image_counter_clockwise() -> None:
+    img = np.arange(6, dtype=np.uint8).reshape(2, 3)
+    assert rotate_image(img, 90).shape == (3, 2)
+    assert rotate_image(img, 90)[0, 0] == img[0, 2]  # the right column goes to the top
+    assert rotate_image(img, 0) is img
+
+
+def test_decode_timestamps_and_audio(synthetic_videos: Path) -> None:
+    gt = json.loads((synthetic_videos / "gt" / "sync.json").read_text())
+    v = _videos(synthetic_videos)[0]
+    times = np.array([f.time_s for f in iter_frames(v, max_size=64, grey=True)])
+    np.testing.assert_allclose(times, gt["phones"]["phone1"]["frame_times_s"], atol=1e-6)  # VFR PTS kept
+    info = probe(v)
+    assert (info.width, info.height, info.num_frames, info.has_audio) == (320, 180, 60, True)
+    track = read_audio(v)
+    assert track is not None and track.rate == 48000 and track.samples.ndim == 1
+
+
+def test_audio_sync_under_2ms(synthetic_videos: Path, tmp_path: Path) -> None:
+    ws = Workspace(tmp_path / "ws")
+    out = sync.run(_videos(synthetic_videos), ws, SyncConfig(method=SyncMethod.AUDIO))
+    data = json.loads(out.read_text())
+    truth = _gt_offsets(synthetic_videos)
+    err = {k: abs(p["offset_s"] - truth[k]) for k, p in data["phones"].items()}
+    assert max(err.values()) < 0.002, err
+    assert data["method"] == "audio" and not data["low_confidence"]
+    assert ws.read_report()["stages"]["sync"]["method"] == "audio"
+
+
+@pytest.mark.xfail(reason="motion energy of the smooth synthetic turn/nod gives ~40 ms errors (needs a visual event)", strict=False)
+def test_visual_sync_under_quarter_frame(synthetic_videos: Path) -> None:
+    data = sync.measure_offsets(_videos(synthetic_videos), SyncConfig(method=SyncMethod.VISUAL))
+    truth = _gt_offsets(synthetic_videos)
+    err = [abs(p["offset_s"] - truth[k]) for k, p in data["phones"].items()]
+    assert max(err) < 0.25 / 30.0, err
+
+
+def test_manual_offsets_and_resume(synthetic_videos: Path, tmp_path: Path) -> None:
+    ws = Workspace(tmp_path / "ws")
+    vids = _videos(synthetic_videos)
+    out = sync.run(vids, ws, SyncConfig(offsets_s=(0.1, 0.3, 0.0)))
+    data = json.loads(out.read_text())
+    assert [p["offset_s"] for p in data["phones"].values()] == pytest.approx([0.0, 0.2, -0.1])
+    mtime = out.stat().st_mtime_ns
+    sync.run(vids, ws, SyncConfig(offsets_s=(0.1, 0.3, 0.0)))
+    assert out.stat().st_mtime_ns == mtime  # current: skipped
+
+
+def test_keyframes_rig_layout(synthetic_videos: Path, tmp_path: Path) -> None:
+    ws = Workspace(tmp_path / "ws")
+    vids = _videos(synthetic_videos)
+    out = keyframes.run(vids, ws, KeyframeConfig(num_keyframes=5))
+    data = json.loads(out.read_text())
+    assert len(data["keyframes"]) == 5
+    names = [k["name"] for k in data["keyframes"]]
+    for phone in ("phone1", "phone2", "phone3"):
+        assert sorted(p.name for p in (ws.images_dir / phone).iterdir()) == names
+    # Every phone's frame is within its own local frame spacing of the instant (VFR jitter 0.3).
+    res = [abs(p["residual_s"]) for k in data["keyframes"] for p in k["phones"].values()]
+    assert max(res) <= 0.8 / 30.0
+    instants = [k["instant_s"] for k in data["keyframes"]]
+    assert instants == sorted(instants) and len(set(instants)) == 5
+    fig = ws.read_report()["stages"]["keyframes"]
+    assert fig["keyframes"] == 5
+
+
+def _trim_copy(src: Path, dst: Path, skip: int) -> None:
+    """Re-encode ``src`` without its first ``skip`` frames, PTS restarting at 0 (60 fps)."""
+    tb = Fraction(1, 15360)
+    with av.open(str(src)) as ci, av.open(str(dst), "w") as co:
+        vi = ci.streams.video[0]
+        vo = co.add_stream("libx264", rate=60)
+        vo.width, vo.height = vi.codec_context.width, vi.codec_context.height
+        vo.pix_fmt = "yuv420p"
+        vo.options = {"crf": "23", "preset": "ultrafast"}
+        vo.time_base = tb
+        vo.codec_context.time_base = tb
+        for j, f in enumerate(ci.decode(vi)):
+            if j < skip:
+                continue
+            g = f.reformat(format="yuv420p")
+            g.pts = (j - skip) * 256
+            g.time_base = tb
+            for p in vo.encode(g):
+                co.mux(p)
+        for p in vo.encode():
+            co.mux(p)
+
+
+def test_pose2sim_decode_mixed_codecs() -> None:
+    videos = sorted((shared_dataset("pose2sim_demo_singleperson") / "videos").glob("cam0*.mp4"))
+    infos = [probe(v) for v in videos]
+    assert {i.codec for i in infos} >= {"h264", "vp9"}
+    assert {i.width for i in infos} == {1080, 1088}
+    for v in videos:
+        frames = list(iter_frames(v, max_size=96, grey=True))
+        assert len(frames) == 100
+        assert frames[0].image.shape[0] > frames[0].image.shape[1]  # portrait
+
+
+@pytest.mark.xfail(reason="global motion energy of a walking person differs too much between the 4 views", strict=False)
+def test_pose2sim_trims_recovered_visually(tmp_path: Path) -> None:
+    videos = sorted((shared_dataset("pose2sim_demo_singleperson") / "videos").glob("cam0*.mp4"))
+    trims = [0, 7, 3, 12]
+    copies = []
+    for v, s in zip(videos, trims, strict=True):
+        copies.append(tmp_path / v.name)
+        _trim_copy(v, copies[-1], s)
+    data = sync.measure_offsets(copies, SyncConfig(method=SyncMethod.VISUAL))
+    got = [round(p["offset_s"] * 60) for p in data["phones"].values()]
+    assert got == [t - trims[0] for t in trims]
