@@ -444,6 +444,108 @@ def compare_cmd(
         console.print(f"figures: {output / 'compare.json'}, {output / 'profile.png'}", highlight=False)
 
 
+@app.command("dense")
+def dense_cmd(
+    workspace: Annotated[Path, typer.Argument(help="Workspace with a sparse model (sparse/0) from `sfm-face sparse`.")],
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo the stage even if dense/points.ply is current.")] = False,
+    config_file: Annotated[Path | None, typer.Option("--config", help="JSON object of DenseConfig options (see docs/dense.md); CLI options override it.")] = None,
+    level: Annotated[int | None, typer.Option(help="Pyramid level of the patches: 0 full size (default), 1 half (PMVS2's default, faster).")] = None,
+    min_images: Annotated[int | None, typer.Option(help="Images a patch needs, reference included (default 3, PMVS2).")] = None,
+    two_view: Annotated[bool | None, typer.Option("--two-view/--no-two-view", help="Accept 2-image patches with a stricter NCC (default: when <= 4 images).")] = None,
+    rounds: Annotated[int | None, typer.Option(help="Expand + filter rounds (default 3).")] = None,
+) -> None:
+    """Sparse model to an oriented, coloured point cloud dense/points.ply (PMVS-style patches, Furukawa & Ponce 2010)."""
+    from sfm_face import dense as dense_stage
+
+    ws = Workspace(workspace)
+    _setup_logging(_state["verbose"], ws)
+
+    def build() -> dense_stage.DenseConfig:
+        data = _load_config_file(config_file)
+        base = config_from_dict(dense_stage.DenseConfig, data, where=str(config_file or "config")) if data else dense_stage.DenseConfig()
+        return _override(base, level=level, min_images=min_images, two_view=two_view, rounds=rounds)  # type: ignore[no-any-return]
+
+    cfg = _guard(build)
+    with RichProgress(console) as progress:
+        out = _guard(dense_stage.run, ws, cfg, overwrite=overwrite, progress=progress)
+    fig = ws.read_report().get("stages", {}).get("dense", {})
+    console.print(
+        f"[bold green]dense cloud[/] {out}: {fig.get('points', '?')} points from {fig.get('images', '?')} images, "
+        f"mean NCC {fig.get('mean_confidence', float('nan')):.2f}, {fig.get('seconds', float('nan')):.1f} s",
+        highlight=False,
+    )
+
+
+@app.command("mesh")
+def mesh_cmd(
+    workspace: Annotated[Path, typer.Argument(help="Workspace with dense/points.ply (preferred) or a sparse model sparse/0.")],
+    octree_depth: Annotated[int, typer.Option("--octree-depth", "-d", help="Poisson octree depth 1..16 (default 10, seed 002: 5 outline, 7 shape, 10-12 detail).")] = 10,
+    backend: Annotated[str, typer.Option(help="Poisson implementation: open3d (default) or pymeshlab.")] = "open3d",
+    source: Annotated[str, typer.Option(help="Cloud to mesh: auto (dense when present, else sparse), dense, sparse.")] = "auto",
+    target_faces: Annotated[int, typer.Option(help="Simplify to this many triangles (quadric edge collapse, boundaries kept); 0 = no simplification.")] = 0,
+    density_quantile: Annotated[float | None, typer.Option(help="Trim vertices below this quantile of Poisson density (default 0.02).")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo the stage even if the mesh is current.")] = False,
+) -> None:
+    """Oriented cloud to a trimmed screened-Poisson mesh WS/mesh/poisson_d{D}.ply (Kazhdan & Hoppe 2013)."""
+    from sfm_face import surface
+
+    ws = Workspace(workspace)
+    _setup_logging(_state["verbose"], ws)
+
+    def build() -> surface.MeshConfig:
+        choices = {"backend": (backend, surface.PoissonBackend), "source": (source, surface.CloudSource)}
+        vals: dict[str, Any] = {}
+        for name, (value, enum_type) in choices.items():
+            try:
+                vals[name] = enum_type(value)
+            except ValueError:
+                raise ConfigError(f"--{name} {value!r}: choose one of {', '.join(m.value for m in enum_type)}") from None
+        return _override(surface.MeshConfig(octree_depth=octree_depth, target_faces=target_faces, **vals), density_quantile=density_quantile)  # type: ignore[no-any-return]
+
+    cfg = _guard(build)
+    with RichProgress(console) as progress:
+        out = _guard(surface.run, ws, cfg, overwrite=overwrite, progress=progress)
+    fig = ws.read_report().get("stages", {}).get("mesh", {})
+    console.print(
+        f"[bold green]mesh[/] {out}: {fig.get('triangles', '?')} triangles from {fig.get('points_in_subject_box', '?')} "
+        f"{fig.get('source', '?')} points, {fig.get('seconds', float('nan')):.1f} s",
+        highlight=False,
+    )
+
+
+@app.command("texture")
+def texture_cmd(
+    workspace: Annotated[Path, typer.Argument(help="Workspace with a mesh (from `sfm-face mesh`) and its sparse model.")],
+    mesh: Annotated[Path | None, typer.Option(help="Mesh to texture (default: the last `sfm-face mesh` output).")] = None,
+    texture_size: Annotated[int, typer.Option(help="Atlas side in texels (default 2048).")] = 2048,
+    mode: Annotated[str, typer.Option(help="blend (weighted mean of the views, smoother) or best (best view per face, sharper).")] = "blend",
+    balance_exposure: Annotated[bool, typer.Option("--balance-exposure/--no-balance-exposure", help="Per-image gains from overlapping faces.")] = True,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo the stage even if the texture is current.")] = False,
+) -> None:
+    """Mesh + registered images to WS/texture/model.obj/.mtl/.png and model.ply (vertex colours)."""
+    from sfm_face import texture
+
+    ws = Workspace(workspace)
+    _setup_logging(_state["verbose"], ws)
+
+    def build() -> texture.TextureConfig:
+        try:
+            blend = texture.BlendMode(mode)
+        except ValueError:
+            raise ConfigError(f"--mode {mode!r}: choose blend or best") from None
+        return texture.TextureConfig(mesh=str(mesh) if mesh else "", texture_size=texture_size, mode=blend, balance_exposure=balance_exposure)
+
+    cfg = _guard(build)
+    with RichProgress(console) as progress:
+        out = _guard(texture.run, ws, cfg, overwrite=overwrite, progress=progress)
+    fig = ws.read_report().get("stages", {}).get("texture", {})
+    console.print(
+        f"[bold green]texture[/] {out}: {fig.get('faces_seen', '?')}/{fig.get('faces', '?')} faces seen by "
+        f"{fig.get('views', '?')} views, {fig.get('seconds', float('nan')):.1f} s",
+        highlight=False,
+    )
+
+
 def main() -> None:
     """Console-script entry point."""
     try:

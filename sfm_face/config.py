@@ -45,6 +45,8 @@ class FeatureConfig:
 
     sift: bool = True  # detect SIFT (Lowe 2004) keypoints
     orb: bool = True  # detect ORB (Rublee et al. 2011) keypoints too; fused with SIFT in matching (seed 002)
+    orb_max_images: int = 24  # above this many images ORB is left out: SIFT alone registers them all, and ORB's
+    # short extra tracks triple the bundle-adjustment time (templeRing, 47 views; docs/sparse.md). 0 = always ORB
     max_sift_features: int = 8000  # SIFT keypoints kept per image (strongest first); COLMAP's default is 8192
     orb_subpixel: bool = True  # refine ORB's integer FAST corners to sub-pixel (cv2.cornerSubPix); see docs/sparse.md
     max_orb_features: int = 3000  # ORB keypoints per image; 3000 adds matches on low texture without doubling cost (measured)
@@ -58,8 +60,8 @@ class MatchConfig:
     """Descriptor matching and pair selection (stage `matching`)."""
 
     pair_mode: PairMode = PairMode.AUTO  # pair selection strategy
-    max_exhaustive_images: int = 80  # AUTO switches from exhaustive to retrieval above this many images
-    sequential_window: int = 10  # neighbours in file order matched by SEQUENTIAL / RETRIEVAL
+    max_exhaustive_images: int = 30  # AUTO switches from exhaustive to retrieval above this many images
+    sequential_window: int = 5  # neighbours in file order matched by SEQUENTIAL / RETRIEVAL
     retrieval_top_k: int = 15  # most similar images per image added by RETRIEVAL
     ratio: float = 0.85  # Lowe's ratio test (Lowe 2004: 0.8); AC-RANSAC absorbs the extra outliers, weak wide-baseline pairs gain (templeSparseRing 13 -> 16 registered)
     mutual: bool = True  # keep only matches that are nearest neighbours in both directions
@@ -80,6 +82,7 @@ class VerifyConfig:
     max_iterations: int = 1024  # AC-RANSAC iterations per model (OpenMVG's default 1024)
     max_threshold_px: float = 8.0  # upper bound of the adaptive threshold in pixels (guards against wrong models)
     min_inliers: int = 15  # verified pairs need this many inliers (COLMAP min_num_inliers 15)
+    polish: bool = False  # robust Sampson polish of F after the linear refit: 3x slower, same registrations (docs/sparse.md)
     planar_ratio: float = 0.85  # H inliers / F inliers above this marks the pair PLANAR (COLMAP uses 0.8 on ratios)
     seed: int = 0  # random seed of the sampling
 
@@ -103,6 +106,8 @@ class MapperConfig:
     abs_pose_min_num_inliers: int = 15  # COLMAP: 30
     abs_pose_min_inlier_ratio: float = 0.15  # COLMAP: 0.25
     ignore_two_view_tracks: bool = False  # COLMAP: True; with few views two-view tracks carry much of the geometry
+    two_view_tracks_max_images: int = 16  # above this many images two-view tracks are ignored after all (as COLMAP):
+    # many views constrain the poses without them and they slow bundle adjustment
     min_model_size: int = 3  # smallest model kept (COLMAP: 10, too many for 4 phones)
     multiple_models: bool = True  # keep disconnected models in sparse/1, sparse/2, ...
     retry_relaxed: bool = True  # when images are left out, map again with relaxed registration thresholds and keep the better model

@@ -310,3 +310,107 @@ def cca_peak(
     """Best lag of :func:`masked_cca` with parabolic refinement; see there for the arguments."""
     lags, corr, valid = masked_cca(x, y, min_lag=min_lag, max_lag=max_lag, min_overlap=min_overlap)
     return _peak(corr, lags, valid, lobe)
+
+
+def masked_ncc_multi(
+    x: NDArray[np.floating],
+    y: NDArray[np.floating],
+    *,
+    min_lag: int,
+    max_lag: int,
+    min_overlap: int,
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+    """:func:`masked_ncc` of every channel of ``x`` against every channel of ``y``, by FFT.
+
+    One batched FFT per sum; each (lag, channel pair) is the Pearson correlation over that lag's
+    overlap. A row with any NaN is missing (all channels of a video share its timestamps).
+
+    Args:
+        x: (N, A) signals of video a on a regular grid.
+        y: (M, B) signals of video b, same spacing.
+        min_lag: Smallest lag (samples).
+        max_lag: Largest lag.
+        min_overlap: Lags with fewer overlapping valid samples are invalid.
+
+    Returns:
+        (L,) lags, (L, A, B) correlations in [-1, 1], (L,) overlap in samples, (L,) validity;
+        ``x[n] ~ y[n - lag]``.
+    """
+    x = np.asarray(x, np.float64).reshape(len(x), -1)
+    y = np.asarray(y, np.float64).reshape(len(y), -1)
+    mx = np.all(np.isfinite(x), axis=1).astype(np.float64)
+    my = np.all(np.isfinite(y), axis=1).astype(np.float64)
+    # Standardise globally (conditioning of the sums), missing rows = 0.
+    xv = np.where(mx[:, None] > 0, (x - np.nanmean(x, 0)) / (np.nanstd(x, 0) + 1e-12), 0.0)
+    yv = np.where(my[:, None] > 0, (y - np.nanmean(y, 0)) / (np.nanstd(y, 0) + 1e-12), 0.0)
+    nfft = sfft.next_fast_len(len(x) + len(y), real=True)
+    lags = np.arange(min_lag, max_lag + 1)
+    idx = lags % nfft
+
+    def f(a: NDArray[np.float64]) -> NDArray[np.complex128]:
+        return sfft.rfft(a, nfft, axis=0)
+
+    def back(spec: NDArray[np.complex128]) -> NDArray[np.float64]:
+        return sfft.irfft(spec, nfft, axis=0)[idx]
+
+    fx, fy, fmx, fmy = f(xv), f(yv), f(mx), np.conj(f(my))
+    n = np.round(back(fmx * fmy))
+    sx = back(fx * fmy[:, None])  # (L, A)
+    sxx = back(f(xv * xv) * fmy[:, None])
+    sy = back(fmx[:, None] * np.conj(fy))  # (L, B)
+    syy = back(fmx[:, None] * np.conj(f(yv * yv)))
+    sxy = back(fx[:, :, None] * np.conj(fy)[:, None, :])  # (L, A, B)
+    nn = np.maximum(n, 1.0)
+    cov = sxy - sx[:, :, None] * sy[:, None, :] / nn[:, None, None]
+    vx = np.maximum(sxx - sx * sx / nn[:, None], 0.0)
+    vy = np.maximum(syy - sy * sy / nn[:, None], 0.0)
+    den = np.sqrt(vx[:, :, None] * vy[:, None, :])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = np.where(den > 1e-9 * nn[:, None, None], cov / den, 0.0)
+    valid = n >= max(min_overlap, 3)
+    return lags, np.clip(corr, -1.0, 1.0), n, valid
+
+
+def aggregate_peak(
+    corr: NDArray[np.float64],
+    lags: NDArray[np.int64],
+    overlap: NDArray[np.float64],
+    valid: NDArray[np.bool_],
+    *,
+    top_k: int,
+    lobe: int,
+    samples_per_frame: float = 1.0,
+) -> Peak:
+    """Lag where the best channel pairs agree, weighed by the significance of their overlap.
+
+    Per lag the ``top_k`` highest channel-pair correlations are averaged (views differ, so only
+    some cells of a see what some cells of b see; which ones is unknown). The lag is chosen on
+    the Fisher z-score ``atanh(r) * sqrt(n - 3)`` (n = overlap in frames), so that a short
+    overlap, where any two smooth curves correlate, does not win over a long one; it is then
+    refined by a parabola on the mean correlation within the main lobe.
+
+    Args:
+        corr: (L, A, B) correlations from :func:`masked_ncc_multi`.
+        lags: (L,) lags in samples.
+        overlap: (L,) overlap in samples.
+        valid: (L,) usable lags.
+        top_k: Channel pairs averaged per lag.
+        lobe: Half width (samples) of the main lobe (refinement and sidelobe statistics).
+        samples_per_frame: Grid samples per video frame (the z-score counts frames).
+
+    Returns:
+        Peak: ``lag``, ``value`` = mean top-k correlation, ``psr`` and ``second_ratio`` of the
+        z-score (the best z over the best z outside the main lobe: ~1 when ambiguous).
+    """
+    cc = corr.reshape(len(lags), -1)
+    k = max(1, min(top_k, cc.shape[1]))
+    score = np.partition(cc, cc.shape[1] - k, axis=1)[:, -k:].mean(axis=1)
+    n_frames = overlap / max(samples_per_frame, 1e-12)
+    z = np.arctanh(np.clip(score, -0.999, 0.999)) * np.sqrt(np.maximum(n_frames - 3.0, 0.0))
+    zp = _peak(z, lags, valid, lobe)
+    if zp.value == 0.0 and zp.psr == 0.0:
+        return zp
+    i = int(np.argmin(np.abs(lags - round(zp.lag))))
+    near = valid & (np.abs(lags - lags[i]) <= lobe)
+    fine = _peak(score, lags, near, lobe)
+    return Peak(lag=fine.lag, value=fine.value, psr=zp.psr, second_ratio=zp.second_ratio)

@@ -12,6 +12,7 @@ pixel is (0, 0); the COLMAP database gets +0.5):
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -177,6 +178,9 @@ def run(workspace: Workspace, config: FeatureConfig, *, overwrite: bool = False,
         return workspace.features_dir
     workspace.invalidate_stage(STAGE)
     t0 = time.perf_counter()
+    if config.orb and config.orb_max_images and len(names) > config.orb_max_images:
+        logger.info("features: %d images > orb_max_images=%d, SIFT only", len(names), config.orb_max_images)
+        config = dataclasses.replace(config, orb=False)
 
     def one(name: str) -> tuple[str, int, int]:
         gray = read_image(workspace.images_dir / name, grayscale=True)
@@ -205,6 +209,7 @@ def run(workspace: Workspace, config: FeatureConfig, *, overwrite: bool = False,
             "orb_per_image_mean": float(orb_counts.mean()),
             "features_per_image_min": int((sift_counts + orb_counts).min()),
             "images_without_features": empty,
+            "orb_used": config.orb,
         },
     )
     workspace.mark_stage_done(STAGE, digest)

@@ -23,6 +23,7 @@ Output ``matches.npz`` (never pickled; P pairs, offsets index the concatenated a
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -218,13 +219,17 @@ def verify_pair(
         max_iterations=config.max_iterations,
         max_threshold_px=config.max_threshold_px,
         min_inliers=config.min_inliers,
+        polish=config.polish,
         seed=config.seed,
     )
     f_res = acransac.estimate_fundamental(x1, x2, size1, size2, rconf)
     if f_res is None or not f_res.meaningful:
         return np.zeros((0, 2), np.int64), False, undefined, zeros, zeros, 0.0
     inliers = putative[f_res.inliers]
-    h_res = acransac.estimate_homography(x1, x2, size1, size2, rconf)
+    # The planar test only asks how many F inliers one homography explains: estimate H on the F
+    # inliers (mostly inliers, so AC-RANSAC exits early), not on all putative matches.
+    sel = f_res.inliers
+    h_res = acransac.estimate_homography(x1[sel], x2[sel], size1, size2, dataclasses.replace(rconf, max_iterations=256))
     H = zeros
     cfg = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
     if h_res is not None and h_res.meaningful:

@@ -30,7 +30,7 @@ logger = logging.getLogger(__name__)
 STAGE = "mapping"
 
 
-def pipeline_options(config: MapperConfig) -> pycolmap.IncrementalPipelineOptions:
+def pipeline_options(config: MapperConfig, num_images: int = 0) -> pycolmap.IncrementalPipelineOptions:
     """pycolmap options from our config (see MapperConfig for why each default differs)."""
     opts = pycolmap.IncrementalPipelineOptions()
     opts.min_model_size = config.min_model_size
@@ -46,7 +46,9 @@ def pipeline_options(config: MapperConfig) -> pycolmap.IncrementalPipelineOption
     opts.mapper.abs_pose_min_num_inliers = config.abs_pose_min_num_inliers
     opts.mapper.abs_pose_min_inlier_ratio = config.abs_pose_min_inlier_ratio
     opts.mapper.random_seed = config.seed
-    opts.triangulation.ignore_two_view_tracks = config.ignore_two_view_tracks
+    opts.triangulation.ignore_two_view_tracks = config.ignore_two_view_tracks or (
+        config.two_view_tracks_max_images > 0 and num_images > config.two_view_tracks_max_images
+    )
     opts.triangulation.random_seed = config.seed
     return opts
 
@@ -153,7 +155,7 @@ def run(workspace: Workspace, config: MapperConfig, *, overwrite: bool = False, 
     t1 = time.perf_counter()
     attempts = 0
     with atomic_dir(workspace.sparse_dir) as tmp:
-        models = _map_once(workspace, pipeline_options(config), tmp / "raw0", progress, n_images, "mapping")
+        models = _map_once(workspace, pipeline_options(config, n_images), tmp / "raw0", progress, n_images, "mapping")
         attempts = 1
         if config.retry_relaxed and (not models or models[0].num_reg_images() < n_images):
             relaxed = dataclasses.replace(
@@ -164,7 +166,7 @@ def run(workspace: Workspace, config: MapperConfig, *, overwrite: bool = False, 
             )
             logger.info("mapping: %s of %d images registered; retrying with relaxed thresholds",
                         models[0].num_reg_images() if models else 0, n_images)
-            retry = _map_once(workspace, pipeline_options(relaxed), tmp / "raw1", progress, n_images, "mapping (relaxed retry)")
+            retry = _map_once(workspace, pipeline_options(relaxed, n_images), tmp / "raw1", progress, n_images, "mapping (relaxed retry)")
             attempts = 2
             if retry and (not models or _better(retry[0], models[0])):
                 models = retry

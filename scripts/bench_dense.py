@@ -1,0 +1,136 @@
+#!/usr/bin/env python
+"""Benchmark the dense stage (PMVS-style patches): seconds per round, patches per second, counts.
+
+    python scripts/bench_dense.py WS                       # densify an existing workspace
+    python scripts/bench_dense.py WS --render MESH [--size 960x540] [--phones 4] [--gt-poses] [--gt-masks]
+
+With ``--render`` a synthetic capture of MESH is rendered first (``sfm_face.synthetic.stills``)
+into WS/capture, the sparse stage runs on it (or, with ``--gt-poses``, the ground-truth cameras
+are written as ``WS/sparse/0``), and the cloud is scored against the ground truth after a
+similarity alignment of camera centres: accuracy (90%) and completeness at 0.6% of the GT
+bounding-box diagonal over surface seen by two or more phones. ``--gt-masks`` writes subject
+masks from the GT mesh into WS/masks (the silhouette, dilated by 3 px) so that the barn
+backdrop is left out, as a segmentation stage would. Also prints the peak memory (ru_maxrss).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import resource
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from sfm_face import dense, sparse
+from sfm_face.config import SparseConfig
+from sfm_face.dense.ply import read_points_ply
+from sfm_face.evaluate.poses import poses_from_reconstruction, umeyama
+from sfm_face.evaluate.surface import apply_similarity, load_surface_gt, score_points
+from sfm_face.workspace import Workspace
+
+
+def render_capture(mesh: Path, ws: Workspace, size: str, phones: int, *, gt_poses: bool) -> Path:
+    from sfm_face.synthetic.camera import PhoneRigConfig
+    from sfm_face.synthetic.stills import StillsConfig, render_stills
+
+    w, h = (int(v) for v in size.lower().split("x"))
+    cap = ws.root / "capture"
+    render_stills(mesh, cap, StillsConfig(rig=PhoneRigConfig(width=w, height=h, num_phones=phones)))
+    if gt_poses:
+        ws.create()
+        rec = pycolmap.Reconstruction(str(cap / "gt"))
+        ws.sparse_model_dir(0).mkdir(parents=True, exist_ok=True)
+        rec.write(str(ws.sparse_model_dir(0)))
+        if not ws.images_dir.exists():
+            ws.images_dir.symlink_to(cap / "images")
+    else:
+        sparse.run(cap / "images", ws, SparseConfig())
+    return cap
+
+
+def write_gt_masks(ws: Workspace, cap: Path) -> None:
+    """Silhouettes of the GT mesh in every GT camera, dilated by 3 px, as COLMAP-layout masks."""
+    import open3d as o3d
+
+    mesh = o3d.io.read_triangle_mesh(str(cap / "gt" / "mesh_world.ply"))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    rec = pycolmap.Reconstruction(str(cap / "gt"))
+    for im in rec.images.values():
+        cam = im.camera
+        u, v = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+        m = np.array(im.cam_from_world().matrix())
+        K = np.array(cam.calibration_matrix())
+        d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3) @ m[:, :3]
+        c = -m[:, :3].T @ m[:, 3]
+        r = np.hstack([np.broadcast_to(c, d.shape), d]).astype(np.float32)
+        hit = np.isfinite(scene.cast_rays(o3d.core.Tensor(r))["t_hit"].numpy()).reshape(cam.height, cam.width)
+        mask = cv2.dilate(hit.astype(np.uint8) * 255, np.ones((7, 7), np.uint8))
+        ws.mask_path(im.name).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(ws.mask_path(im.name)), mask)
+
+
+def score(ws: Workspace, cap: Path, ply: Path) -> dict[str, float]:
+    pts = read_points_ply(ply)
+    X = np.stack([pts["x"], pts["y"], pts["z"]], 1).astype(np.float64)
+    est = poses_from_reconstruction(pycolmap.Reconstruction(str(ws.sparse_model_dir(0))))
+    gt = poses_from_reconstruction(pycolmap.Reconstruction(str(cap / "gt")))
+    names = sorted(set(est) & set(gt))
+    s, R, t = umeyama(np.array([est[n].center for n in names]), np.array([gt[n].center for n in names]))
+    g = load_surface_gt(cap / "gt")
+    return score_points(apply_similarity(X, s, R, t), g).as_dict()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("workspace", type=Path)
+    ap.add_argument("--render", type=Path, help="mesh to render a synthetic capture of first")
+    ap.add_argument("--size", default="960x540")
+    ap.add_argument("--phones", type=int, default=4)
+    ap.add_argument("--gt-poses", action="store_true", help="use the GT cameras instead of running sparse")
+    ap.add_argument("--gt-masks", action="store_true", help="write subject masks from the GT mesh")
+    ap.add_argument("--level", type=int, default=None)
+    ap.add_argument("--json", type=Path, help="write the figures here")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
+    ws = Workspace(args.workspace)
+    cap = None
+    if args.render:
+        cap = render_capture(args.render, ws, args.size, args.phones, gt_poses=args.gt_poses)
+    elif (ws.root / "capture" / "gt").is_dir():
+        cap = ws.root / "capture"
+    if args.gt_masks and cap is not None:
+        write_gt_masks(ws, cap)
+    cfg = dense.DenseConfig() if args.level is None else dense.DenseConfig(level=args.level)
+    t0 = time.perf_counter()
+    ply = dense.run(ws, cfg, overwrite=True)
+    total = time.perf_counter() - t0
+    fig = ws.read_report()["stages"]["dense"]
+    print(f"dense: {fig['points']} points ({fig['two_view_points']} two-view) from {fig['seeds']} seeds, {total:.1f} s total")
+    print(f"  undistort {fig['seconds_undistort']:.2f} s, seed matching {fig['seconds_seed_matching']:.2f} s, "
+          f"seed optimisation {fig['seconds_seed_optimisation']:.2f} s")
+    print("  round  waves  added  optimised  patches  expand_s  filter_s")
+    for r in fig["rounds"]:
+        print(f"  {r['round']:5d}  {r['waves']:5d}  {r['added']:5d}  {r['candidates_optimised']:9d}  {r['patches']:7d}  "
+              f"{r['expand_seconds']:8.2f}  {r['filter_seconds']:8.2f}")
+    print(f"  optimised {fig['candidates_optimised']} candidates at {fig['patches_per_second']:.0f} patches/s; "
+          f"mean NCC {fig['mean_confidence']:.3f}, share NCC > 0.7: {fig['share_confidence_above_0.7']:.3f}")
+    print(f"  peak memory {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2:.2f} GiB")
+    out = {"seconds_total": total, "dense": fig}
+    if cap is not None:
+        sc = score(ws, cap, ply)
+        out["score"] = sc
+        print(f"  accuracy(90%) {sc['accuracy_rel'] * 100:.3f}% of diagonal, completeness@0.6% {sc['completeness'] * 100:.1f}% "
+              f"over {sc['num_gt_points']} GT points seen by >= 2 phones; spurious {sc['spurious_share'] * 100:.1f}%")
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,518 @@
+"""PMVS-style patch densification: seeds, expansion waves and filters (Furukawa & Ponce 2010).
+
+State is a set of N patches held in arrays (centre, normal, reference view, V* as an (N, V)
+boolean matrix, score = mean NCC over V* minus the reference). Every step works on all the
+patches of a wave at once: candidate generation, the photo-consistency tests and the
+optimisation of :mod:`sfm_face.dense.photo` are vectorised; Python loops run over views,
+pyramid levels, waves and rounds only.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from sfm_face.dense.config import DenseConfig
+from sfm_face.dense.photo import Cameras, mean_score, ncc_matrix, optimise, project
+from sfm_face.dense.views import View
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(kw_only=True)
+class Patches:
+    """N oriented patches (Furukawa & Ponce 2010, Sec. 2.1)."""
+
+    centre: NDArray[np.float64]  # (N, 3) world frame
+    normal: NDArray[np.float64]  # (N, 3) unit, towards the reference camera
+    ref: NDArray[np.int64]  # (N,) reference view R(p)
+    vstar: NDArray[np.bool_]  # (N, V) photo-consistent views V*(p), reference included
+    score: NDArray[np.float64]  # (N,) mean NCC over V*(p) without the reference
+
+    @staticmethod
+    def empty(num_views: int) -> Patches:
+        return Patches(centre=np.zeros((0, 3)), normal=np.zeros((0, 3)), ref=np.zeros(0, np.int64),
+                       vstar=np.zeros((0, num_views), bool), score=np.zeros(0))
+
+    def __len__(self) -> int:
+        return len(self.ref)
+
+    def take(self, idx: NDArray[np.int64] | NDArray[np.bool_]) -> Patches:
+        return Patches(centre=self.centre[idx], normal=self.normal[idx], ref=self.ref[idx], vstar=self.vstar[idx], score=self.score[idx])
+
+    def concat(self, other: Patches) -> Patches:
+        return Patches(
+            centre=np.concatenate([self.centre, other.centre]), normal=np.concatenate([self.normal, other.normal]),
+            ref=np.concatenate([self.ref, other.ref]), vstar=np.concatenate([self.vstar, other.vstar]),
+            score=np.concatenate([self.score, other.score]),
+        )
+
+
+@dataclass(kw_only=True)
+class Stats:
+    """Timings and counts of one densification."""
+
+    seconds: dict[str, float] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)
+    rounds: list[dict[str, float]] = field(default_factory=list)
+    optimised: int = 0  # candidate patches optimised in total
+    optimise_seconds: float = 0.0
+
+
+class Grid:
+    """Cells of beta1 x beta1 pixels (at `level`) in every view: occupancy and front-most depth."""
+
+    def __init__(self, views: list[View], cfg: DenseConfig) -> None:
+        self.cs = cfg.cell_size * (2.0**cfg.level)  # cell side in full-resolution pixels
+        self.shape = [(int(np.ceil(v.height / self.cs)), int(np.ceil(v.width / self.cs))) for v in views]
+        self.count = [np.zeros(s, np.int32) for s in self.shape]
+        self.depth = [np.full(s, np.inf) for s in self.shape]
+        self.mask = []
+        for v in views:
+            if v.mask is None:
+                self.mask.append(None)
+            else:
+                h, w = self.shape[len(self.mask)]
+                m = cv2.resize(v.mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_AREA) > 0
+                self.mask.append(m)
+
+    def cells(self, cams: Cameras, j: int, X: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]]:
+        uv, z = project(cams, j, X)
+        h, w = self.shape[j]
+        cx = np.floor(uv[:, 0] / self.cs).astype(np.int64)
+        cy = np.floor(uv[:, 1] / self.cs).astype(np.int64)
+        ok = (z > 0) & (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
+        return np.clip(cx, 0, w - 1), np.clip(cy, 0, h - 1), z, ok
+
+    def add(self, cams: Cameras, P: Patches) -> None:
+        for j in range(len(self.count)):
+            sel = np.nonzero(P.vstar[:, j])[0]
+            if len(sel) == 0:
+                continue
+            cx, cy, z, ok = self.cells(cams, j, P.centre[sel])
+            np.add.at(self.count[j], (cy[ok], cx[ok]), 1)
+            np.minimum.at(self.depth[j], (cy[ok], cx[ok]), z[ok])
+
+    def rebuild(self, cams: Cameras, P: Patches) -> None:
+        for j in range(len(self.count)):
+            self.count[j][:] = 0
+            self.depth[j][:] = np.inf
+        self.add(cams, P)
+
+
+def footprint(cams: Cameras, j: NDArray[np.int64] | int, depth: NDArray[np.float64], cfg: DenseConfig) -> NDArray[np.float64]:
+    """World size of one cell at ``depth`` in view j."""
+    return depth * cfg.cell_size * (2.0**cfg.level) / cams.K[j, 0, 0]
+
+
+def visible(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[np.float64], normal: NDArray[np.float64],
+            cfg: DenseConfig, *, depth_test: bool) -> NDArray[np.bool_]:
+    """V(p): views where each of B patches is in the image, in the mask, faces the camera and (optionally) is not occluded.
+
+    Returns:
+        (B, V) bool.
+    """
+    B, V = len(centre), len(views)
+    out = np.zeros((B, V), bool)
+    cos_max = np.cos(np.radians(cfg.max_view_angle_deg))
+    for j in range(V):
+        to_cam = cams.C[j] - centre
+        dist = np.linalg.norm(to_cam, axis=1)
+        facing = np.einsum("bi,bi->b", normal, to_cam) > cos_max * dist
+        cx, cy, z, ok = grid.cells(cams, j, centre)
+        ok &= facing
+        if grid.mask[j] is not None:
+            ok &= grid.mask[j][cy, cx]
+        if depth_test:
+            d = grid.depth[j][cy, cx]
+            ok &= ~(z > d + cfg.depth_margin_cells * footprint(cams, j, z, cfg))
+        out[:, j] = ok
+    return out
+
+
+def refine(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[np.float64], normal: NDArray[np.float64],
+           ref: NDArray[np.int64], cfg: DenseConfig, *, tau: float, two_view: bool, depth_test: bool, stats: Stats) -> Patches:
+    """Test, optimise and accept candidate patches (Furukawa & Ponce 2010, Sec. 4.1-4.2), in batches.
+
+    A candidate keeps the views of V(p) with NCC > ncc_before, is optimised over them, and is
+    accepted when at least ``min_images`` views (reference included) have NCC > tau after
+    optimisation; with ``two_view`` also when one other view reaches ``two_view_ncc``.
+    """
+    V = len(views)
+    out = Patches.empty(V)
+    need = 2 if two_view else cfg.min_images
+    for a in range(0, len(ref), cfg.batch):
+        c, n, r = centre[a : a + cfg.batch], normal[a : a + cfg.batch], ref[a : a + cfg.batch]
+        vis = visible(views, cams, grid, c, n, cfg, depth_test=depth_test)
+        inref = vis[np.arange(len(r)), r]
+        ncc0, std = ncc_matrix(views, cams, r, c, n, vis, mu=cfg.patch_size, level=cfg.level)
+        S = vis & (np.nan_to_num(ncc0, nan=-1.0) > cfg.ncc_before)
+        S[np.arange(len(r)), r] = False
+        keep = inref & (std > cfg.min_texture) & (S.sum(1) + 1 >= need)
+        idx = np.nonzero(keep)[0]
+        if len(idx) == 0:
+            continue
+        t0 = time.perf_counter()
+        c2, n2 = optimise(views, cams, r[idx], c[idx], n[idx], S[idx], mu=cfg.patch_size, level=cfg.level,
+                          iterations=cfg.optimise_iterations, depth_step_px=cfg.depth_step_px, normal_step_deg=cfg.normal_step_deg)
+        stats.optimise_seconds += time.perf_counter() - t0
+        stats.optimised += len(idx)
+        r2 = r[idx]
+        vis2 = visible(views, cams, grid, c2, n2, cfg, depth_test=depth_test)
+        ncc1, _ = ncc_matrix(views, cams, r2, c2, n2, vis2, mu=cfg.patch_size, level=cfg.level)
+        v1 = np.nan_to_num(ncc1, nan=-1.0)
+        Vs = vis2 & (v1 > tau)
+        Vs[np.arange(len(r2)), r2] = False
+        k = Vs.sum(1)
+        ok = vis2[np.arange(len(r2)), r2] & (k + 1 >= cfg.min_images)
+        if two_view:
+            ok |= vis2[np.arange(len(r2)), r2] & (k == 1) & ((v1 * Vs).max(1) > cfg.two_view_ncc)
+        sc = mean_score(ncc1, Vs)
+        Vs[np.arange(len(r2)), r2] = True
+        good = np.nonzero(ok)[0]
+        out = out.concat(Patches(centre=c2[good], normal=n2[good], ref=r2[good], vstar=Vs[good], score=sc[good]))
+    return out
+
+
+def keep_best_per_cell(cams: Cameras, grid: Grid, P: Patches) -> Patches:
+    """One patch per reference cell: the best-scoring one."""
+    if len(P) == 0:
+        return P
+    key = np.zeros(len(P), np.int64)
+    for j in np.unique(P.ref):
+        sel = np.nonzero(P.ref == j)[0]
+        cx, cy, _, _ = grid.cells(cams, int(j), P.centre[sel])
+        key[sel] = (j * 10_000_000) + cy * grid.shape[j][1] + cx
+    order = np.lexsort((-P.score, key))
+    _, first = np.unique(key[order], return_index=True)
+    return P.take(order[first])
+
+
+def seed_candidates(views: list[View], cams: Cameras, rec_points: NDArray[np.float64], cfg: DenseConfig,
+                    grid: Grid) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+    """Seeds from Harris and DoG features matched along epipolar lines (Furukawa & Ponce 2010, Sec. 3).
+
+    For every view i and its ``seed_neighbours`` nearest views j (angle of optical axes), each
+    feature of j within ``epipolar_px`` of the epipolar line of a feature of i is triangulated;
+    per feature of i the candidate with the best NCC between i and j is kept.
+
+    Returns:
+        centres (S, 3), normals (S, 3) facing view i, reference views (S,).
+    """
+    V = len(views)
+    feats = [_features(v, cfg) for v in views]
+    depth_rng = _depth_ranges(cams, rec_points, V)
+    axes = cams.R[:, 2]
+    cos = axes @ axes.T
+    out_c, out_n, out_r = [], [], []
+    for i in range(V):
+        order = [j for j in np.argsort(-cos[i]) if j != i and cos[i, j] > np.cos(np.radians(80))][: cfg.seed_neighbours]
+        xi = feats[i]
+        if len(xi) == 0:
+            continue
+        best_c = np.zeros((len(xi), 3))
+        best_s = np.full(len(xi), -np.inf)
+        for j in order:
+            xj = feats[j]
+            if len(xj) == 0:
+                continue
+            F = _fundamental(cams, i, j)
+            hi = np.hstack([xi, np.ones((len(xi), 1))])
+            hj = np.hstack([xj, np.ones((len(xj), 1))])
+            lines = hi @ F.T  # (Ni, 3): epipolar lines in j
+            lines /= np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
+            ii, jj = [], []
+            for a in range(0, len(xi), 512):
+                d = np.abs(lines[a : a + 512] @ hj.T)
+                r_, c_ = np.nonzero(d < cfg.epipolar_px)
+                ii.append(r_ + a)
+                jj.append(c_)
+            ii_a, jj_a = np.concatenate(ii), np.concatenate(jj)
+            if len(ii_a) == 0:
+                continue
+            X = _triangulate(cams.K[i] @ np.hstack([cams.R[i], cams.t[i][:, None]]),
+                             cams.K[j] @ np.hstack([cams.R[j], cams.t[j][:, None]]), xi[ii_a], xj[jj_a])
+            _, zi = project(cams, i, X)
+            _, zj = project(cams, j, X)
+            lo, hi_ = depth_rng[i]
+            ok = (zi > lo) & (zi < hi_) & (zj > 0)
+            ii_a, X = ii_a[ok], X[ok]
+            if len(ii_a) == 0:
+                continue
+            n0 = cams.C[i] - X
+            n0 /= np.linalg.norm(n0, axis=1, keepdims=True)
+            which = np.zeros((len(X), V), bool)
+            which[:, j] = True
+            ref = np.full(len(X), i, np.int64)
+            sc = np.empty(len(X))
+            for a in range(0, len(X), 20000):
+                ncc, _ = ncc_matrix(views, cams, ref[a : a + 20000], X[a : a + 20000], n0[a : a + 20000], which[a : a + 20000],
+                                    mu=cfg.patch_size, level=cfg.level)
+                sc[a : a + 20000] = np.nan_to_num(ncc[:, j], nan=-1.0)
+            # Best candidate per feature of i.
+            o = np.lexsort((-sc, ii_a))
+            u, first = np.unique(ii_a[o], return_index=True)
+            sel = o[first]
+            better = sc[sel] > best_s[u]
+            best_s[u[better]] = sc[sel][better]
+            best_c[u[better]] = X[sel][better]
+        good = best_s > cfg.ncc_before
+        c = best_c[good]
+        n = cams.C[i] - c
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        out_c.append(c)
+        out_n.append(n)
+        out_r.append(np.full(len(c), i, np.int64))
+    if not out_c:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
+    return np.concatenate(out_c), np.concatenate(out_n), np.concatenate(out_r)
+
+
+def sparse_seed_candidates(cams: Cameras, points: NDArray[np.float64], tracks: list[NDArray[np.int64]]) -> tuple[
+        NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+    """Seeds from the sparse model's points: normal towards the mean of the track's cameras, reference the most frontal."""
+    if len(points) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
+    V = len(cams.C)
+    member = np.zeros((len(points), V), bool)
+    for k, tr in enumerate(tracks):
+        member[k, tr] = True
+    dirs = cams.C[None] - points[:, None, :]
+    dirs /= np.linalg.norm(dirs, axis=2, keepdims=True)
+    n = (dirs * member[..., None]).sum(1)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    cosang = np.where(member, np.einsum("pi,pvi->pv", n, dirs), -2)
+    return points, n, np.argmax(cosang, axis=1).astype(np.int64)
+
+
+def expand_candidates(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig) -> tuple[
+        NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+    """Candidates in the empty cells next to each patch's cell in every view of V*(p) (Sec. 4.1).
+
+    The candidate's centre is where the ray through the empty cell's centre meets p's plane,
+    its normal is p's, its reference view the view of the cell.
+    """
+    out_c, out_n, out_r = [], [], []
+    cos_max = np.cos(np.radians(cfg.max_view_angle_deg))
+    for j in range(len(grid.count)):
+        sel = np.nonzero(P.vstar[:, j])[0]
+        if len(sel) == 0:
+            continue
+        cx, cy, _, ok = grid.cells(cams, j, P.centre[sel])
+        sel, cx, cy = sel[ok], cx[ok], cy[ok]
+        h, w = grid.shape[j]
+        nb_p, nb_x, nb_y = [], [], []
+        for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            x2, y2 = cx + dx, cy + dy
+            inb = (x2 >= 0) & (x2 < w) & (y2 >= 0) & (y2 < h)
+            x2c, y2c = np.clip(x2, 0, w - 1), np.clip(y2, 0, h - 1)
+            empty = inb & (grid.count[j][y2c, x2c] == 0)
+            if grid.mask[j] is not None:
+                empty &= grid.mask[j][y2c, x2c]
+            nb_p.append(sel[empty])
+            nb_x.append(x2[empty])
+            nb_y.append(y2[empty])
+        p_, x_, y_ = np.concatenate(nb_p), np.concatenate(nb_x), np.concatenate(nb_y)
+        if len(p_) == 0:
+            continue
+        _, first = np.unique(y_ * w + x_, return_index=True)
+        p_, x_, y_ = p_[first], x_[first], y_[first]
+        uv = np.stack([(x_ + 0.5) * grid.cs, (y_ + 0.5) * grid.cs, np.ones(len(x_))], axis=1)
+        d = (uv @ cams.Kinv[j].T) @ cams.R[j]
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        n = P.normal[p_]
+        den = np.einsum("bi,bi->b", n, d)
+        s = np.einsum("bi,bi->b", n, P.centre[p_] - cams.C[j]) / np.where(np.abs(den) < 1e-9, -1e-9, den)
+        ok2 = (den < -cos_max) & (s > 0)
+        out_c.append(cams.C[j] + s[ok2, None] * d[ok2])
+        out_n.append(n[ok2])
+        out_r.append(np.full(int(ok2.sum()), j, np.int64))
+    if not out_c:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
+    return np.concatenate(out_c), np.concatenate(out_n), np.concatenate(out_r)
+
+
+def filter_patches(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, *, two_view: bool) -> tuple[Patches, dict[str, int]]:
+    """The filters of Furukawa & Ponce (2010, Sec. 4.3) plus small-component removal.
+
+    1. Visibility consistency: p goes when |V*(p)| (score of p) < the summed scores of the
+       patches that share a cell with p in a view of V*(p) but lie beyond the depth margin.
+    2. Depth-map visibility: views of V*(p) where p is behind the front-most patch of its
+       cell are dropped from V*(p); p goes when too few remain.
+    3. Neighbourhood: p goes when fewer than ``neighbour_share`` of the patches within three
+       cell footprints are n-adjacent (|(c'-c).n| + |(c-c').n'| < 2 footprints).
+    4. Connected groups of n-adjacent patches smaller than ``min_component`` go.
+    """
+    info: dict[str, int] = {}
+    if len(P) == 0:
+        return P, info
+    need = 2 if two_view else cfg.min_images
+    N = len(P)
+    conflict = np.zeros(N)
+    nvis = np.zeros(N, np.int64)
+    for j in range(len(grid.count)):
+        sel = np.nonzero(P.vstar[:, j])[0]
+        if len(sel) == 0:
+            continue
+        cx, cy, z, ok = grid.cells(cams, j, P.centre[sel])
+        sel, z = sel[ok], z[ok]
+        cell = (cy * grid.shape[j][1] + cx)[ok]
+        margin = cfg.depth_margin_cells * footprint(cams, j, z, cfg)
+        zmax = z.max() * 2 + 1
+        key = cell * zmax + z
+        o = np.argsort(key)
+        ks, sc_s = key[o], P.score[sel][o]
+        csum = np.concatenate([[0.0], np.cumsum(sc_s)])
+        lo = np.searchsorted(ks, key - margin, "left")
+        hi = np.searchsorted(ks, key + margin, "right")
+        g_lo = np.searchsorted(ks, cell * zmax, "left")
+        g_hi = np.searchsorted(ks, (cell + 1) * zmax, "left")
+        near = csum[hi] - csum[lo]
+        total = csum[g_hi] - csum[g_lo]
+        conflict[sel] += total - near
+        front = ks[np.minimum(g_lo, len(ks) - 1)] - cell * zmax  # smallest depth in the cell
+        nvis[sel] += z <= front + margin
+    k = P.vstar.sum(1)
+    keep = (k * P.score >= conflict) & (nvis >= need)
+    info["filter_visibility"] = int((~keep).sum())
+    P = P.take(keep)
+    if len(P) == 0:
+        return P, info
+    foot = footprint(cams, P.ref, np.linalg.norm(P.centre - cams.C[P.ref], axis=1), cfg)
+    tree = cKDTree(P.centre)
+    pairs = tree.query_pairs(3 * float(np.median(foot)), output_type="ndarray")
+    a, b = pairs[:, 0], pairs[:, 1]
+    dv = P.centre[b] - P.centre[a]
+    rho = 0.5 * (foot[a] + foot[b])
+    adj = (np.abs(np.einsum("ij,ij->i", dv, P.normal[a])) + np.abs(np.einsum("ij,ij->i", dv, P.normal[b]))) < 2 * rho
+    n_all = np.bincount(a, minlength=len(P)) + np.bincount(b, minlength=len(P))
+    n_adj = np.bincount(a[adj], minlength=len(P)) + np.bincount(b[adj], minlength=len(P))
+    keep = n_adj >= cfg.neighbour_share * n_all
+    info["filter_neighbourhood"] = int((~keep).sum())
+    graph = coo_matrix((np.ones(int(adj.sum())), (a[adj], b[adj])), shape=(len(P), len(P)))
+    ncomp, labels = connected_components(graph, directed=False)
+    sizes = np.bincount(labels, minlength=ncomp)
+    small = sizes[labels] < cfg.min_component
+    info["filter_components"] = int((small & keep).sum())
+    return P.take(keep & ~small), info
+
+
+def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray[np.int64]], cfg: DenseConfig,
+            *, progress_task: object | None = None) -> tuple[Patches, Stats]:
+    """Seeds, then ``rounds`` x (expansion waves + filters). Returns the patches and timings."""
+    stats = Stats()
+    cams = Cameras.of(views)
+    grid = Grid(views, cfg)
+    V = len(views)
+    two_view = cfg.two_view if cfg.two_view is not None else V <= 4
+    t0 = time.perf_counter()
+    c, n, r = seed_candidates(views, cams, points, cfg, grid)
+    stats.counts["seed_feature_candidates"] = len(r)
+    if cfg.use_sparse_points and len(points):
+        c2, n2, r2 = sparse_seed_candidates(cams, points, tracks)
+        c, n, r = np.concatenate([c, c2]), np.concatenate([n, n2]), np.concatenate([r, r2])
+        stats.counts["seed_sparse_candidates"] = len(r2)
+    t1 = time.perf_counter()
+    P = refine(views, cams, grid, c, n, r, cfg, tau=cfg.ncc_after, two_view=two_view, depth_test=False, stats=stats)
+    P = keep_best_per_cell(cams, grid, P)
+    grid.rebuild(cams, P)
+    stats.counts["seeds"] = len(P)
+    stats.seconds["seed_matching"] = t1 - t0
+    stats.seconds["seed_optimisation"] = time.perf_counter() - t1
+    logger.info("dense: %d seeds from %d candidates in %.2f s", len(P), len(r), time.perf_counter() - t0)
+    for rnd in range(cfg.rounds):
+        tr = time.perf_counter()
+        tau = cfg.ncc_after - cfg.ncc_relax_per_round * rnd
+        frontier = P
+        waves, added = 0, 0
+        opt0 = stats.optimised
+        while len(frontier) and waves < cfg.max_waves and len(P) < cfg.max_patches:
+            c, n, r = expand_candidates(cams, grid, frontier, cfg)
+            if len(r) == 0:
+                break
+            new = refine(views, cams, grid, c, n, r, cfg, tau=tau, two_view=two_view, depth_test=True, stats=stats)
+            new = keep_best_per_cell(cams, grid, new)
+            grid.add(cams, new)
+            P = P.concat(new)
+            frontier = new
+            added += len(new)
+            waves += 1
+        te = time.perf_counter()
+        P, info = filter_patches(cams, grid, P, cfg, two_view=two_view)
+        grid.rebuild(cams, P)
+        tf = time.perf_counter()
+        stats.rounds.append({"round": rnd + 1, "waves": waves, "added": added, "candidates_optimised": stats.optimised - opt0,
+                             "patches": len(P), "expand_seconds": round(te - tr, 3), "filter_seconds": round(tf - te, 3), **info})
+        logger.info("dense round %d: %d waves, +%d patches, %d after filters, %.2f s", rnd + 1, waves, added, len(P), tf - tr)
+        if progress_task is not None:
+            progress_task.advance(1)  # type: ignore[attr-defined]
+    return P, stats
+
+
+def _features(view: View, cfg: DenseConfig) -> NDArray[np.float64]:
+    """Harris corners and DoG blobs of a view, COLMAP pixel coordinates (N, 2), inside its mask."""
+    grey = view.pyramid[0].astype(np.uint8)
+    mask = None if view.mask is None else view.mask.astype(np.uint8) * 255
+    pts = []
+    if cfg.harris_features > 0:
+        h = cv2.goodFeaturesToTrack(grey, cfg.harris_features, 0.001, 3, mask=mask, useHarrisDetector=True, k=0.04)
+        if h is not None:
+            pts.append(h.reshape(-1, 2).astype(np.float64))
+    if cfg.dog_features > 0:
+        kps = cv2.SIFT_create(nfeatures=cfg.dog_features, contrastThreshold=0.02).detect(grey, mask)
+        if kps:
+            pts.append(np.array([k.pt for k in kps], np.float64))
+    if not pts:
+        return np.zeros((0, 2))
+    return np.concatenate(pts) + 0.5
+
+
+def _depth_ranges(cams: Cameras, points: NDArray[np.float64], V: int) -> list[tuple[float, float]]:
+    """Seed depth range per view: the sparse points' 1-99% depths widened, else around where the optical axes meet."""
+    # Least-squares meeting point of the optical axes: sum (I - a a^T) (x - C) = 0.
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for j in range(V):
+        a = cams.R[j, 2]
+        M = np.eye(3) - np.outer(a, a)
+        A += M
+        b += M @ cams.C[j]
+    focus = np.linalg.lstsq(A, b, rcond=None)[0]
+    out = []
+    for j in range(V):
+        z = np.zeros(0)
+        if len(points) >= 10:
+            _, z = project(cams, j, points)
+            z = z[z > 0]
+        if len(z) >= 10:
+            lo, hi = np.quantile(z, [0.01, 0.99])
+            out.append((0.7 * lo, 1.4 * hi))
+        else:
+            _, zf = project(cams, j, focus[None])
+            out.append((0.5 * float(zf[0]), 2.0 * float(zf[0])) if zf[0] > 0 else (1e-6, np.inf))
+    return out
+
+
+def _fundamental(cams: Cameras, i: int, j: int) -> NDArray[np.float64]:
+    """F with x_j^T F x_i = 0 (pixel coordinates)."""
+    R = cams.R[j] @ cams.R[i].T
+    t = cams.t[j] - R @ cams.t[i]
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    return cams.Kinv[j].T @ tx @ R @ cams.Kinv[i]
+
+
+def _triangulate(P1: NDArray[np.float64], P2: NDArray[np.float64], x1: NDArray[np.float64], x2: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Linear (DLT) triangulation of N correspondences (Hartley & Zisserman 2004, Sec. 12.2) -> (N, 3)."""
+    A = np.stack([x1[:, 0, None] * P1[2] - P1[0], x1[:, 1, None] * P1[2] - P1[1],
+                  x2[:, 0, None] * P2[2] - P2[0], x2[:, 1, None] * P2[2] - P2[1]], axis=1)
+    _, _, vt = np.linalg.svd(A)
+    X = vt[:, -1]
+    return X[:, :3] / np.where(np.abs(X[:, 3:]) < 1e-12, 1e-12, X[:, 3:])

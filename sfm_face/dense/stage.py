@@ -1,0 +1,114 @@
+"""`sfm-face dense`: the sparse model to an oriented, coloured point cloud ``dense/points.ply``."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sfm_face.config import config_hash
+from sfm_face.dense.config import DenseConfig
+from sfm_face.dense.ply import write_points_ply
+from sfm_face.dense.pmvs import densify
+from sfm_face.dense.views import load_model, load_views
+from sfm_face.errors import ConfigError
+from sfm_face.progress import Progress
+from sfm_face.workspace import Workspace
+
+logger = logging.getLogger(__name__)
+
+STAGE = "dense"
+FORMAT = 1  # bumped when points.ply changes meaning
+
+
+def points_path(workspace: Workspace) -> Path:
+    """``dense/points.ply`` of the workspace."""
+    return workspace.root / "dense" / "points.ply"
+
+
+def _check(config: DenseConfig) -> None:
+    if config.patch_size < 3 or config.patch_size % 2 == 0:
+        raise ConfigError(f"patch_size={config.patch_size}: must be odd and >= 3; use 5, 7 or 9")
+    if config.level < 0 or config.level > 4:
+        raise ConfigError(f"level={config.level}: must be in 0..4; use 0 (full size) or 1 (half)")
+    if config.min_images < 2:
+        raise ConfigError(f"min_images={config.min_images}: must be >= 2; use 3 (PMVS2) or 2 with two_view")
+    if config.cell_size < 1 or config.rounds < 1 or config.optimise_iterations < 1:
+        raise ConfigError("cell_size, rounds and optimise_iterations must be >= 1; use the defaults 2, 3 and 5")
+
+
+def _fingerprint(workspace: Workspace) -> list[object]:
+    """Sizes and modification times of the sparse model and of the masks, for the resume hash."""
+    model = workspace.sparse_model_dir(0)
+    out: list[object] = [[f, (model / f).stat().st_size, (model / f).stat().st_mtime_ns] for f in ("cameras.bin", "images.bin", "points3D.bin")]
+    if workspace.masks_dir.is_dir():
+        out += sorted([str(p.relative_to(workspace.masks_dir)), p.stat().st_mtime_ns] for p in workspace.masks_dir.rglob("*.png"))
+    return out
+
+
+def run(workspace: Workspace, config: DenseConfig, *, overwrite: bool = False, progress: Progress | None = None) -> Path:
+    """Densify ``sparse/0`` into ``dense/points.ply`` (Furukawa & Ponce, PAMI 2010).
+
+    Images are undistorted to pinhole first; patches are seeded from Harris/DoG features matched
+    along epipolar lines and from the sparse points, then grown in ``config.rounds`` rounds of
+    expansion and filtering (see docs/dense.md). Resumable: skipped when the recorded config
+    hash, model fingerprint and format match and the PLY exists.
+
+    Returns:
+        The PLY path (binary; x y z nx ny nz red green blue confidence num_images).
+    Raises:
+        InputError: no workspace, no sparse model, missing images.
+        ReconstructionError: fewer than 2 registered images.
+    """
+    progress = progress or Progress()
+    _check(config)
+    rec = load_model(workspace)
+    out = points_path(workspace)
+    digest = config_hash(config, _fingerprint(workspace), FORMAT)
+    if not overwrite and workspace.stage_is_current(STAGE, digest, [out]):
+        logger.info("dense: %s is current, skipped", out)
+        return out
+    t0 = time.perf_counter()
+    views, index = load_views(workspace, rec, levels=config.level + 3)
+    t1 = time.perf_counter()
+    ids = [pid for pid in rec.points3D]  # type: ignore[attr-defined]
+    points = np.array([rec.points3D[p].xyz for p in ids], np.float64).reshape(-1, 3)  # type: ignore[attr-defined]
+    tracks = [np.array([index[e.image_id] for e in rec.points3D[p].track.elements if e.image_id in index], np.int64) for p in ids]  # type: ignore[attr-defined]
+    with progress.task("dense: expand + filter rounds", total=config.rounds) as task:
+        P, stats = densify(views, points, tracks, config, progress_task=task)
+    t2 = time.perf_counter()
+    logger.debug("dense: densified in %.2f s", t2 - t1)
+    colours = np.zeros((len(P), 3), np.uint8)
+    for j in np.unique(P.ref):
+        sel = np.nonzero(P.ref == j)[0]
+        v = views[int(j)]
+        x = P.centre[sel] @ v.R.T + v.t
+        uv = x[:, :2] / x[:, 2:3] @ v.K[:2, :2].T + v.K[:2, 2]
+        col = np.clip(np.floor(uv[:, 0]).astype(int), 0, v.width - 1)
+        row = np.clip(np.floor(uv[:, 1]).astype(int), 0, v.height - 1)
+        colours[sel] = v.rgb[row, col]
+    if len(P) == 0:
+        logger.warning("dense: no photo-consistent patch found (textureless or black images?); wrote an empty %s", out)
+    write_points_ply(out, P.centre, P.normal, colours, P.score, P.vstar.sum(1))
+    t3 = time.perf_counter()
+    figures = {
+        "seconds": round(t3 - t0, 3),
+        "seconds_undistort": round(t1 - t0, 3),
+        **{f"seconds_{k}": round(v, 3) for k, v in stats.seconds.items()},
+        "seconds_rounds": [r["expand_seconds"] + r["filter_seconds"] for r in stats.rounds],
+        "rounds": stats.rounds,
+        "images": len(views),
+        "points": len(P),
+        "two_view_points": int((P.vstar.sum(1) == 2).sum()),
+        "mean_confidence": float(P.score.mean()) if len(P) else 0.0,
+        "share_confidence_above_0.7": float((P.score > 0.7).mean()) if len(P) else 0.0,
+        "candidates_optimised": stats.optimised,
+        "patches_per_second": round(stats.optimised / max(stats.optimise_seconds, 1e-9), 1),
+        **stats.counts,
+    }
+    workspace.update_report(STAGE, figures)
+    workspace.mark_stage_done(STAGE, digest, {"outputs": [str(out)]})
+    logger.info("dense: %d points in %.1f s -> %s", len(P), t3 - t0, out)
+    return out

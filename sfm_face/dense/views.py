@@ -1,0 +1,176 @@
+"""Registered images of a sparse model, undistorted to pinhole, with grey pyramids and masks.
+
+Pixel convention (COLMAP): the centre of the top-left pixel is (0.5, 0.5); a point at COLMAP
+coordinate u is sampled at array index u - 0.5. At pyramid level L (each level halves the
+image with ``cv2.pyrDown``) the same point has coordinate u / 2^L.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from sfm_face.errors import InputError, ReconstructionError
+from sfm_face.workspace import Workspace
+
+logger = logging.getLogger(__name__)
+
+_PINHOLE = {"PINHOLE", "SIMPLE_PINHOLE"}
+
+
+@dataclass(frozen=True, kw_only=True)
+class View:
+    """One registered image in the pinhole frame.
+
+    Attributes:
+        name: image name in the workspace.
+        K: (3, 3) pinhole intrinsics, COLMAP pixel convention.
+        R: (3, 3) rotation cam_from_world.
+        t: (3,) translation cam_from_world.
+        pyramid: grey images (H_L, W_L) float32 in [0, 255], level 0 first.
+        rgb: (H, W, 3) uint8 colour image (undistorted).
+        mask: (H, W) bool subject mask, or None.
+    """
+
+    name: str
+    K: NDArray[np.float64]
+    R: NDArray[np.float64]
+    t: NDArray[np.float64]
+    pyramid: list[NDArray[np.float32]]
+    rgb: NDArray[np.uint8]
+    mask: NDArray[np.bool_] | None
+
+    @property
+    def width(self) -> int:
+        return int(self.rgb.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.rgb.shape[0])
+
+    @property
+    def center(self) -> NDArray[np.float64]:
+        """(3,) camera centre in the world frame, C = -R^T t."""
+        return -self.R.T @ self.t
+
+    @property
+    def axis(self) -> NDArray[np.float64]:
+        """(3,) optical axis in the world frame."""
+        return self.R[2]
+
+    @property
+    def P(self) -> NDArray[np.float64]:
+        """(3, 4) projection matrix K [R | t]."""
+        return self.K @ np.hstack([self.R, self.t[:, None]])
+
+
+def pinhole_maps(camera: object) -> tuple[NDArray[np.float64], NDArray[np.float32], NDArray[np.float32]] | None:
+    """Undistortion maps from a COLMAP camera with distortion to a pinhole with the same f, c and size.
+
+    Args:
+        camera: a pycolmap.Camera.
+    Returns:
+        (K (3, 3), map_x (H, W) float32, map_y (H, W) float32) for ``cv2.remap`` (array-index
+        convention), or None when the model has no distortion.
+    """
+    model = camera.model.name  # type: ignore[attr-defined]
+    K = np.array(camera.calibration_matrix(), np.float64)  # type: ignore[attr-defined]
+    if model in _PINHOLE:
+        return None
+    w, h = int(camera.width), int(camera.height)  # type: ignore[attr-defined]
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    x = (u - K[0, 2]) / K[0, 0]
+    y = (v - K[1, 2]) / K[1, 1]
+    rays = np.stack([x.ravel(), y.ravel(), np.ones(x.size)], axis=1)
+    uv = np.asarray(camera.img_from_cam(rays, False), np.float64)  # type: ignore[attr-defined]
+    mx = (uv[:, 0] - 0.5).reshape(h, w).astype(np.float32)
+    my = (uv[:, 1] - 0.5).reshape(h, w).astype(np.float32)
+    return K, mx, my
+
+
+def load_model(workspace: Workspace) -> object:
+    """Read ``sparse/0`` of the workspace as a pycolmap.Reconstruction.
+
+    Raises:
+        InputError: the workspace or the model is missing or unreadable.
+        ReconstructionError: fewer than 2 registered images.
+    """
+    import pycolmap
+
+    workspace.require()
+    model_dir = workspace.sparse_model_dir(0)
+    if not all((model_dir / f).exists() for f in ("cameras.bin", "images.bin", "points3D.bin")):
+        raise InputError(f"{model_dir}: no sparse model; run `sfm-face sparse IMAGES -o {workspace.root}` first")
+    try:
+        rec = pycolmap.Reconstruction(str(model_dir))
+    except Exception as exc:  # noqa: BLE001 - pycolmap raises plain RuntimeErrors
+        raise InputError(f"{model_dir}: unreadable sparse model ({exc}); rerun `sfm-face sparse --overwrite`") from None
+    registered = sum(1 for im in rec.images.values() if im.has_pose)
+    if registered < 2:
+        raise ReconstructionError(
+            f"{model_dir}: {registered} registered image(s), dense needs at least 2; add overlapping photos and rerun sparse"
+        )
+    return rec
+
+
+def load_views(workspace: Workspace, rec: object, *, levels: int) -> tuple[list[View], dict[int, int]]:
+    """Undistort every registered image of ``rec`` to pinhole and build its grey pyramid.
+
+    Args:
+        workspace: the workspace (images in ``images/``, optional masks in ``masks/``).
+        rec: pycolmap.Reconstruction.
+        levels: pyramid levels to build (>= 1).
+    Returns:
+        The views (sorted by name) and a map image_id -> view index.
+    Raises:
+        InputError: an image file is missing or unreadable.
+    """
+    images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)  # type: ignore[attr-defined]
+    maps_cache: dict[int, tuple[NDArray[np.float64], NDArray[np.float32], NDArray[np.float32]] | None] = {}
+    views: list[View] = []
+    index: dict[int, int] = {}
+    for im in images:
+        path = workspace.images_dir / im.name
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.exists() else None
+        if bgr is None:
+            raise InputError(f"{path}: image of the sparse model missing or unreadable; restore it or rerun sparse")
+        cam = im.camera
+        if (bgr.shape[1], bgr.shape[0]) != (cam.width, cam.height):
+            raise InputError(
+                f"{path}: {bgr.shape[1]}x{bgr.shape[0]} but the model says {cam.width}x{cam.height}; rerun sparse"
+            )
+        if im.camera_id not in maps_cache:
+            maps_cache[im.camera_id] = pinhole_maps(cam)
+        maps = maps_cache[im.camera_id]
+        mask = _read_mask(workspace.mask_path(im.name), bgr.shape[:2])
+        if maps is None:
+            K = np.array(cam.calibration_matrix(), np.float64)
+        else:
+            K, mx, my = maps
+            bgr = cv2.remap(bgr, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            if mask is not None:
+                mask = cv2.remap(mask.astype(np.uint8), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) > 0
+        grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
+        pyr = [grey]
+        for _ in range(levels - 1):
+            pyr.append(cv2.pyrDown(pyr[-1]))
+        m = np.array(im.cam_from_world().matrix(), np.float64)
+        index[im.image_id] = len(views)
+        views.append(View(name=im.name, K=K, R=m[:, :3], t=m[:, 3], pyramid=pyr, rgb=bgr[:, :, ::-1].copy(), mask=mask))
+    return views, index
+
+
+def _read_mask(path: Path, shape: tuple[int, ...]) -> NDArray[np.bool_] | None:
+    if not path.exists():
+        return None
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise InputError(f"{path}: unreadable mask; replace it with an 8-bit PNG or delete it")
+    if m.shape != shape[:2]:
+        raise InputError(f"{path}: mask is {m.shape[1]}x{m.shape[0]}, image is {shape[1]}x{shape[0]}; resize the mask")
+    return m > 0

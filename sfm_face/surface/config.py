@@ -1,0 +1,47 @@
+"""Options of `sfm-face mesh` (screened Poisson surface, trimming, simplification)."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+
+class PoissonBackend(enum.StrEnum):
+    """Which implementation of screened Poisson reconstruction (Kazhdan & Hoppe 2013) runs."""
+
+    OPEN3D = "open3d"  # Open3D's create_from_point_cloud_poisson (PoissonRecon v12 inside); gives densities
+    PYMESHLAB = "pymeshlab"  # MeshLab's generate_surface_reconstruction_screened_poisson (same code, other build)
+
+
+class CloudSource(enum.StrEnum):
+    """Which point cloud of the workspace is meshed."""
+
+    AUTO = "auto"  # dense/points.ply when present, else the sparse model's points
+    DENSE = "dense"  # dense/points.ply (error when missing)
+    SPARSE = "sparse"  # sparse/0 points3D with normals estimated and oriented towards their cameras
+
+
+@dataclass(frozen=True, kw_only=True)
+class MeshConfig:
+    """Everything `sfm-face mesh` does (see docs/surface.md)."""
+
+    source: CloudSource = CloudSource.AUTO  # input cloud choice (issue 9: dense when present, else sparse)
+    backend: PoissonBackend = PoissonBackend.OPEN3D  # Poisson implementation
+    octree_depth: int = 10  # max octree depth D; seed 002: 5 outline, 7 shape, 10-12 shape and detail, 10 chosen
+    point_weight: float = 4.0  # screening weight alpha (Kazhdan & Hoppe 2013 use 4; PoissonRecon's default)
+    scale: float = 1.1  # octree cube / cloud bounding cube (PoissonRecon's default 1.1)
+    linear_fit: bool = False  # place iso-vertices by linear interpolation (PoissonRecon --linearFit; off by default)
+    normal_neighbours: int = 20  # k of the k-NN normal estimation when the cloud has none (PCA, Hoppe et al. 1992)
+    subject_radius_rel: float = 0.6  # keep points within this fraction of the median camera distance of the point the
+    # optical axes converge on (phones aim at the subject; the backdrop lies further than 1.5 distances, demo rig)
+    crop_quantile: float = 0.01  # robust bounds of the subject cloud: per-axis quantiles [q, 1 - q]
+    crop_margin_rel: float = 0.05  # the robust box grown by this fraction of its diagonal on every side
+    density_quantile: float = 0.02  # trim vertices whose Poisson density is below this quantile (unsupported surface)
+    max_distance_rel: float = 0.02  # trim vertices further than this fraction of the cloud diagonal from any input
+    # point (issue 9: no spurious surface beyond 2% of the diagonal)
+    max_distance_spacings: float = 6.0  # ... or further than this many median point spacings, whichever is larger
+    keep_component_ratio: float = 0.1  # keep connected components with at least this share of the largest's triangles
+    target_faces: int = 0  # quadric edge collapse to this many triangles (Garland & Heckbert 1997); 0 = keep all;
+    # seed 001 animates faces at ~1700 polygons
+    min_points: int = 50  # fewer input points (after cropping) is an error: Poisson needs a sampled surface
+    threads: int = -1  # Poisson threads (-1: all cores)

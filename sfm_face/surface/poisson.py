@@ -1,0 +1,307 @@
+"""Screened Poisson surface reconstruction, trimming and simplification, on arrays.
+
+Poisson reconstruction (Kazhdan, Bolitho & Hoppe 2006) solves for an indicator function whose
+gradient matches the oriented normals; the screened variant (Kazhdan & Hoppe 2013) adds a term
+``alpha * sum_p chi(p)^2`` pulling the iso-surface through the samples. Where no samples lie the
+solver still closes the surface ("hallucinated" lids); those parts are removed by the sample
+density of each output vertex and by their distance to the input points.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sfm_face.errors import ConfigError, InputError, ReconstructionError
+from sfm_face.surface.config import MeshConfig, PoissonBackend
+from sfm_face.workspace import atomic_path
+
+logger = logging.getLogger(__name__)
+
+MIN_DEPTH, MAX_DEPTH = 1, 16  # PoissonRecon's octree depths; > 16 overflows its node keys
+
+
+@dataclass(frozen=True, kw_only=True)
+class Mesh:
+    """A triangle mesh in the world frame of the reconstruction."""
+
+    vertices: NDArray[np.float64]  # (V, 3)
+    triangles: NDArray[np.int64]  # (F, 3) vertex indices, counter-clockwise seen from outside
+    colours: NDArray[np.float64] | None = None  # (V, 3) RGB in [0, 1], or None
+    densities: NDArray[np.float64] | None = None  # (V,) Poisson sample density (octree depth of support), or None
+
+    @property
+    def diagonal(self) -> float:
+        """Length of the bounding-box diagonal (0 for an empty mesh)."""
+        if len(self.vertices) == 0:
+            return 0.0
+        return float(np.linalg.norm(self.vertices.max(0) - self.vertices.min(0)))
+
+
+def check_depth(depth: int) -> None:
+    """ConfigError unless ``depth`` is in 1..16."""
+    if not MIN_DEPTH <= depth <= MAX_DEPTH:
+        raise ConfigError(f"--octree-depth {depth}: must be in {MIN_DEPTH}..{MAX_DEPTH}; use 10 (seed 002), 7 for a quick shape")
+
+
+def check_cloud(points: NDArray[np.float64], normals: NDArray[np.float64] | None, *, min_points: int, where: str = "cloud") -> None:
+    """Shape and content checks of an oriented cloud before Poisson.
+
+    Raises:
+        InputError: wrong shapes, fewer than ``min_points`` points, missing or zero normals.
+    """
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f"{where}: points must be (N, 3), got {points.shape}")
+    if len(points) < min_points:
+        raise InputError(
+            f"{where}: {len(points)} points, Poisson needs at least {min_points}; densify first (`sfm-face dense`) or add photos"
+        )
+    if normals is None or normals.shape != points.shape:
+        raise InputError(f"{where}: normals must be (N, 3) like the points, got {None if normals is None else normals.shape}; estimate normals first")
+    if not np.all(np.isfinite(points)) or not np.all(np.isfinite(normals)):
+        raise InputError(f"{where}: non-finite points or normals; clean the cloud")
+    if np.mean(np.linalg.norm(normals, axis=1) > 0.5) < 0.5:
+        raise InputError(f"{where}: most normals are zero; estimate oriented normals before meshing")
+
+
+def poisson(
+    points: NDArray[np.float64],
+    normals: NDArray[np.float64],
+    colours: NDArray[np.float64] | None = None,
+    *,
+    depth: int = 10,
+    backend: PoissonBackend = PoissonBackend.OPEN3D,
+    point_weight: float = 4.0,
+    scale: float = 1.1,
+    linear_fit: bool = False,
+    threads: int = -1,
+    min_points: int = 50,
+) -> Mesh:
+    """Screened Poisson surface of an oriented cloud (Kazhdan & Hoppe 2013).
+
+    Args:
+        points: (N, 3) samples.
+        normals: (N, 3) outward normals (unit or not; their length weighs the sample in Open3D).
+        colours: (N, 3) RGB in [0, 1], interpolated onto the vertices, or None.
+        depth: maximum octree depth, 1..16 (resolution 2^depth across the bounding cube).
+        backend: Open3D or pymeshlab.
+        point_weight: screening weight alpha (pymeshlab only; Open3D uses PoissonRecon's 4).
+        scale: bounding cube / cloud bounds.
+        linear_fit: linear iso-vertex placement.
+        threads: worker threads (-1 all).
+        min_points: smallest accepted cloud.
+    Returns:
+        The closed (untrimmed) mesh with per-vertex densities (Open3D) or None (pymeshlab).
+    Raises:
+        ConfigError: depth outside 1..16.
+        InputError: see :func:`check_cloud`.
+        ReconstructionError: the solver returned no triangles.
+    """
+    check_depth(depth)
+    check_cloud(points, normals, min_points=min_points)
+    n = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    if backend == PoissonBackend.OPEN3D:
+        mesh = _poisson_open3d(points, n, colours, depth=depth, scale=scale, linear_fit=linear_fit, threads=threads)
+    else:
+        mesh = _poisson_pymeshlab(points, n, colours, depth=depth, scale=scale, point_weight=point_weight, threads=threads)
+    if len(mesh.triangles) == 0:
+        raise ReconstructionError(f"Poisson at depth {depth} returned no surface from {len(points)} points; check the normals' orientation")
+    return mesh
+
+
+def _poisson_open3d(points: NDArray[np.float64], normals: NDArray[np.float64], colours: NDArray[np.float64] | None, *,
+                    depth: int, scale: float, linear_fit: bool, threads: int) -> Mesh:
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd.normals = o3d.utility.Vector3dVector(normals)
+    if colours is not None:
+        pcd.colors = o3d.utility.Vector3dVector(np.clip(colours, 0.0, 1.0))
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+            pcd, depth=depth, width=0, scale=scale, linear_fit=linear_fit, n_threads=threads
+        )
+    col = np.asarray(mesh.vertex_colors, np.float64) if colours is not None and mesh.has_vertex_colors() else None
+    return Mesh(vertices=np.asarray(mesh.vertices, np.float64).copy(), triangles=np.asarray(mesh.triangles, np.int64).copy(),
+                colours=None if col is None else col.copy(), densities=np.asarray(dens, np.float64).copy())
+
+
+def _poisson_pymeshlab(points: NDArray[np.float64], normals: NDArray[np.float64], colours: NDArray[np.float64] | None, *,
+                       depth: int, scale: float, point_weight: float, threads: int) -> Mesh:
+    import os
+
+    import pymeshlab
+
+    kw = {}
+    if colours is not None:
+        kw["v_color_matrix"] = np.hstack([np.clip(colours, 0, 1), np.ones((len(colours), 1))])
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=points, v_normals_matrix=normals, **kw))
+    ms.generate_surface_reconstruction_screened_poisson(
+        depth=depth, scale=scale, pointweight=point_weight, preclean=False,
+        threads=os.cpu_count() if threads < 1 else threads,
+    )
+    m = ms.current_mesh()
+    col = m.vertex_color_matrix()[:, :3].astype(np.float64) if colours is not None else None
+    return Mesh(vertices=m.vertex_matrix().astype(np.float64), triangles=m.face_matrix().astype(np.int64), colours=col, densities=None)
+
+
+def remove_vertices(mesh: Mesh, drop: NDArray[np.bool_]) -> Mesh:
+    """The mesh without the vertices flagged in ``drop`` (V,) and every triangle touching them."""
+    keep_tri = ~np.any(drop[mesh.triangles], axis=1)
+    return compact(mesh, keep_tri)
+
+
+def compact(mesh: Mesh, keep_tri: NDArray[np.bool_]) -> Mesh:
+    """The mesh with only the triangles in ``keep_tri`` (F,) and their vertices, re-indexed."""
+    tri = mesh.triangles[keep_tri]
+    used = np.zeros(len(mesh.vertices), bool)
+    used[tri.ravel()] = True
+    new_index = np.cumsum(used) - 1
+    return Mesh(
+        vertices=mesh.vertices[used], triangles=new_index[tri],
+        colours=None if mesh.colours is None else mesh.colours[used],
+        densities=None if mesh.densities is None else mesh.densities[used],
+    )
+
+
+def largest_components(mesh: Mesh, keep_ratio: float) -> Mesh:
+    """Keep connected components (sharing edges) with >= ``keep_ratio`` x the largest's triangle count."""
+    import open3d as o3d
+
+    if len(mesh.triangles) == 0:
+        return mesh
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.triangles.astype(np.int32)))
+    labels, counts, _ = m.cluster_connected_triangles()
+    labels = np.asarray(labels)
+    counts = np.asarray(counts)
+    big = counts >= keep_ratio * counts.max()
+    return compact(mesh, big[labels])
+
+
+def trim(
+    mesh: Mesh,
+    points: NDArray[np.float64],
+    *,
+    density_quantile: float,
+    max_distance: float,
+    box: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
+    keep_component_ratio: float,
+) -> tuple[Mesh, dict[str, int]]:
+    """Remove unsupported surface: low density, far from the samples, outside the box; keep big components.
+
+    Args:
+        mesh: Poisson output (with densities from Open3D, else the density test is skipped).
+        points: (N, 3) the input samples.
+        density_quantile: vertices below this quantile of the densities go (0 keeps all).
+        max_distance: vertices further than this from every input point go (<= 0 keeps all).
+        box: (lo, hi) crop box, or None.
+        keep_component_ratio: see :func:`largest_components`.
+    Returns:
+        The trimmed mesh and the number of vertices each test removed.
+    """
+    from scipy.spatial import cKDTree
+
+    v = mesh.vertices
+    drop_density = np.zeros(len(v), bool)
+    if mesh.densities is not None and density_quantile > 0:
+        drop_density = mesh.densities < np.quantile(mesh.densities, density_quantile)
+    drop_far = np.zeros(len(v), bool)
+    if max_distance > 0:
+        d, _ = cKDTree(points).query(v, k=1, distance_upper_bound=max_distance, workers=-1)
+        drop_far = ~np.isfinite(d)
+    drop_box = np.zeros(len(v), bool)
+    if box is not None:
+        drop_box = ~np.all((v >= box[0]) & (v <= box[1]), axis=1)
+    counts = {"trimmed_density": int(drop_density.sum()), "trimmed_distance": int((drop_far & ~drop_density).sum()),
+              "trimmed_box": int((drop_box & ~drop_far & ~drop_density).sum())}
+    out = remove_vertices(mesh, drop_density | drop_far | drop_box)
+    n_before = len(out.triangles)
+    out = largest_components(out, keep_component_ratio)
+    counts["trimmed_component_triangles"] = n_before - len(out.triangles)
+    if len(out.triangles) == 0:
+        raise ReconstructionError("trimming removed the whole surface; lower density_quantile or raise max_distance_rel")
+    return out, counts
+
+
+def simplify(mesh: Mesh, target_faces: int) -> Mesh:
+    """Quadric edge collapse (Garland & Heckbert 1997, pymeshlab) to ``target_faces``, boundaries preserved."""
+    import pymeshlab
+
+    if target_faces <= 0 or len(mesh.triangles) <= target_faces:
+        return mesh
+    kw = {}
+    if mesh.colours is not None:
+        kw["v_color_matrix"] = np.hstack([mesh.colours, np.ones((len(mesh.colours), 1))])
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=mesh.vertices, face_matrix=mesh.triangles.astype(np.int32), **kw))
+    ms.meshing_decimation_quadric_edge_collapse(
+        targetfacenum=int(target_faces), preserveboundary=True, boundaryweight=2.0, preservenormal=True,
+        optimalplacement=True, planarquadric=True, autoclean=True,
+    )
+    m = ms.current_mesh()
+    col = m.vertex_color_matrix()[:, :3].astype(np.float64) if mesh.colours is not None else None
+    return Mesh(vertices=m.vertex_matrix().astype(np.float64), triangles=m.face_matrix().astype(np.int64), colours=col)
+
+
+def mesh_from_cloud(points: NDArray[np.float64], normals: NDArray[np.float64], colours: NDArray[np.float64] | None,
+                    config: MeshConfig, *, box: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None) -> tuple[Mesh, dict[str, int]]:
+    """Poisson + trimming + optional simplification of an oriented cloud (the library form of `sfm-face mesh`).
+
+    Args:
+        points: (N, 3).
+        normals: (N, 3) outward.
+        colours: (N, 3) in [0, 1] or None.
+        config: options.
+        box: the subject's crop box, or None.
+    Returns:
+        The mesh and the trimming counts.
+    """
+    from scipy.spatial import cKDTree
+
+    raw = poisson(points, normals, colours, depth=config.octree_depth, backend=config.backend, point_weight=config.point_weight,
+                  scale=config.scale, linear_fit=config.linear_fit, threads=config.threads, min_points=config.min_points)
+    diag = float(np.linalg.norm(points.max(0) - points.min(0)))
+    k = min(2, len(points) - 1)
+    spacing = float(np.median(cKDTree(points).query(points, k=k + 1)[0][:, -1]))
+    max_d = max(config.max_distance_rel * diag, config.max_distance_spacings * spacing)
+    mesh, counts = trim(raw, points, density_quantile=config.density_quantile, max_distance=max_d, box=box,
+                        keep_component_ratio=config.keep_component_ratio)
+    counts = {"poisson_vertices": len(raw.vertices), "poisson_triangles": len(raw.triangles), **counts}
+    mesh = simplify(mesh, config.target_faces)
+    return mesh, counts
+
+
+def write_mesh_ply(path: Path, mesh: Mesh) -> Path:
+    """Write ``mesh`` atomically as binary PLY (vertex colours when present)."""
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.triangles.astype(np.int32)))
+    if mesh.colours is not None:
+        m.vertex_colors = o3d.utility.Vector3dVector(np.clip(mesh.colours, 0, 1))
+    m.compute_vertex_normals()
+    with atomic_path(path, suffix=".ply") as tmp:
+        if not o3d.io.write_triangle_mesh(str(tmp), m, write_ascii=False, compressed=False, print_progress=False):
+            raise InputError(f"{path}: cannot write the mesh; check that the folder is writable")
+    return path
+
+
+def read_mesh_ply(path: Path) -> Mesh:
+    """Read a triangle mesh (PLY/OBJ) into a :class:`Mesh`.
+
+    Raises:
+        InputError: missing, unreadable or without triangles.
+    """
+    import open3d as o3d
+
+    if not Path(path).exists():
+        raise InputError(f"{path}: no such mesh; run `sfm-face mesh WS` first")
+    m = o3d.io.read_triangle_mesh(str(path))
+    if len(m.triangles) == 0:
+        raise InputError(f"{path}: the mesh has no triangles; rerun `sfm-face mesh`")
+    col = np.asarray(m.vertex_colors, np.float64).copy() if m.has_vertex_colors() else None
+    return Mesh(vertices=np.asarray(m.vertices, np.float64).copy(), triangles=np.asarray(m.triangles, np.int64).copy(), colours=col)

@@ -1,0 +1,109 @@
+"""`sfm-face mesh WS`: the workspace's oriented cloud to ``WS/mesh/poisson_d{D}.ply``."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+
+from sfm_face.config import config_hash
+from sfm_face.progress import Progress
+from sfm_face.surface.cloud import crop, dense_path, load_cloud, load_reconstruction, subject_box
+from sfm_face.surface.config import MeshConfig
+from sfm_face.surface.poisson import check_depth, mesh_from_cloud, write_mesh_ply
+from sfm_face.workspace import Workspace
+
+logger = logging.getLogger(__name__)
+
+STAGE = "mesh"
+FORMAT = 1  # bumped when the mesh file changes meaning
+
+
+def mesh_path(workspace: Workspace, depth: int) -> Path:
+    """``WS/mesh/poisson_d{depth}.ply``."""
+    return workspace.root / "mesh" / f"poisson_d{depth}.ply"
+
+
+def _fingerprint(workspace: Workspace) -> list[object]:
+    out: list[object] = []
+    for p in [dense_path(workspace)] + [workspace.sparse_model_dir(0) / f for f in ("cameras.bin", "images.bin", "points3D.bin")]:
+        if p.exists():
+            st = p.stat()
+            out.append([p.name, st.st_size, st.st_mtime_ns])
+    return out
+
+
+def run(workspace: Workspace, config: MeshConfig, *, overwrite: bool = False, progress: Progress | None = None) -> Path:
+    """Mesh the workspace's cloud by screened Poisson (Kazhdan et al. 2006; Kazhdan & Hoppe 2013).
+
+    Input: ``dense/points.ply`` when present (``config.source`` auto), else the points of
+    ``sparse/0`` with PCA normals oriented towards their cameras. The cloud is cropped to the
+    subject's robust bounds, meshed at ``config.octree_depth``, trimmed (density quantile,
+    distance to the samples, crop box, small components) and optionally simplified. Resumable:
+    skipped when the recorded config hash, input fingerprint and format match.
+
+    Returns:
+        ``WS/mesh/poisson_d{D}.ply`` (binary PLY with vertex colours).
+    Raises:
+        ConfigError: depth outside 1..16.
+        InputError: no workspace / cloud, a cloud without normals, too few points.
+        ReconstructionError: Poisson or trimming left no surface.
+    """
+    progress = progress or Progress()
+    check_depth(config.octree_depth)
+    workspace.require()
+    out = mesh_path(workspace, config.octree_depth)
+    digest = config_hash(config, _fingerprint(workspace), FORMAT)
+    if not overwrite and workspace.stage_is_current(STAGE, digest, [out]):
+        logger.info("mesh: %s is current, skipped", out)
+        return out
+    t0 = time.perf_counter()
+    with progress.task("mesh: screened Poisson", total=3) as task:
+        has_sparse = (workspace.sparse_model_dir(0) / "images.bin").exists()
+        rec = load_reconstruction(workspace) if has_sparse else None
+        cloud, cams = load_cloud(workspace, config, rec)
+        box = subject_box(cloud.points, cams, config)
+        sub = crop(cloud, *box)
+        task.advance()
+        t1 = time.perf_counter()
+        mesh, counts = mesh_from_cloud(sub.points, sub.normals, sub.colours, config, box=box)
+        t2 = time.perf_counter()
+        task.advance()
+        write_mesh_ply(out, mesh)
+        task.advance()
+    figures = {
+        "seconds": round(time.perf_counter() - t0, 3),
+        "seconds_poisson_and_trim": round(t2 - t1, 3),
+        "source": cloud.source,
+        "input_points": len(cloud.points),
+        "points_in_subject_box": len(sub.points),
+        "subject_box": [box[0].tolist(), box[1].tolist()],
+        "octree_depth": config.octree_depth,
+        "backend": str(config.backend),
+        **counts,
+        "vertices": len(mesh.vertices),
+        "triangles": len(mesh.triangles),
+        "diagonal": mesh.diagonal,
+        "output": str(out),
+    }
+    if cloud.source == "sparse":
+        logger.warning("mesh: meshed %d sparse points (no dense/points.ply); expect a coarse surface, run `sfm-face dense` first",
+                       len(sub.points))
+    workspace.update_report(STAGE, figures)
+    workspace.mark_stage_done(STAGE, digest, {"outputs": [str(out)]})
+    logger.info("mesh: %d triangles in %.1f s -> %s", len(mesh.triangles), figures["seconds"], out)
+    return out
+
+
+def latest_mesh(workspace: Workspace) -> Path | None:
+    """The mesh the last `sfm-face mesh` run wrote (manifest), else the newest ``mesh/*.ply``, else None."""
+    manifest = workspace.read_json(workspace.manifest_path(STAGE)) or {}
+    for p in manifest.get("outputs", []):
+        if Path(p).exists():
+            return Path(p)
+    meshes = sorted((workspace.root / "mesh").glob("poisson_d*.ply"), key=lambda p: p.stat().st_mtime) if (workspace.root / "mesh").is_dir() else []
+    return meshes[-1] if meshes else None
+
+
+__all__ = ["STAGE", "latest_mesh", "mesh_path", "run"]

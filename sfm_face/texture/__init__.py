@@ -1,0 +1,11 @@
+"""Texturing: visibility by ray casting, cosine/resolution view weights (seed 001), exposure balance, per-face atlas.
+
+Entry point :func:`run` (``sfm-face texture WS``) writes ``WS/texture/model.{obj,mtl,png,ply}``; see docs/surface.md.
+"""
+
+from sfm_face.texture.config import BlendMode, TextureConfig
+from sfm_face.texture.render import psnr, render_textured
+from sfm_face.texture.stage import TexturedModel, run, texture_dir, texture_mesh
+from sfm_face.texture.views import TexView, load_views
+
+__all__ = ["BlendMode", "TexView", "TextureConfig", "TexturedModel", "load_views", "psnr", "render_textured", "run", "texture_dir", "texture_mesh"]

@@ -1,0 +1,31 @@
+"""Options of `sfm-face texture` (visibility, view weighting, exposure balance, atlas)."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+
+class BlendMode(enum.StrEnum):
+    """How the colours of the cameras that see a face are combined."""
+
+    BLEND = "blend"  # weighted mean of all visible views, weights smoothed over vertices (smoother, no seams)
+    BEST = "best"  # the single best view per face (sharper; seams where the best view changes)
+
+
+@dataclass(frozen=True, kw_only=True)
+class TextureConfig:
+    """Everything `sfm-face texture` does (see docs/surface.md)."""
+
+    mesh: str = ""  # mesh to texture; "" = the output of the last `sfm-face mesh` run (WS/mesh/poisson_d{D}.ply)
+    texture_size: int = 2048  # side of the square atlas in texels (issue 9 default)
+    mode: BlendMode = BlendMode.BLEND  # view combination
+    cos_power: float = 1.0  # weight = cos(normal, ray)^p * (focal / depth)^2: p = 1 is seed 001's cosine weight;
+    # cos * (f / d)^2 is the face's projected area per unit area, i.e. its resolution in that view
+    min_cos: float = 0.1  # views seeing a face at more than acos(0.1) = 84 degrees are ignored (grazing, smeared)
+    balance_exposure: bool = True  # per-image, per-channel gains from co-visible faces (least squares in log space)
+    max_gain: float = 2.0  # gains are clipped to [1 / max_gain, max_gain]: a bad solve never blows an image up
+    visibility_epsilon_rel: float = 1e-3  # a ray hitting within this fraction of the mesh diagonal before the face
+    # still counts as seeing it (ray-cast float noise)
+    fill_rgb: tuple[float, float, float] = (0.5, 0.5, 0.5)  # neutral colour of faces no camera sees
+    min_cell_texels: int = 3  # smallest per-face cell side; fewer is an error (simplify with --target-faces)

@@ -1,0 +1,75 @@
+"""Writers of the textured model: OBJ + MTL + PNG (UV atlas) and PLY with vertex colours."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from sfm_face.errors import InputError
+
+
+def write_obj(folder: Path, stem: str, vertices: NDArray[np.float64], triangles: NDArray[np.int64], corner_uvs: NDArray[np.float64],
+              texture: NDArray[np.float32]) -> Path:
+    """Write ``stem.obj``, ``stem.mtl`` (map_Kd) and ``stem.png`` into ``folder`` (vectorised text formatting).
+
+    Args:
+        folder: output folder (exists).
+        stem: file name stem.
+        vertices: (V, 3).
+        triangles: (F, 3).
+        corner_uvs: (F, 3, 2), one UV per face corner (vt index 3 f + k).
+        texture: (H, W, 3) float32 RGB in [0, 1].
+    Returns:
+        The OBJ path.
+    """
+    png = folder / f"{stem}.png"
+    bgr = np.ascontiguousarray((np.clip(texture, 0, 1) * 255.0 + 0.5).astype(np.uint8)[:, :, ::-1])
+    if not cv2.imwrite(str(png), bgr):
+        raise InputError(f"{png}: cannot write the texture; check that the folder is writable")
+    (folder / f"{stem}.mtl").write_text(
+        f"# sfm-face texture\nnewmtl material0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nillum 1\nmap_Kd {stem}.png\n", encoding="ascii"
+    )
+    F = len(triangles)
+    vi = triangles + 1
+    ti = np.arange(1, 3 * F + 1).reshape(F, 3)
+    faces = np.stack([vi, ti], 2).reshape(F, 6)
+    obj = folder / f"{stem}.obj"
+    with open(obj, "w", encoding="ascii") as f:
+        f.write(f"# sfm-face textured mesh: {len(vertices)} vertices, {F} faces\nmtllib {stem}.mtl\n")
+        np.savetxt(f, vertices, fmt="v %.7g %.7g %.7g")
+        np.savetxt(f, corner_uvs.reshape(-1, 2), fmt="vt %.7f %.7f")
+        f.write("usemtl material0\n")
+        np.savetxt(f, faces, fmt="f %d/%d %d/%d %d/%d")
+    return obj
+
+
+def write_coloured_ply(path: Path, vertices: NDArray[np.float64], triangles: NDArray[np.int64], colours: NDArray[np.float64]) -> Path:
+    """Binary PLY with per-vertex RGB (``colours`` (V, 3) in [0, 1])."""
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles.astype(np.int32)))
+    m.vertex_colors = o3d.utility.Vector3dVector(np.clip(colours, 0, 1))
+    m.compute_vertex_normals()
+    if not o3d.io.write_triangle_mesh(str(path), m, write_ascii=False, print_progress=False):
+        raise InputError(f"{path}: cannot write the mesh; check that the folder is writable")
+    return path
+
+
+def vertex_colours_from_atlas(triangles: NDArray[np.int64], corner_uvs: NDArray[np.float64], texture: NDArray[np.float32],
+                              num_vertices: int, seen: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """(V, 3) vertex colours: mean of the texel colours at the vertex's corners in its seen faces."""
+    from sfm_face.synthetic.mesh import sample_texture
+
+    col = sample_texture(texture, corner_uvs.reshape(-1, 2)).astype(np.float64).reshape(-1, 3, 3)
+    w = np.repeat(seen.astype(np.float64), 3)
+    acc = np.zeros((num_vertices, 3))
+    cnt = np.zeros(num_vertices)
+    np.add.at(acc, triangles.ravel(), col.reshape(-1, 3) * w[:, None])
+    np.add.at(cnt, triangles.ravel(), w)
+    fallback = np.zeros((num_vertices, 3))
+    np.add.at(fallback, triangles.ravel(), col.reshape(-1, 3))
+    n_all = np.bincount(triangles.ravel(), minlength=num_vertices).astype(np.float64)
+    return np.where(cnt[:, None] > 0, acc / np.maximum(cnt, 1e-30)[:, None], fallback / np.maximum(n_all, 1.0)[:, None])

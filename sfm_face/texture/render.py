@@ -1,0 +1,58 @@
+"""Render a textured mesh from a view (ray casting, triangle id + barycentrics -> UV -> texel) and PSNR.
+
+Used to check the texture: rendered from each input camera, the textured mesh should reproduce
+the input image on the subject. One ray per pixel centre, lens distortion undone with the COLMAP
+camera (``cam_from_img``); bilinear texture lookup (:func:`sfm_face.synthetic.mesh.sample_texture`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sfm_face.synthetic.mesh import sample_texture
+from sfm_face.texture.bake import raycasting_scene
+from sfm_face.texture.views import TexView
+
+
+def render_textured(vertices: NDArray[np.float64], triangles: NDArray[np.int64], corner_uvs: NDArray[np.float64],
+                    texture: NDArray[np.float32], view: TexView, *, scene: object | None = None) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+    """Render the mesh from ``view``.
+
+    Args:
+        vertices: (V, 3).
+        triangles: (F, 3).
+        corner_uvs: (F, 3, 2) OBJ UVs.
+        texture: (H, W, 3) float32 in [0, 1].
+        view: the camera.
+        scene: RaycastingScene of the mesh (built when None).
+    Returns:
+        (H, W, 3) float32 image in [0, 1] (0 where nothing is hit) and the (H, W) hit mask.
+    """
+    import open3d as o3d
+
+    scene = scene or raycasting_scene(vertices, triangles)
+    d_cam = view.pixel_rays_in_cam()
+    d = d_cam @ view.R  # world_from_cam rotation is R^T
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    rays = np.empty((len(d), 6), np.float32)
+    rays[:, :3] = view.centre
+    rays[:, 3:] = d
+    hit = scene.cast_rays(o3d.core.Tensor(rays))  # type: ignore[attr-defined]
+    prim = hit["primitive_ids"].numpy().astype(np.int64)
+    ok = np.isfinite(hit["t_hit"].numpy())
+    b = hit["primitive_uvs"].numpy().astype(np.float64)[ok]
+    c = corner_uvs[prim[ok]]
+    uv = (1.0 - b[:, 0:1] - b[:, 1:2]) * c[:, 0] + b[:, 0:1] * c[:, 1] + b[:, 1:2] * c[:, 2]
+    img = np.zeros((len(d), 3), np.float32)
+    img[ok] = sample_texture(texture, uv)
+    return img.reshape(view.height, view.width, 3), ok.reshape(view.height, view.width)
+
+
+def psnr(a: NDArray[np.floating], b: NDArray[np.floating], mask: NDArray[np.bool_]) -> float:
+    """PSNR in dB of two [0, 1] images inside ``mask`` (H, W), peak 1 (= 255 in 8 bits); inf if identical."""
+    if not mask.any():
+        return float("nan")
+    diff = (np.asarray(a, np.float64) - np.asarray(b, np.float64))[mask]
+    mse = float(np.mean(diff**2))
+    return float("inf") if mse == 0 else float(10.0 * np.log10(1.0 / mse))

@@ -1,0 +1,226 @@
+"""Dense stage (PMVS-style patches): exact answers on an analytic plane, accuracy on a synthetic head, bad input."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from sfm_face.dense import DenseConfig, run
+from sfm_face.dense.photo import Cameras, ncc_matrix, optimise
+from sfm_face.dense.ply import read_points_ply, write_points_ply
+from sfm_face.dense.views import View
+from sfm_face.errors import InputError, ReconstructionError
+from sfm_face.workspace import Workspace
+
+W, H, F = 160, 120, 150.0
+PLANE_POINT = np.array([0.0, 0.0, 4.0])
+PLANE_NORMAL = np.array([0.25, -0.15, -1.0]) / np.linalg.norm([0.25, -0.15, -1.0])  # faces the cameras at z < 4
+
+
+def look_at(centre: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    z = target - centre
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    return R, -R @ centre
+
+
+def texture(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A smooth, aperiodic grey texture on plane coordinates (a, b), values in [30, 225]."""
+    v = np.sin(28.1 * a + 1.3) + np.sin(21.3 * b + 0.4) + 0.7 * np.sin(16.1 * a + 25.3 * b) + 0.6 * np.cos(38.7 * a - 12.1 * b)
+    return 127.5 + 29 * v
+
+
+def plane_views() -> list[View]:
+    """Three pinhole views of the textured plane, rendered analytically (ray-plane intersection per pixel)."""
+    K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]])
+    e1 = np.cross(PLANE_NORMAL, [1.0, 0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(PLANE_NORMAL, e1)
+    views = []
+    for k, cx in enumerate((-0.9, 0.0, 0.9)):
+        C = np.array([cx, 0.1 * k, 0.0])
+        R, t = look_at(C, PLANE_POINT)
+        u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+        d = np.stack([(u - K[0, 2]) / F, (v - K[1, 2]) / F, np.ones_like(u)], -1) @ R  # R^T d_cam
+        s = ((PLANE_POINT - C) @ PLANE_NORMAL) / (d @ PLANE_NORMAL)
+        X = C + s[..., None] * d - PLANE_POINT
+        img = texture(X @ e1, X @ e2).astype(np.float32)
+        rgb = np.repeat(np.clip(img, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+        views.append(View(name=f"v{k}.png", K=K, R=R, t=t, pyramid=[img, cv2.pyrDown(img)], rgb=rgb, mask=None))
+    return views
+
+
+def test_ncc_is_one_on_the_true_plane_and_lower_off_it() -> None:
+    views = plane_views()
+    cams = Cameras.of(views)
+    which = np.ones((2, 3), bool)
+    ref = np.array([1, 1])
+    centre = np.stack([PLANE_POINT, PLANE_POINT * 1.05])
+    ncc, std = ncc_matrix(views, cams, ref, centre, np.stack([PLANE_NORMAL, PLANE_NORMAL]), which, mu=7, level=0)
+    assert np.isnan(ncc[:, 1]).all()  # the reference itself is not compared
+    assert ncc[0, 0] > 0.995 and ncc[0, 2] > 0.995
+    assert ncc[1, 0] < 0.9 and ncc[1, 2] < 0.9
+    assert (std > 10).all()
+
+
+def test_optimise_recovers_depth_and_normal_of_a_plane() -> None:
+    views = plane_views()
+    cams = Cameras.of(views)
+    rng = np.random.default_rng(0)
+    B = 12
+    # Points on the plane seen from view 1 near the image centre, started 2% off in depth and 12 degrees off in normal.
+    uv = np.stack([rng.uniform(60, 100, B), rng.uniform(45, 75, B)], 1)
+    d = np.hstack([(uv - [W / 2, H / 2]) / F, np.ones((B, 1))]) @ cams.R[1]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    s_true = ((PLANE_POINT - cams.C[1]) @ PLANE_NORMAL) / (d @ PLANE_NORMAL)
+    truth = cams.C[1] + s_true[:, None] * d
+    start = cams.C[1] + (s_true * (1 + rng.choice([-0.02, 0.02], B)))[:, None] * d
+    tilt = np.cross(PLANE_NORMAL, rng.normal(size=(B, 3)))
+    tilt /= np.linalg.norm(tilt, axis=1, keepdims=True)
+    n0 = PLANE_NORMAL + np.tan(np.radians(12)) * tilt
+    n0 /= np.linalg.norm(n0, axis=1, keepdims=True)
+    S = np.ones((B, 3), bool)
+    S[:, 1] = False
+    c, n = optimise(views, cams, np.ones(B, np.int64), start, n0, S, mu=7, level=0, iterations=6, depth_step_px=2.0,
+                    normal_step_deg=16.0)
+    depth_err = np.linalg.norm(c - truth, axis=1) / s_true
+    ang = np.degrees(np.arccos(np.clip(n @ PLANE_NORMAL, -1, 1)))
+    # Measured (6 iterations, mu=7, level 0): depth error median 0.05%, max 0.66%; normal error median 7,
+    # max 28 degrees: the depth is recovered tightly, the normal only loosely by a 7-pixel patch (see docs/dense.md).
+    assert np.median(depth_err) < 2e-3 and np.max(depth_err) < 1.2e-2, depth_err
+    assert np.median(ang) < 10.0, ang
+
+
+def test_ply_round_trip(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    pts, nor = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
+    col = rng.integers(0, 255, (5, 3)).astype(np.uint8)
+    path = write_points_ply(tmp_path / "p.ply", pts, nor, col, np.linspace(0.7, 1, 5), np.array([2, 3, 4, 3, 2]))
+    back = read_points_ply(path)
+    np.testing.assert_allclose(back["x"], pts[:, 0], rtol=1e-6)
+    assert list(back["num_images"]) == [2, 3, 4, 3, 2]
+    assert back["red"][2] == col[2, 0]
+    import open3d as o3d
+
+    assert len(o3d.io.read_point_cloud(str(path)).points) == 5
+
+
+@pytest.fixture(scope="module")
+def head_capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The procedural head, 4 phones at 480x270, with the GT cameras as the sparse model."""
+    import pycolmap
+
+    from sfm_face.synthetic.camera import PhoneRigConfig
+    from sfm_face.synthetic.sample import make_sample_head
+    from sfm_face.synthetic.stills import StillsConfig, render_stills
+
+    root = tmp_path_factory.mktemp("dense_head")
+    mesh = make_sample_head(root / "mesh")
+    cap = render_stills(mesh, root / "cap", StillsConfig(rig=PhoneRigConfig(width=480, height=270), num_surface_samples=30_000))
+    ws = Workspace(root / "ws").create()
+    ws.sparse_model_dir(0).mkdir(parents=True)
+    pycolmap.Reconstruction(str(cap / "gt")).write(str(ws.sparse_model_dir(0)))
+    ws.images_dir.symlink_to(cap / "images")
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_dense", Path(__file__).resolve().parents[1] / "scripts" / "bench_dense.py")
+    assert spec is not None and spec.loader is not None
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    bench.write_gt_masks(ws, cap)  # subject masks, as a segmentation stage would give
+    return root
+
+
+def test_head_capture_accuracy(head_capture: Path) -> None:
+    from sfm_face.evaluate.surface import load_surface_gt, score_points
+
+    ws = Workspace(head_capture / "ws")
+    cfg = DenseConfig(level=1)  # half resolution keeps the test fast
+    out = run(ws, cfg)
+    pts = read_points_ply(out)
+    X = np.stack([pts["x"], pts["y"], pts["z"]], 1).astype(np.float64)
+    gt = load_surface_gt(head_capture / "cap" / "gt")
+    sc = score_points(X, gt)
+    fig = ws.read_report()["stages"]["dense"]
+    assert fig["points"] == len(pts) and len(fig["rounds"]) == 3
+    assert sc.num_points > 2000, sc.as_dict()
+    assert sc.accuracy_rel < ACC_TOL, sc.as_dict()
+    assert sc.completeness > COMPL_TOL, sc.as_dict()
+    n = np.stack([pts["nx"], pts["ny"], pts["nz"]], 1)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1, atol=1e-4)
+    assert (pts["num_images"] >= 2).all() and (pts["confidence"] > 0.5).all()
+    # Resumable: a second run with the same config is skipped.
+    mtime = out.stat().st_mtime_ns
+    assert run(ws, cfg) == out and out.stat().st_mtime_ns == mtime
+
+
+ACC_TOL = 0.013  # measured 0.86% of the diagonal (head, 480x270, level 1); margin 1.5x
+COMPL_TOL = 0.25  # measured 33% at 0.6% of the diagonal
+
+
+def _text_model(folder: Path, names: list[str]) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "cameras.txt").write_text("1 PINHOLE 64 48 60 60 32 24\n")
+    lines = [f"{k + 1} 1 0 0 0 {0.3 * k} 0 0 1 {n}\n\n" for k, n in enumerate(names)]
+    (folder / "images.txt").write_text("".join(lines))
+    (folder / "points3D.txt").write_text("")
+
+
+def _workspace_with_model(tmp_path: Path, names: list[str], images: dict[str, np.ndarray]) -> Workspace:
+    import pycolmap
+
+    ws = Workspace(tmp_path / "ws").create()
+    _text_model(tmp_path / "txt", names)
+    ws.sparse_model_dir(0).mkdir(parents=True)
+    pycolmap.Reconstruction(str(tmp_path / "txt")).write(str(ws.sparse_model_dir(0)))
+    ws.images_dir.mkdir()
+    for n, img in images.items():
+        cv2.imwrite(str(ws.images_dir / n), img)
+    return ws
+
+
+def test_no_workspace_and_no_model_are_input_errors(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="no such workspace"):
+        run(Workspace(tmp_path / "missing"), DenseConfig())
+    ws = Workspace(tmp_path / "empty").create()
+    with pytest.raises(InputError, match="no sparse model"):
+        run(ws, DenseConfig())
+
+
+def test_one_registered_image_is_a_reconstruction_error(tmp_path: Path) -> None:
+    ws = _workspace_with_model(tmp_path, ["a.png"], {"a.png": np.zeros((48, 64, 3), np.uint8)})
+    with pytest.raises(ReconstructionError, match="at least 2"):
+        run(ws, DenseConfig())
+
+
+def test_missing_image_is_an_input_error(tmp_path: Path) -> None:
+    ws = _workspace_with_model(tmp_path, ["a.png", "b.png"], {"a.png": np.zeros((48, 64, 3), np.uint8)})
+    with pytest.raises(InputError, match="b.png"):
+        run(ws, DenseConfig())
+
+
+def test_black_images_give_an_empty_valid_ply(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    black = np.zeros((48, 64, 3), np.uint8)
+    ws = _workspace_with_model(tmp_path, ["a.png", "b.png", "c.png"], {n: black for n in ("a.png", "b.png", "c.png")})
+    with caplog.at_level(logging.WARNING, logger="sfm_face.dense"):
+        out = run(ws, DenseConfig())
+    assert len(read_points_ply(out)) == 0
+    assert "no photo-consistent patch" in caplog.text
+    assert ws.read_report()["stages"]["dense"]["points"] == 0
+
+
+def test_cli_dense_without_model_is_one_line_exit_2(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from sfm_face.cli import app
+
+    Workspace(tmp_path / "ws").create()
+    res = CliRunner().invoke(app, ["dense", str(tmp_path / "ws")])
+    assert res.exit_code == 2, res.output
+    assert "no sparse model" in res.output
