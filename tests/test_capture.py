@@ -13,7 +13,7 @@ import pytest
 from sfm_face.capture import keyframes, sync
 from sfm_face.capture.config import KeyframeConfig, SyncConfig, SyncMethod
 from sfm_face.capture.decode import iter_frames, probe, read_audio, rotate_image
-from sfm_face.capture.signals import gcc_phat, solve_offsets
+from sfm_face.capture.signals import aggregate_peak, gcc_phat, masked_ncc_multi, solve_offsets
 from sfm_face.workspace import Workspace
 from tests.conftest import shared_dataset
 
@@ -70,6 +70,20 @@ def test_robust_solve_ignores_one_bad_pair() -> None:
     assert sol.weights[2] < 1e-3
 
 
+def test_cell_pair_correlation_finds_common_motion() -> None:
+    # Only one cell of each "view" sees the common motion (different gain and offset); the rest is noise.
+    rng = np.random.default_rng(3)
+    common = np.convolve(rng.standard_normal(400), np.ones(5) / 5, mode="same")
+    x = rng.standard_normal((300, 4)) * 0.3
+    y = rng.standard_normal((300, 5)) * 0.3
+    x[:, 2] += 2.0 * common[50:350] + 1.0
+    y[:, 0] += -0.5 + 0.7 * common[80:380]  # x[n] = common[n + 50] = y[n - 30]
+    lags, corr, overlap, valid = masked_ncc_multi(x, y, min_lag=-150, max_lag=150, min_overlap=100)
+    assert corr.shape == (301, 4, 5) and overlap[lags == 0][0] == 300
+    pk = aggregate_peak(corr, lags, overlap, valid, top_k=1, lobe=3)
+    assert abs(pk.lag - 30) < 0.5 and pk.value > 0.6 and pk.second_ratio > 1.5
+
+
 def test_rotate_image_counter_clockwise() -> None:
     img = np.arange(6, dtype=np.uint8).reshape(2, 3)
     assert rotate_image(img, 90).shape == (3, 2)
@@ -99,7 +113,9 @@ def test_audio_sync_under_2ms(synthetic_videos: Path, tmp_path: Path) -> None:
     assert ws.read_report()["stages"]["sync"]["method"] == "audio"
 
 
-@pytest.mark.xfail(reason="motion energy of the smooth synthetic turn/nod gives ~40 ms errors (needs a visual event)", strict=False)
+@pytest.mark.xfail(
+    reason="cell flow-speed sync gives 1-39 ms on the smooth synthetic turn/nod (seeds 1-3), not < 8.3 ms", strict=False
+)
 def test_visual_sync_under_quarter_frame(synthetic_videos: Path) -> None:
     data = sync.measure_offsets(_videos(synthetic_videos), SyncConfig(method=SyncMethod.VISUAL))
     truth = _gt_offsets(synthetic_videos)
@@ -170,7 +186,7 @@ def test_pose2sim_decode_mixed_codecs() -> None:
         assert frames[0].image.shape[0] > frames[0].image.shape[1]  # portrait
 
 
-@pytest.mark.xfail(reason="global motion energy of a walking person differs too much between the 4 views", strict=False)
+@pytest.mark.xfail(reason="cell flow-speed sync recovers the trims only to 2-6 frames (0, 5.1, -2.6, 9.5 for 0, 7, 3, 12)", strict=False)
 def test_pose2sim_trims_recovered_visually(tmp_path: Path) -> None:
     videos = sorted((shared_dataset("pose2sim_demo_singleperson") / "videos").glob("cam0*.mp4"))
     trims = [0, 7, 3, 12]

@@ -26,10 +26,13 @@ class SyncConfig:
     audio_band_hz: tuple[float, float] = (200.0, 8000.0)  # band kept before GCC-PHAT: claps and voices, no hum/hiss
     audio_min_psr: float = 12.0  # audio pairs below this peak-to-sidelobe ratio are weak (noise-only PSR ~ 4-5, measured)
     visual_max_size: int = 160  # longest side of the grey frames of the motion signal (160 px: 3 ms/frame at 1080p)
-    visual_upsample: int = 20  # grid step of the motion signal = 1 / (upsample * highest fps): sub-frame lags
-    visual_min_ncc: float = 0.5  # visual pairs whose peak correlation is below this are weak
+    visual_upsample: int = 10  # grid step of the motion signal = 1 / (upsample * highest fps): sub-frame lags
+    visual_grid: int = 8  # the frame is split into grid x grid cells, one flow-speed series per cell
+    visual_cells: int = 16  # cells kept per video: those with the highest mean speed (the moving subject)
+    visual_top_k: int = 10  # cell pairs (of cells^2) averaged per lag: only some cells of two views see the same motion
+    visual_min_ratio: float = 1.1  # visual pairs whose best z-score is below this x the best outside the peak are weak
     max_fps_ratio: float = 4.0  # videos whose frame rates differ by more than this factor are refused
-    warn_confidence: float = 1.0  # a pair with confidence (PSR / audio_min_psr or NCC / visual_min_ncc) below this is logged
+    warn_confidence: float = 1.0  # a pair with confidence (PSR / audio_min_psr, or (z ratio - 1) / (visual_min_ratio - 1)) below this is logged
     audio_scale_s: float = 0.0005  # residual scale of audio pairs in the robust solve (0.5 ms: AAC frame jitter, measured)
     visual_scale_frames: float = 0.25  # residual scale of visual pairs, in frames of the slower video
 

@@ -6,9 +6,11 @@ container clock, and the world clock is the first video's clock (``offset_1 = 0`
 offset means the video started *later* than the first one.
 
 Audio: GCC-PHAT (Knapp & Carter 1976) of every pair, peak refined by a parabola (sub-sample,
-i.e. ~10 us at 48 kHz), confidence = peak-to-sidelobe ratio. Visual fallback: normalised
-cross-correlation of per-frame motion energy (mean absolute difference of consecutive
-downscaled grey frames), resampled from each video's own timestamps onto a fine common grid.
+i.e. ~10 us at 48 kHz), confidence = peak-to-sidelobe ratio. Visual fallback: optical-flow
+speed of a grid of cells of downscaled grey frames (the moving cells), resampled from each
+video's own timestamps onto a fine common grid; every cell of one video is correlated with
+every cell of the other and the best-agreeing cell pairs pick the lag (Fisher z over the
+overlap, so short overlaps do not win).
 All pairs enter one weighted least-squares solve with Cauchy reweighting
 (:func:`sfm_face.capture.signals.solve_offsets`).
 """
@@ -30,7 +32,7 @@ from scipy.signal import resample_poly
 
 from sfm_face.capture.config import SyncConfig, SyncMethod
 from sfm_face.capture.decode import VideoInfo, iter_frames, probe, read_audio
-from sfm_face.capture.signals import Peak, gcc_phat, ncc_peak, solve_offsets
+from sfm_face.capture.signals import Peak, aggregate_peak, gcc_phat, masked_ncc_multi, solve_offsets
 from sfm_face.config import config_hash, config_to_dict
 from sfm_face.errors import ConfigError, InputError
 from sfm_face.progress import Progress
@@ -50,7 +52,7 @@ class PairResult:
     b: int  # index of the second video
     method: str  # "audio" or "visual"
     delay_s: float  # local_a(event) - local_b(event) = offset_b - offset_a, seconds
-    confidence: float  # normalised: >= 1 is a confident match (PSR / audio_min_psr, NCC / visual_min_ncc)
+    confidence: float  # normalised: >= 1 is a confident match (PSR / audio_min_psr; visual: (z ratio - 1) / (visual_min_ratio - 1))
     psr: float  # peak-to-sidelobe ratio of the correlation
     peak: float  # correlation value at the peak
 
@@ -135,14 +137,61 @@ def motion_signal(path: Path, max_size: int) -> tuple[NDArray[np.float64], NDArr
     return np.asarray(times), np.asarray(energy)
 
 
+def motion_cells(
+    path: Path, max_size: int, grid: int, cells: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Optical-flow speed per image cell: the moving parts of a video, as time series.
+
+    Dense Farneback flow (2003) between consecutive blurred grey frames, divided by their PTS
+    interval (a speed in px/s, comparable across variable frame rates), its magnitude averaged
+    over each cell of a ``grid`` x ``grid`` partition; the ``cells`` cells with the highest mean
+    speed (on the subject) are kept. Speed, unlike the signed flow, does not flip between a
+    front and a back view, and unlike the frame difference it does not depend on the texture.
+
+    Args:
+        path: Video file.
+        max_size: Longest side of the grey frames.
+        grid: Cells per side.
+        cells: Cells kept.
+
+    Returns:
+        (F-1,) times (midpoints of consecutive frame PTS, seconds), (F-1, C) speeds.
+    """
+    times: list[float] = []
+    speeds: list[NDArray[np.float64]] = []
+    prev: NDArray[np.uint8] | None = None
+    t_prev = 0.0
+    for fr in iter_frames(path, max_size=max_size, grey=True):
+        cur = cv2.GaussianBlur(fr.image, (0, 0), 1.0)
+        if prev is not None and prev.shape == cur.shape and fr.time_s > t_prev:
+            flow = cv2.calcOpticalFlowFarneback(prev, cur, None, 0.5, 3, 9, 3, 5, 1.1, 0)
+            sp = np.sqrt((flow * flow).sum(axis=2)) / (fr.time_s - t_prev)
+            h, w = sp.shape
+            hs, ws = max(h // grid, 1), max(w // grid, 1)
+            gy, gx = h // hs, w // ws
+            speeds.append(sp[: gy * hs, : gx * ws].reshape(gy, hs, gx, ws).mean(axis=(1, 3)).ravel())
+            times.append(0.5 * (t_prev + fr.time_s))
+        prev, t_prev = cur, fr.time_s
+    if not speeds:
+        return np.zeros(0), np.zeros((0, 0))
+    x = np.asarray(speeds, dtype=np.float64)
+    keep = np.argsort(x.mean(axis=0))[::-1][: max(1, cells)]
+    return np.asarray(times), x[:, np.sort(keep)]
+
+
 def _grid_signal(times: NDArray[np.float64], values: NDArray[np.float64], step: float) -> tuple[NDArray[np.float64], float]:
-    """Linear resampling onto ``g0 + i * step`` covering the samples; returns (signal, g0)."""
+    """Linear resampling onto ``g0 + i * step`` covering the samples; returns (signal, g0).
+
+    ``values`` is (F,) or (F, C); the result is (n,) or (n, C), NaN outside the samples.
+    """
     g0 = math.floor(times[0] / step) * step
     n = int(math.floor((times[-1] - g0) / step)) + 1
     grid = g0 + np.arange(n) * step
-    sig = np.interp(grid, times, values)
+    v = np.asarray(values, np.float64)
+    flat = v.reshape(len(v), -1)
+    sig = np.stack([np.interp(grid, times, flat[:, c]) for c in range(flat.shape[1])], axis=1)
     sig[(grid < times[0]) | (grid > times[-1])] = np.nan
-    return sig, g0
+    return (sig[:, 0] if v.ndim == 1 else sig), g0
 
 
 def _visual_pair(
@@ -157,17 +206,13 @@ def _visual_pair(
     lmax = int(math.ceil((hi - (ga - gb)) / step))
     min_overlap = max(4, int(config.min_overlap_s / step))
     lobe = max(2, int(round(config.visual_upsample)))
-    pk = ncc_peak(xa, xb, min_lag=lmin, max_lag=lmax, min_overlap=min_overlap, lobe=lobe)
+    lags, corr, overlap, valid = masked_ncc_multi(xa, xb, min_lag=lmin, max_lag=lmax, min_overlap=min_overlap)
+    pk = aggregate_peak(
+        corr, lags, overlap, valid, top_k=config.visual_top_k, lobe=lobe, samples_per_frame=config.visual_upsample
+    )
     delay = (ga - gb) + pk.lag * step
-    return PairResult(a=a, b=b, method="visual", delay_s=delay, confidence=pk.value / config.visual_min_ncc, psr=pk.psr, peak=pk.value)
-
-
-def _prepare_motion(x: NDArray[np.float64]) -> NDArray[np.float64]:
-    # The derivative of the motion energy: its changes (starts, stops, reversals) are the events;
-    # the level itself depends on each phone's view and texture.
-    out = np.full_like(x, np.nan)
-    out[1:] = np.diff(x)
-    return out
+    conf = max(pk.second_ratio - 1.0, 1e-4) / max(config.visual_min_ratio - 1.0, 1e-9)
+    return PairResult(a=a, b=b, method="visual", delay_s=delay, confidence=conf, psr=pk.psr, peak=pk.value)
 
 
 def measure_offsets(
@@ -238,19 +283,19 @@ def measure_offsets(
                 signals: dict[int, tuple[NDArray[np.float64], float]] = {}
                 with progress.task("sync: motion", total=len(want)) as task:
                     for k in want:
-                        t, e = motion_signal(videos[k], config.visual_max_size)
+                        t, e = motion_cells(videos[k], config.visual_max_size, config.visual_grid, config.visual_cells)
                         if len(t) < 4:
                             raise InputError(
                                 f"{videos[k]}: only {len(t) + 1} frames, too few to sync by motion; give longer clips or --offsets"
                             )
                         sig, g0 = _grid_signal(t, e, step)
-                        signals[k] = (_prepare_motion(sig), g0)
+                        signals[k] = (sig, g0)
                         task.advance()
                 for a, b in need:
                     r = _visual_pair(a, b, signals, step, infos, config)
                     if r is not None:
                         pairs.append(r)
-                        logger.info("%s-%s visual: delay %.5f s, NCC %.3f", names[a], names[b], r.delay_s, r.peak)
+                        logger.info("%s-%s visual: delay %.5f s, NCC %.3f, confidence %.2f", names[a], names[b], r.delay_s, r.peak, r.confidence)
         offsets, conf, per_method = _solve(n, pairs, infos, config, videos, warnings)
     _check_overlap(videos, infos, offsets)
     for k in range(1, n):
