@@ -151,6 +151,49 @@ def sparse(
     _print_sparse_summary(ws, model)
 
 
+@app.command("run")
+def run_cmd(
+    inputs: Annotated[list[Path], typer.Argument(help="The phones' videos (2 or more), or one folder of photos.")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Workspace folder (see docs/workspace.md).")],
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo every stage even if its outputs are current.")] = False,
+    until: Annotated[str, typer.Option(help="Last stage to run: sparse, dense, mesh or texture.")] = "texture",
+    offsets: Annotated[str | None, typer.Option(help="Videos: time offsets in seconds, comma-separated, instead of measuring them.")] = None,
+    num_keyframes: Annotated[int | None, typer.Option("--num-keyframes", "-n", help="Videos: number of synchronized instants to reconstruct from.")] = None,
+    octree_depth: Annotated[int | None, typer.Option(help="Poisson octree depth (default 10).")] = None,
+) -> None:
+    """The whole pipeline: videos (sync, keyframes) or photos -> sparse -> dense -> mesh -> textured mesh."""
+    from sfm_face import pipeline
+    from sfm_face.capture.config import SyncMethod
+
+    ws = Workspace(output)
+    _guard(ws.create)
+    _setup_logging(_state["verbose"], ws)
+
+    def build() -> pipeline.PipelineConfig:
+        base = pipeline.PipelineConfig()
+        try:
+            stage = pipeline.Stage(until)
+        except ValueError:
+            raise ConfigError(f"--until {until!r}: choose sparse, dense, mesh or texture") from None
+        sync_cfg = base.sync
+        if offsets is not None:
+            sync_cfg = dataclasses.replace(sync_cfg, method=SyncMethod.MANUAL, offsets_s=_parse_offsets(offsets))
+        return dataclasses.replace(
+            base,
+            until=stage,
+            sync=sync_cfg,
+            keyframes=_override(base.keyframes, num_keyframes=num_keyframes),
+            mesh=_override(base.mesh, octree_depth=octree_depth),
+        )
+
+    cfg = _guard(build)
+    with RichProgress(console) as progress:
+        outputs = _guard(pipeline.run, inputs, ws, cfg, overwrite=overwrite, progress=progress)
+    for line in pipeline.summary(ws, outputs):
+        console.print(line, highlight=False)
+    console.print(f"figures: {ws.report_path}", highlight=False)
+
+
 @app.command()
 def synth(
     mesh: Annotated[Path, typer.Argument(help="Textured mesh to photograph: OBJ+MTL (map_Kd), PLY with vertex colours, or glTF.")],
@@ -544,6 +587,24 @@ def texture_cmd(
         f"{fig.get('views', '?')} views, {fig.get('seconds', float('nan')):.1f} s",
         highlight=False,
     )
+
+
+@app.command("report")
+def report_cmd(
+    workspace: Annotated[Path, typer.Argument(help="Workspace to report on (any stages run so far; the others say 'not run').")],
+    output: Annotated[Path | None, typer.Option("--output", "-o", help="HTML file to write (default WS/report.html).")] = None,
+    render_size: Annotated[int, typer.Option(help="Side in pixels of each cloud / mesh render.")] = 420,
+) -> None:
+    """Write WS/report.html: one self-contained page (images embedded) with plots and renders of every stage."""
+    from sfm_face.report import write_report
+
+    ws = Workspace(workspace)
+    _setup_logging(_state["verbose"], ws)
+    if render_size < 64:
+        _fail(ConfigError(f"--render-size {render_size}: give at least 64 pixels"), 3)
+    with console.status("writing the report"):
+        out = _guard(write_report, ws, output=output, render_size=render_size)
+    console.print(f"[bold green]report[/] {out} (open it in a browser; it needs no network)", highlight=False)
 
 
 def main() -> None:

@@ -114,6 +114,7 @@ class MapperConfig:
     relaxed_abs_pose_min_num_inliers: int = 10  # registration inliers of the retry
     relaxed_abs_pose_min_inlier_ratio: float = 0.08  # registration inlier ratio of the retry
     relaxed_init_min_num_inliers: int = 30  # initial-pair inliers of the retry
+    max_init_retries: int = 2  # then: restart from the best pair of an image still missing, at most this many times
     ba_refine_focal_length: bool = True  # refine focal lengths in bundle adjustment
     ba_refine_principal_point: bool = False  # principal points are poorly constrained with few views
     ba_refine_extra_params: bool = True  # refine radial distortion

@@ -37,7 +37,9 @@ def stage_images(images_folder: str | os.PathLike[str], workspace: Workspace, *,
     src = Path(images_folder).expanduser().absolute()
     images = collect_images(src)
     if src.resolve() == workspace.images_dir.resolve():
-        return [im.name for im in images]
+        return workspace.image_names()
+    # A folder given by the user replaces any image list an earlier video run left behind.
+    workspace.clear_image_list()
     t0 = time.perf_counter()
     wanted = {im.name: im for im in images}
     for existing in workspace.image_names():

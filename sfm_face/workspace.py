@@ -36,6 +36,7 @@ class Workspace:
 
         root/
           images/            the images used (symlinks to the inputs, or copies)
+          image_list.txt     optional: only these images of images/ are used (one name per line)
           masks/             optional per-image masks, COLMAP layout (images/a.png -> masks/a.png.png)
           features/          <image name>.npz: keypoints and descriptors of each image
           matches.npz        putative and verified matches of every pair
@@ -120,15 +121,38 @@ class Workspace:
             raise InputError(f"{self.root}: no such workspace; run `sfm-face sparse IMAGES -o {self.root}` first")
         return self
 
+    @property
+    def image_list_path(self) -> Path:
+        return self.root / "image_list.txt"
+
     def image_names(self) -> list[str]:
-        """Names (relative POSIX paths) of the images in ``images/``, sorted."""
+        """Names (relative POSIX paths) of the images the stages use, sorted.
+
+        All images in ``images/``, or, when ``image_list.txt`` exists (COLMAP's image-list
+        convention, one name per line), only those listed.
+        """
         if not self.images_dir.is_dir():
             return []
         names = []
         for p in self.images_dir.rglob("*"):
-            if p.is_file() or (p.is_symlink() and p.exists()):
+            if (p.is_file() or (p.is_symlink() and p.exists())) and not p.name.startswith("."):
                 names.append(p.relative_to(self.images_dir).as_posix())
+        if self.image_list_path.exists():
+            listed = [ln.strip() for ln in self.image_list_path.read_text(encoding="utf-8").splitlines() if ln.strip()]
+            missing = sorted(set(listed) - set(names))
+            if missing:
+                raise InputError(f"{self.image_list_path}: lists {missing[0]}, which is not in {self.images_dir}; fix or delete the list")
+            names = [n for n in names if n in set(listed)]
         return sorted(names)
+
+    def write_image_list(self, names: list[str]) -> None:
+        """Restrict the stages to ``names`` (written atomically)."""
+        with atomic_path(self.image_list_path) as tmp:
+            tmp.write_text("".join(f"{n}\n" for n in sorted(names)), encoding="utf-8")
+
+    def clear_image_list(self) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            self.image_list_path.unlink()
 
     # -- stage manifests -----------------------------------------------------------------------
     def stage_is_current(self, stage: str, config_digest: str, outputs: list[Path]) -> bool:

@@ -102,6 +102,34 @@ def _better(a: pycolmap.Reconstruction, b: pycolmap.Reconstruction) -> bool:
     return (a.num_reg_images(), a.num_points3D()) > (b.num_reg_images(), b.num_points3D())
 
 
+def _init_pairs_for_missing(workspace: Workspace, models: list[pycolmap.Reconstruction], limit: int) -> list[tuple[int, int]]:
+    """Database image ids of the best verified pair of each image missing from the best model."""
+    if limit <= 0:
+        return []
+    registered = {img.name for img in models[0].images.values() if img.has_pose} if models else set()
+    data = workspace.read_npz(workspace.matches_path)
+    names = [str(n) for n in data["names"]]
+    n_inl = np.where(data["verified"], np.diff(data["inlier_offsets"]), 0)
+    db = pycolmap.Database.open(str(workspace.database_path))
+    try:
+        ids = {img.name: img.image_id for img in db.read_all_images()}
+    finally:
+        db.close()
+    pairs: list[tuple[int, int]] = []
+    for k, name in enumerate(names):
+        if name in registered:
+            continue
+        mine = [(n_inl[p], p) for p, (i, j) in enumerate(data["pairs"]) if k in (i, j) and n_inl[p] > 0]
+        if not mine:
+            continue
+        _, p = max(mine)
+        i, j = data["pairs"][p]
+        pair = (ids[names[i]], ids[names[j]])
+        if pair not in pairs:
+            pairs.append(pair)
+    return pairs[:limit]
+
+
 def _map_once(
     workspace: Workspace,
     opts: pycolmap.IncrementalPipelineOptions,
@@ -170,6 +198,17 @@ def run(workspace: Workspace, config: MapperConfig, *, overwrite: bool = False, 
             attempts = 2
             if retry and (not models or _better(retry[0], models[0])):
                 models = retry
+            # Few views: an image can stay out because the model grew from the far side. Start
+            # again from the best pair of each image still missing (at most `max_init_retries`).
+            for pair in _init_pairs_for_missing(workspace, models, config.max_init_retries):
+                if models and models[0].num_reg_images() >= n_images:
+                    break
+                opts = pipeline_options(relaxed, n_images)
+                opts.init_image_id1, opts.init_image_id2 = pair
+                retry = _map_once(workspace, opts, tmp / f"raw{attempts}", progress, n_images, "mapping (new initial pair)")
+                attempts += 1
+                if retry and (not models or _better(retry[0], models[0])):
+                    models = retry
         if not models:
             raise ReconstructionError(f"mapping failed: {explain_failure(workspace, config)}")
         for k, rec in enumerate(models):
