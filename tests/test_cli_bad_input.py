@@ -111,3 +111,23 @@ def test_help_explains_options(args: list[str]) -> None:
     code, out = _run(*args)
     assert code == 0
     assert "Usage" in out
+
+
+def test_images_of_different_sizes_get_their_own_cameras(tmp_path: Path) -> None:
+    from sfm_face.config import CameraMode
+    from sfm_face.errors import ConfigError
+    from sfm_face.sfm.database import camera_groups
+    from sfm_face.sparse import stage_images
+    from sfm_face.workspace import Workspace
+
+    d = tmp_path / "photos"
+    d.mkdir()
+    cv2.imwrite(str(d / "a.png"), textured_image(0, (320, 240)))
+    cv2.imwrite(str(d / "b.png"), textured_image(1, (320, 240)))
+    cv2.imwrite(str(d / "c.png"), textured_image(2, (240, 320)))  # a portrait phone
+    ws = Workspace(tmp_path / "ws")
+    names = stage_images(d, ws)
+    groups = camera_groups(ws, names, CameraMode.AUTO)
+    assert sorted(map(sorted, groups)) == [["a.png", "b.png"], ["c.png"]]
+    with pytest.raises(ConfigError, match="one size"):
+        camera_groups(ws, names, CameraMode.SINGLE)
