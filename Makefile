@@ -9,11 +9,13 @@ STAMP  := $(VENV)/.installed
 
 # libusb-1.0-0 and libgomp1: needed by Open3D's wheel; ffmpeg libraries ship inside PyAV's wheel.
 SYSTEM_PACKAGES := libusb-1.0-0 libgomp1 libgl1
+# chromium: the test that renders WS/report.html in a real headless browser (test only).
+TEST_SYSTEM_PACKAGES := chromium
 
 .PHONY: demo test system venv lint clean
 
 system:
-	@missing=""; for p in $(SYSTEM_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	@missing=""; for p in $(SYSTEM_PACKAGES) $(EXTRA_SYSTEM_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	if [ -n "$$missing" ]; then \
 	  echo "installing system packages:$$missing"; \
 	  SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
@@ -36,6 +38,7 @@ demo: $(STAMP)
 
 ## The tests: lint, then pytest (what .ci/run runs).
 test: $(STAMP)
+	$(MAKE) system EXTRA_SYSTEM_PACKAGES="$(TEST_SYSTEM_PACKAGES)"
 	$(VENV)/bin/ruff check sfm_face tests scripts
 	$(PY) -m pytest -q
 

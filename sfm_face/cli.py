@@ -189,9 +189,12 @@ def run_cmd(
     cfg = _guard(build)
     with RichProgress(console) as progress:
         outputs = _guard(pipeline.run, inputs, ws, cfg, overwrite=overwrite, progress=progress)
+    from sfm_face.report import write_report
+
+    html = _guard(write_report, ws)
     for line in pipeline.summary(ws, outputs):
         console.print(line, highlight=False)
-    console.print(f"figures: {ws.report_path}", highlight=False)
+    console.print(f"figures: {ws.report_path}; report: {html}", highlight=False)
 
 
 @app.command()
@@ -246,17 +249,28 @@ def synth(
 def demo(
     output: Annotated[Path, typer.Option("--output", "-o", help="Workspace of the demo (the rendered sample is cached in WS/capture).")] = Path("work/demo"),
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Render and reconstruct again from scratch.")] = False,
+    until: Annotated[str, typer.Option(help="Last stage to run: sparse, dense, mesh or texture.")] = "texture",
 ) -> None:
     """Render the embedded sample (a procedural head, 4 phones), reconstruct it and print how close it came to the truth."""
+    import dataclasses as _dc
+
     from sfm_face import demo as demo_stage
+    from sfm_face import pipeline
 
     ws = Workspace(output)
     _guard(ws.create)
     _setup_logging(_state["verbose"], ws)
+    try:
+        stage = pipeline.Stage(until)
+    except ValueError:
+        _fail(ConfigError(f"--until {until!r}: choose sparse, dense, mesh or texture"), 3)
+    cfg = demo_stage.DemoConfig()
+    cfg = _dc.replace(cfg, pipeline=_dc.replace(cfg.pipeline, until=stage))
     with RichProgress(console) as progress:
-        figures = _guard(demo_stage.run, ws, demo_stage.DemoConfig(), overwrite=overwrite, progress=progress)
+        figures = _guard(demo_stage.run, ws, cfg, overwrite=overwrite, progress=progress)
     _print_sparse_summary(ws, ws.sparse_model_dir(0))
     _print_evaluation(figures)
+    console.print(f"report: {ws.root / 'report.html'}", highlight=False)
 
 
 @app.command()

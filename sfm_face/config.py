@@ -117,7 +117,9 @@ class MapperConfig:
     max_init_retries: int = 2  # then: restart from the best pair of an image still missing, at most this many times
     ba_refine_focal_length: bool = True  # refine focal lengths in bundle adjustment
     ba_refine_principal_point: bool = False  # principal points are poorly constrained with few views
-    ba_refine_extra_params: bool = True  # refine radial distortion
+    ba_refine_extra_params: bool = True  # refine radial distortion (from `extra_params_min_images` images on)
+    extra_params_min_images: int = 8  # with fewer images distortion is kept at 0: 4 views on an arc cannot separate it
+    # from the focal length (4-phone Spot: f 4% off and 0.2 deg with it refined, 0.05% and 0.09 deg without)
     num_threads: int = -1  # pycolmap threads (-1: all cores)
     seed: int = 0  # pycolmap random seed, for repeatable runs
 

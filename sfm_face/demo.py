@@ -4,7 +4,8 @@ The repository ships no third-party data, so the sample is generated: a procedur
 (:func:`sfm_face.synthetic.sample.make_sample_head`) photographed by 4 virtual phones on a 90
 degree arc (:func:`sfm_face.synthetic.stills.render_stills`), with exact ground truth. The
 render is cached in ``WS/capture/`` (reused while its config is unchanged); then every pipeline
-stage that exists runs on it, and :mod:`sfm_face.evaluate.run` compares the result with the truth.
+stage runs on it (sparse, dense, mesh, texture; ``until`` stops earlier), :mod:`sfm_face.evaluate.run`
+compares the result with the truth and ``WS/report.html`` shows it.
 """
 
 from __future__ import annotations
@@ -14,9 +15,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sfm_face.config import SparseConfig, config_hash
+from sfm_face.config import config_hash
 from sfm_face.evaluate.run import EvaluateConfig
 from sfm_face.evaluate.run import run as evaluate
+from sfm_face.pipeline import PipelineConfig
 from sfm_face.progress import Progress
 from sfm_face.synthetic.camera import PhoneRigConfig
 from sfm_face.synthetic.sample import make_sample_head
@@ -35,7 +37,7 @@ class DemoConfig:
     stills: StillsConfig = field(
         default_factory=lambda: StillsConfig(rig=PhoneRigConfig(num_phones=4, width=960, height=540, arc_deg=90.0, height_jitter=0.05))
     )  # the capture: 4 phones, 960x540 (a phone video frame at qHD), 90 degree arc
-    sparse: SparseConfig = field(default_factory=SparseConfig)  # the sparse stage, defaults
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)  # every stage after the capture, defaults
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)  # the comparison with the truth
 
 
@@ -58,11 +60,15 @@ def capture(workspace: Workspace, config: DemoConfig, *, overwrite: bool = False
 
 
 def run(workspace: Workspace, config: DemoConfig, *, overwrite: bool = False, progress: Progress | None = None) -> dict[str, Any]:
-    """Render the sample, reconstruct it, evaluate; returns the evaluation figures."""
-    from sfm_face import sparse
+    """Render the sample, run every stage up to ``config.pipeline.until``, evaluate, write the
+    HTML report; returns the evaluation figures."""
+    from sfm_face import pipeline
+    from sfm_face.report import write_report
 
     progress = progress or Progress()
     workspace.create()
     cap = capture(workspace, config, overwrite=overwrite, progress=progress)
-    sparse.run(cap / "images", workspace, config.sparse, overwrite=overwrite, progress=progress)
-    return evaluate(workspace, cap / "gt", config.evaluate)
+    pipeline.run([cap / "images"], workspace, config.pipeline, overwrite=overwrite, progress=progress)
+    figures = evaluate(workspace, cap / "gt", config.evaluate)
+    write_report(workspace)
+    return figures

@@ -24,7 +24,7 @@ from sfm_face.evaluate.poses import (
     relative_rotation_errors_deg,
     umeyama,
 )
-from sfm_face.evaluate.surface import apply_similarity, icp_refine, load_surface_gt, score_points
+from sfm_face.evaluate.surface import apply_similarity, icp_refine, load_surface_gt, score_points, visual_hull_mask
 from sfm_face.workspace import Workspace
 
 logger = logging.getLogger(__name__)
@@ -41,6 +41,7 @@ class EvaluateConfig:
     geometry: str = "auto"  # which geometry to score: auto (dense, else mesh, else sparse), dense, mesh, sparse
     crop_margin_rel: float = 0.05  # score only points inside the GT subject's box grown by this fraction of its
     # diagonal (the backdrop is not the subject; DTU and Middlebury also crop to the object)
+    visual_hull: bool = True  # and only points inside the subject's GT silhouettes (DTU's observation masks)
 
 
 def _geometry_points(ws: Workspace, which: str, rec: Any) -> tuple[str, np.ndarray]:
@@ -91,6 +92,12 @@ def run(workspace: Workspace, gt_dir: str | Path, config: EvaluateConfig) -> dic
         pts = apply_similarity(pts, s, R, t)
         margin = config.crop_margin_rel * gt.diagonal
         inside = np.all((pts >= gt.vertices.min(0) - margin) & (pts <= gt.vertices.max(0) + margin), axis=1)
+        if config.visual_hull and inside.any():
+            cams = [
+                (np.array(img.camera.calibration_matrix()), np.array(img.cam_from_world().matrix()), (img.camera.width, img.camera.height))
+                for img in pycolmap.Reconstruction(str(gt_path)).images.values()
+            ]
+            inside[inside] = visual_hull_mask(pts[inside], gt, cams)
         figures["points_outside_crop"] = int((~inside).sum())
         pts = pts[inside]
         if config.icp and len(pts) >= 10:

@@ -167,3 +167,59 @@ def icp_refine(points: np.ndarray, gt: SurfaceGroundTruth, *, max_distance: floa
         o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations),
     )
     return np.asarray(result.transformation)
+
+
+def visual_hull_mask(
+    points: np.ndarray,
+    gt: SurfaceGroundTruth,
+    cameras: list[tuple[np.ndarray, np.ndarray, tuple[int, int]]],
+    *,
+    dilate_px: int = 4,
+    scale: float = 0.5,
+) -> np.ndarray:
+    """Which points lie inside the GT subject's visual hull (its silhouettes in the GT cameras).
+
+    The ground truth is the subject alone; a reconstruction also holds the backdrop (floor,
+    walls). A point is kept when, in every camera whose image it falls in, it projects inside the
+    subject's silhouette dilated by ``dilate_px`` (the observation masks DTU evaluates with).
+
+    Args:
+        points: (N, 3) in the GT world frame.
+        gt: the ground truth (its mesh gives the silhouettes, by ray casting).
+        cameras: per camera (K (3, 3), cam_from_world (3, 4), (width, height)), COLMAP pixels.
+        dilate_px: silhouette dilation in full-resolution pixels.
+        scale: resolution factor of the silhouette renders.
+    Returns:
+        (N,) bool.
+    """
+    import cv2
+    import open3d as o3d
+
+    keep = np.ones(len(points), bool)
+    if len(points) == 0:
+        return keep
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(gt.vertices.astype(np.float32)), o3d.core.Tensor(gt.triangles.astype(np.uint32)))
+    for K, cam_from_world, (w, h) in cameras:
+        ws, hs = max(1, round(w * scale)), max(1, round(h * scale))
+        u, v = np.meshgrid((np.arange(ws) + 0.5) / scale, (np.arange(hs) + 0.5) / scale)
+        rays_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
+        R, t = cam_from_world[:, :3], cam_from_world[:, 3]
+        origin = -R.T @ t
+        dirs = rays_cam @ R  # R^T applied to row vectors
+        rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], 1).astype(np.float32)
+        hit = np.isfinite(scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()).reshape(hs, ws)
+        sil = hit.astype(np.uint8)
+        k = max(1, int(round(2 * dilate_px * scale)) + 1)
+        sil = cv2.dilate(sil, np.ones((k, k), np.uint8))
+        pc = points @ R.T + t
+        with np.errstate(divide="ignore", invalid="ignore"):
+            px = (K[0, 0] * pc[:, 0] / pc[:, 2] + K[0, 2]) * scale
+            py = (K[1, 1] * pc[:, 1] / pc[:, 2] + K[1, 2]) * scale
+        inside = (pc[:, 2] > 0) & (px >= 0) & (py >= 0) & (px < ws) & (py < hs)
+        xi = np.clip(px[inside].astype(np.int64), 0, ws - 1)
+        yi = np.clip(py[inside].astype(np.int64), 0, hs - 1)
+        on = np.zeros(len(points), bool)
+        on[np.nonzero(inside)[0]] = sil[yi, xi] > 0
+        keep &= ~inside | on
+    return keep

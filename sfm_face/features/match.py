@@ -60,10 +60,20 @@ def root_sift(desc: np.ndarray) -> np.ndarray:
     return np.sqrt(d)
 
 
+def _seed_flann(seed: int) -> None:
+    """Seed OpenCV's random generator, from which FLANN draws its random trees and hash functions.
+
+    Without it an index depends on every random draw made before in the process (and thread),
+    so the same images could match differently after another run in the same process.
+    """
+    cv2.setRNGSeed(seed)
+
+
 class DescriptorIndex:
     """FLANN indices of one image: KD-tree forest on SIFT, LSH on ORB (built once, queried per pair)."""
 
-    def __init__(self, feats: ImageFeatures, config: MatchConfig, *, use_root_sift: bool) -> None:
+    def __init__(self, feats: ImageFeatures, config: MatchConfig, *, use_root_sift: bool, seed: int = 0) -> None:
+        _seed_flann(seed)
         self.sift = root_sift(feats.sift) if use_root_sift else feats.sift.astype(np.float32)
         self.orb = np.ascontiguousarray(feats.orb)
         self.sift_index = (
@@ -320,12 +330,12 @@ def run(
     feats = [load_features(workspace, n) for n in names]
     pairs = select_pairs(names, feats, config)
 
-    # FLANN draws its random trees and hash functions from the C library's global rand(): build
-    # every index here, serially and in a fixed order, so that runs are repeatable.
+    # FLANN draws its random trees and hash functions from OpenCV's per-thread generator: build
+    # every index here, in this thread, each after seeding it, so that runs are repeatable.
     with progress.task("matching: indexing", total=len(names)) as task:
         indices: dict[int, DescriptorIndex] = {}
         for i in sorted({k for p in pairs for k in p}):
-            indices[i] = DescriptorIndex(feats[i], config, use_root_sift=features.root_sift)
+            indices[i] = DescriptorIndex(feats[i], config, use_root_sift=features.root_sift, seed=verify.seed + i)
             task.advance()
 
     def index_of(i: int) -> DescriptorIndex:

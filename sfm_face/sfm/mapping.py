@@ -38,7 +38,8 @@ def pipeline_options(config: MapperConfig, num_images: int = 0) -> pycolmap.Incr
     opts.init_num_trials = config.init_num_trials
     opts.ba_refine_focal_length = config.ba_refine_focal_length
     opts.ba_refine_principal_point = config.ba_refine_principal_point
-    opts.ba_refine_extra_params = config.ba_refine_extra_params
+    opts.ba_refine_extra_params = config.ba_refine_extra_params and num_images >= config.extra_params_min_images
+    opts.mapper.abs_pose_refine_extra_params = opts.ba_refine_extra_params
     opts.num_threads = config.num_threads
     opts.random_seed = config.seed
     opts.mapper.init_min_num_inliers = config.init_min_num_inliers

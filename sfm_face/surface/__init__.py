@@ -4,7 +4,15 @@ Entry point :func:`run` (``sfm-face mesh WS``) writes ``WS/mesh/poisson_d{D}.ply
 """
 
 from sfm_face.surface.config import CloudSource, MeshConfig, PoissonBackend
-from sfm_face.surface.poisson import Mesh, mesh_from_cloud, poisson, read_mesh_ply, simplify, trim, write_mesh_ply
+from sfm_face.surface.poisson import (
+    Mesh,
+    mesh_from_cloud,
+    poisson,
+    read_mesh_ply,
+    simplify,
+    trim,
+    write_mesh_ply,
+)
 from sfm_face.surface.stage import latest_mesh, mesh_path, run
 
 __all__ = [

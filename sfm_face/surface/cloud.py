@@ -38,6 +38,7 @@ class CameraCentres:
 
     centres: NDArray[np.float64]  # (C, 3) camera centres in the world
     axes: NDArray[np.float64]  # (C, 3) optical axes (unit, world)
+    half_frame_tan: float  # min over cameras of (min(W, H) / 2) / focal: tangent of the narrowest half field of view
 
 
 def dense_path(workspace: Workspace) -> Path:
@@ -61,14 +62,16 @@ def load_reconstruction(workspace: Workspace) -> object:
 
 def camera_centres(rec: object) -> CameraCentres:
     """Centres and optical axes of the registered images of ``rec``."""
-    c, a = [], []
+    c, a, h = [], [], []
     for im in rec.images.values():  # type: ignore[attr-defined]
         if not im.has_pose:
             continue
         m = np.asarray(im.cam_from_world().matrix(), np.float64)
         c.append(-m[:, :3].T @ m[:, 3])
         a.append(m[2, :3])
-    return CameraCentres(centres=np.array(c).reshape(-1, 3), axes=np.array(a).reshape(-1, 3))
+        k = np.asarray(im.camera.calibration_matrix(), np.float64)
+        h.append(0.5 * min(im.camera.width, im.camera.height) / max(k[0, 0], k[1, 1]))
+    return CameraCentres(centres=np.array(c).reshape(-1, 3), axes=np.array(a).reshape(-1, 3), half_frame_tan=min(h, default=1.0))
 
 
 def convergence_point(cams: CameraCentres) -> NDArray[np.float64] | None:
@@ -211,7 +214,8 @@ def subject_box(points: NDArray[np.float64], cams: CameraCentres | None, config:
     if cams is not None:
         p = convergence_point(cams)
         if p is not None:
-            radius = config.subject_radius_rel * float(np.median(np.linalg.norm(cams.centres - p, axis=1)))
+            dist = float(np.median(np.linalg.norm(cams.centres - p, axis=1)))
+            radius = config.subject_radius_frames * cams.half_frame_tan * dist
             near = np.linalg.norm(points - p, axis=1) <= radius
             if near.sum() >= config.min_points:
                 sel = points[near]

@@ -32,13 +32,15 @@ class MeshConfig:
     scale: float = 1.1  # octree cube / cloud bounding cube (PoissonRecon's default 1.1)
     linear_fit: bool = False  # place iso-vertices by linear interpolation (PoissonRecon --linearFit; off by default)
     normal_neighbours: int = 20  # k of the k-NN normal estimation when the cloud has none (PCA, Hoppe et al. 1992)
-    subject_radius_rel: float = 0.6  # keep points within this fraction of the median camera distance of the point the
-    # optical axes converge on (phones aim at the subject; the backdrop lies further than 1.5 distances, demo rig)
+    subject_radius_frames: float = 1.0  # keep points within this many half frame heights (at the median camera
+    # distance) of the point the optical axes converge on: a subject every phone frames whole lies inside; the
+    # demo's head and all its dense points lie within 0.8, the barn backdrop outside (measured, docs/surface.md)
     crop_quantile: float = 0.01  # robust bounds of the subject cloud: per-axis quantiles [q, 1 - q]
     crop_margin_rel: float = 0.05  # the robust box grown by this fraction of its diagonal on every side
-    density_quantile: float = 0.02  # trim vertices whose Poisson density is below this quantile (unsupported surface)
-    max_distance_rel: float = 0.02  # trim vertices further than this fraction of the cloud diagonal from any input
-    # point (issue 9: no spurious surface beyond 2% of the diagonal)
+    density_quantile: float = 0.1  # trim vertices whose Poisson density is below this quantile (unsupported surface);
+    # 0.02 left 10.7% spurious area on the demo's dense cloud, 0.1 with max_distance_rel 0.01 leaves 0.6% (measured)
+    max_distance_rel: float = 0.01  # trim vertices further than this fraction of the cloud diagonal from any input
+    # point (issue 9: no spurious surface beyond 2% of the GT diagonal over more than 1% of the area)
     max_distance_spacings: float = 6.0  # ... or further than this many median point spacings, whichever is larger
     keep_component_ratio: float = 0.1  # keep connected components with at least this share of the largest's triangles
     target_faces: int = 0  # quadric edge collapse to this many triangles (Garland & Heckbert 1997); 0 = keep all;

@@ -6,7 +6,6 @@ import logging
 import time
 from pathlib import Path
 
-
 from sfm_face.config import config_hash
 from sfm_face.progress import Progress
 from sfm_face.surface.cloud import crop, dense_path, load_cloud, load_reconstruction, subject_box

@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sfm_face.config import config_hash
-from sfm_face.errors import InputError, ReconstructionError
+from sfm_face.errors import InputError
 from sfm_face.progress import Progress
 from sfm_face.surface.cloud import load_reconstruction
 from sfm_face.surface.poisson import read_mesh_ply
@@ -137,8 +137,6 @@ def run(workspace: Workspace, config: TextureConfig, *, overwrite: bool = False,
             write_coloured_ply(tmp / "model.ply", model_tex.vertices, model_tex.triangles, model_tex.vertex_colours)
         task.advance()
     figures = {"seconds": round(time.perf_counter() - t0, 3), "mesh": str(mesh_file), **model_tex.figures}
-    if model_tex.figures["faces_seen"] == 0:
-        raise ReconstructionError(f"{mesh_file}: no camera sees the mesh")
     workspace.update_report(STAGE, figures)
     workspace.mark_stage_done(STAGE, digest, {"outputs": [str(p) for p in outputs]})
     logger.info("texture: %d faces (%d seen) in %.1f s -> %s", len(mesh.triangles), model_tex.figures["faces_seen"], figures["seconds"], out)

@@ -86,13 +86,16 @@ def load_views(images_dir: Path, rec: object, masks_dir: Path | None = None) -> 
     Raises:
         InputError: an image is missing, unreadable or of the wrong size.
     """
+    import pycolmap
+
     views = []
     for im in sorted((i for i in rec.images.values() if i.has_pose), key=lambda i: i.name):  # type: ignore[attr-defined]
         path = images_dir / im.name
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.exists() else None
         if bgr is None:
             raise InputError(f"{path}: image of the sparse model missing or unreadable; restore it or rerun sparse")
-        cam = im.camera
+        # an owned copy: im.camera points into `rec`, which may be freed before the views are used
+        cam = pycolmap.Camera(model=im.camera.model, width=im.camera.width, height=im.camera.height, params=im.camera.params)
         if (bgr.shape[1], bgr.shape[0]) != (cam.width, cam.height):
             raise InputError(f"{path}: {bgr.shape[1]}x{bgr.shape[0]} but the model says {cam.width}x{cam.height}; rerun sparse")
         mask = None

@@ -1,0 +1,133 @@
+"""Surface stage: Poisson on exact geometry, trimming, simplification, bad input, atomic outputs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import sfm_face  # noqa: F401 - before pycolmap (zlib / PNG writer clash)
+from sfm_face.errors import ConfigError, InputError
+from sfm_face.surface import (
+    MeshConfig,
+    PoissonBackend,
+    mesh_from_cloud,
+    poisson,
+    read_mesh_ply,
+    simplify,
+)
+from sfm_face.surface import run as mesh_run
+from sfm_face.surface.cloud import orient_towards
+from sfm_face.workspace import Workspace
+
+
+def sphere_cloud(n: int, *, seed: int = 0, radius: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    d = rng.standard_normal((n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return radius * d, d.copy()
+
+
+def write_cloud(path: Path, points: np.ndarray, normals: np.ndarray | None) -> None:
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    if normals is not None:
+        pcd.normals = o3d.utility.Vector3dVector(normals)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    o3d.io.write_point_cloud(str(path), pcd)
+
+
+def test_poisson_sphere_within_tolerance() -> None:
+    pts, nrm = sphere_cloud(20_000)
+    mesh, counts = mesh_from_cloud(pts, nrm, None, MeshConfig(octree_depth=7))
+    r = np.linalg.norm(mesh.vertices, axis=1)
+    # depth 7 over a 2.2-wide cube: cells of 0.017; the surface is within a fraction of a cell
+    assert np.quantile(np.abs(r - 1.0), 0.9) < 0.005
+    assert np.abs(r - 1.0).max() < 0.02
+    assert len(mesh.triangles) > 5000
+    assert counts["poisson_triangles"] >= len(mesh.triangles)
+    # closed sphere: the trim must not have eaten more than the density quantile's share
+    assert len(mesh.vertices) > 0.8 * counts["poisson_vertices"]
+
+
+def test_pymeshlab_backend_sphere() -> None:
+    pts, nrm = sphere_cloud(3_000, seed=1)
+    mesh = poisson(pts, nrm, depth=5, backend=PoissonBackend.PYMESHLAB, threads=2)
+    r = np.linalg.norm(mesh.vertices, axis=1)
+    assert np.quantile(np.abs(r - 1.0), 0.9) < 0.03
+
+
+def test_trim_removes_unsupported_lid() -> None:
+    pts, nrm = sphere_cloud(20_000, seed=2)
+    keep = pts[:, 2] < 0.5  # an open cap: Poisson closes it, the trim must cut the lid away
+    mesh, _ = mesh_from_cloud(pts[keep], nrm[keep], None, MeshConfig(octree_depth=7, max_distance_rel=0.02))
+    assert mesh.vertices[:, 2].max() < 0.5 + 0.05
+    assert np.quantile(np.abs(np.linalg.norm(mesh.vertices, axis=1) - 1.0), 0.9) < 0.01
+
+
+def test_simplify_to_target_faces() -> None:
+    pts, nrm = sphere_cloud(10_000, seed=3)
+    mesh = poisson(pts, nrm, depth=6)
+    small = simplify(mesh, 1700)
+    assert 1500 <= len(small.triangles) <= 1700
+    assert np.abs(np.linalg.norm(small.vertices, axis=1) - 1.0).max() < 0.05
+
+
+def test_orientation_towards_cameras() -> None:
+    n = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    towards = np.array([[0.0, 0.0, -2.0], [0.1, 0.0, 3.0]])
+    out = orient_towards(n, towards)
+    assert out[0, 2] == -1.0 and out[1, 2] == 1.0
+
+
+@pytest.mark.parametrize("depth", [0, 17, -3])
+def test_depth_outside_range(depth: int) -> None:
+    pts, nrm = sphere_cloud(1000)
+    with pytest.raises(ConfigError, match="1..16"):
+        poisson(pts, nrm, depth=depth)
+
+
+def test_empty_tiny_and_normal_free_clouds() -> None:
+    with pytest.raises(InputError, match="0 points"):
+        poisson(np.zeros((0, 3)), np.zeros((0, 3)), depth=6)
+    pts, nrm = sphere_cloud(10)
+    with pytest.raises(InputError, match="at least"):
+        poisson(pts, nrm, depth=6)
+    pts, _ = sphere_cloud(1000)
+    with pytest.raises(InputError, match="normals"):
+        poisson(pts, np.zeros_like(pts), depth=6)
+    with pytest.raises(InputError, match="normals"):
+        poisson(pts, None, depth=6)  # type: ignore[arg-type]
+
+
+def test_stage_failed_run_keeps_previous_mesh(tmp_path: Path) -> None:
+    ws = Workspace(tmp_path / "ws").create()
+    dense = ws.root / "dense" / "points.ply"
+    pts, nrm = sphere_cloud(8000, seed=4)
+    write_cloud(dense, pts, nrm)
+    cfg = MeshConfig(octree_depth=6)
+    out = mesh_run(ws, cfg)
+    assert out.name == "poisson_d6.ply"
+    before = out.read_bytes()
+    assert len(read_mesh_ply(out).triangles) > 1000
+    assert ws.read_report()["stages"]["mesh"]["source"] == "dense"
+    # resumable: a rerun with the same config and input is skipped
+    assert mesh_run(ws, cfg) == out and out.read_bytes() == before
+    write_cloud(dense, pts[:5], nrm[:5])
+    with pytest.raises(InputError, match="points"):
+        mesh_run(ws, cfg, overwrite=True)
+    write_cloud(dense, pts, None)
+    with pytest.raises(InputError, match="no normals"):
+        mesh_run(ws, cfg, overwrite=True)
+    assert out.read_bytes() == before
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
+
+
+def test_stage_needs_a_workspace(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="no such workspace"):
+        mesh_run(Workspace(tmp_path / "nope"), MeshConfig())
+    ws = Workspace(tmp_path / "empty").create()
+    with pytest.raises(InputError, match="sparse"):
+        mesh_run(ws, MeshConfig())
