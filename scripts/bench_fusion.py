@@ -22,7 +22,12 @@ import pycolmap
 
 from sfm_face import sparse
 from sfm_face.config import SparseConfig
-from sfm_face.evaluate.poses import pose_errors, poses_from_reconstruction, read_gt_poses, relative_rotation_errors_deg
+from sfm_face.evaluate.poses import (
+    pose_errors,
+    poses_from_reconstruction,
+    read_gt_poses,
+    relative_rotation_errors_deg,
+)
 from sfm_face.workspace import Workspace
 
 

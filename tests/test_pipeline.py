@@ -10,7 +10,12 @@ from typer.testing import CliRunner
 
 from sfm_face.cli import app
 from sfm_face.errors import InputError
-from sfm_face.evaluate.poses import pose_errors, poses_from_reconstruction, read_gt_poses, relative_rotation_errors_deg
+from sfm_face.evaluate.poses import (
+    pose_errors,
+    poses_from_reconstruction,
+    read_gt_poses,
+    relative_rotation_errors_deg,
+)
 from sfm_face.pipeline import classify_inputs
 from sfm_face.synthetic.camera import PhoneRigConfig
 from sfm_face.synthetic.sample import make_sample_head

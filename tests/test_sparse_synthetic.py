@@ -12,7 +12,12 @@ from typer.testing import CliRunner
 from sfm_face import sparse
 from sfm_face.cli import app
 from sfm_face.config import SparseConfig
-from sfm_face.evaluate.poses import pose_errors, poses_from_reconstruction, read_gt_poses, relative_rotation_errors_deg
+from sfm_face.evaluate.poses import (
+    pose_errors,
+    poses_from_reconstruction,
+    read_gt_poses,
+    relative_rotation_errors_deg,
+)
 from sfm_face.synthetic.camera import PhoneRigConfig
 from sfm_face.synthetic.stills import StillsConfig, render_stills
 from sfm_face.workspace import Workspace

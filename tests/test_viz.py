@@ -19,12 +19,11 @@ def make_demo_workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.getbasetemp() / "viz_demo_ws"
     if (root / "texture" / "model.ply").exists():
         return root
+    import dataclasses
+
     import open3d as o3d
 
     from sfm_face import demo
-
-    import dataclasses
-
     from sfm_face.pipeline import Stage
 
     ws = Workspace(root)

@@ -24,7 +24,13 @@ from sfm_face.evaluate.poses import (
     relative_rotation_errors_deg,
     umeyama,
 )
-from sfm_face.evaluate.surface import apply_similarity, icp_refine, load_surface_gt, score_points, visual_hull_mask
+from sfm_face.evaluate.surface import (
+    apply_similarity,
+    icp_refine,
+    load_surface_gt,
+    score_points,
+    visual_hull_mask,
+)
 from sfm_face.workspace import Workspace
 
 logger = logging.getLogger(__name__)
