@@ -239,7 +239,7 @@ def verify_pair(
     # The planar test only asks how many F inliers one homography explains: estimate H on the F
     # inliers (mostly inliers, so AC-RANSAC exits early), not on all putative matches.
     sel = f_res.inliers
-    h_res = acransac.estimate_homography(x1[sel], x2[sel], size1, size2, dataclasses.replace(rconf, max_iterations=256))
+    h_res = acransac.estimate_homography(x1[sel], x2[sel], size1, size2, dataclasses.replace(rconf, max_iterations=128))
     H = zeros
     cfg = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
     if h_res is not None and h_res.meaningful:
@@ -275,19 +275,23 @@ def select_pairs(names: list[str], feats: list[ImageFeatures], config: MatchConf
 
 
 def _bow_similarity(feats: list[ImageFeatures], vocab_size: int = 256, seed: int = 0) -> np.ndarray:
-    """(I, I) cosine similarity of tf-idf visual-word histograms (Sivic & Zisserman 2003)."""
+    """(I, I) cosine similarity of tf-idf visual-word histograms (Sivic & Zisserman 2003).
+
+    The vocabulary is a k-means of 200 descriptors per image (10 iterations): a coarse one, but
+    retrieval only has to rank the likely pairs above the unlikely ones.
+    """
     rng = np.random.default_rng(seed)
     descs = [root_sift(f.sift) for f in feats]
-    sample = np.concatenate([d[rng.choice(len(d), min(len(d), 500), replace=False)] for d in descs if len(d)])
+    sample = np.concatenate([d[rng.choice(len(d), min(len(d), 200), replace=False)] for d in descs if len(d)])
     k = min(vocab_size, len(sample))
-    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 1e-3)
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 10, 1e-3)
     cv2.setRNGSeed(seed)
     _, _, centers = cv2.kmeans(sample.astype(np.float32), k, None, criteria, 1, cv2.KMEANS_PP_CENTERS)
     index = cv2.flann_Index(centers, {"algorithm": 1, "trees": 4})
     hist = np.zeros((len(feats), k))
     for i, d in enumerate(descs):
         if len(d):
-            words, _ = _knn(index, d, 1, 32)
+            words, _ = _knn(index, d, 1, 8)
             hist[i] = np.bincount(words[:, 0], minlength=k)
     df = (hist > 0).sum(axis=0)
     idf = np.log(len(feats) / np.maximum(df, 1))
