@@ -30,7 +30,7 @@ from sfm_face import dense, sparse
 from sfm_face.config import SparseConfig
 from sfm_face.dense.ply import read_points_ply
 from sfm_face.evaluate.poses import poses_from_reconstruction, umeyama
-from sfm_face.evaluate.surface import apply_similarity, load_surface_gt, score_points
+from sfm_face.evaluate.surface import apply_similarity, distances_to_mesh, load_surface_gt
 from sfm_face.workspace import Workspace
 
 
@@ -76,14 +76,72 @@ def write_gt_masks(ws: Workspace, cap: Path) -> None:
 
 
 def score(ws: Workspace, cap: Path, ply: Path) -> dict[str, float]:
+    """`sfm-face evaluate` figures (camera-centre similarity, crop to the subject box), plus per-support distances and normal errors."""
+    from scipy.spatial import cKDTree
+
+    from sfm_face.evaluate.run import EvaluateConfig
+    from sfm_face.evaluate.run import run as evaluate
+
+    ev = evaluate(ws, cap / "gt", EvaluateConfig(geometry="dense"))
+    out: dict[str, float] = {**ev["surface"], "rotation_error_median_deg": ev["cameras"].get("rotation_median_deg", float("nan"))}
     pts = read_points_ply(ply)
     X = np.stack([pts["x"], pts["y"], pts["z"]], 1).astype(np.float64)
+    N = np.stack([pts["nx"], pts["ny"], pts["nz"]], 1).astype(np.float64)
     est = poses_from_reconstruction(pycolmap.Reconstruction(str(ws.sparse_model_dir(0))))
     gt = poses_from_reconstruction(pycolmap.Reconstruction(str(cap / "gt")))
     names = sorted(set(est) & set(gt))
     s, R, t = umeyama(np.array([est[n].center for n in names]), np.array([gt[n].center for n in names]))
     g = load_surface_gt(cap / "gt")
-    return score_points(apply_similarity(X, s, R, t), g).as_dict()
+    Xa = apply_similarity(X, s, R, t)
+    margin = 0.05 * g.diagonal
+    inside = np.all((Xa >= g.vertices.min(0) - margin) & (Xa <= g.vertices.max(0) + margin), axis=1)
+    d = distances_to_mesh(Xa[inside], g.vertices, g.triangles) / g.diagonal
+    k = pts["num_images"][inside]
+    for m in (2, 3, 4):
+        if (k == m).any():
+            out[f"accuracy_rel_{m}_images"] = float(np.quantile(d[k == m], 0.9))
+    vis = np.load(cap / "gt" / "visibility.npz")
+    _, i = cKDTree(vis["points_in_world"]).query(Xa[inside])
+    cosang = np.einsum("ij,ij->i", N[inside] @ R.T, vis["normals_in_world"][i])
+    ang = np.degrees(np.arccos(np.clip(cosang, -1, 1)))
+    out["normal_error_median_deg"] = float(np.median(ang))
+    out["normal_error_p90_deg"] = float(np.quantile(ang, 0.9))
+    return out
+
+
+def splat_png(ws: Workspace, ply: Path, out: Path, view: int = 0, splat: int = 2) -> None:
+    """Render the cloud from registered camera ``view`` (z-buffered splat x splat squares, numpy only) beside its input image."""
+    pts = read_points_ply(ply)
+    X = np.stack([pts["x"], pts["y"], pts["z"]], 1).astype(np.float64)
+    col = np.stack([pts["blue"], pts["green"], pts["red"]], 1)
+    rec = pycolmap.Reconstruction(str(ws.sparse_model_dir(0)))
+    im = sorted((i for i in rec.images.values() if i.has_pose), key=lambda i: i.name)[view]
+    img = cv2.imread(str(ws.images_dir / im.name))
+    h, w = img.shape[:2]
+    m = np.array(im.cam_from_world().matrix())
+    K = np.array(im.camera.calibration_matrix())
+    x = X @ m[:, :3].T + m[:, 3]
+    ok = x[:, 2] > 0
+    uv = (x[ok, :2] / x[ok, 2:3]) @ K[:2, :2].T + K[:2, 2] - 0.5
+    z, c = x[ok, 2], col[ok]
+    canvas = np.zeros_like(img)
+    zbuf = np.full((h, w), np.inf)
+    for dx in range(splat):
+        for dy in range(splat):
+            u = np.floor(uv[:, 0]).astype(int) + dx
+            v = np.floor(uv[:, 1]).astype(int) + dy
+            inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            u, v, zz, cc = u[inside], v[inside], z[inside], c[inside]
+            o = np.argsort(-zz)  # far first: nearer points overwrite
+            u, v, zz, cc = u[o], v[o], zz[o], cc[o]
+            nearer = zz < zbuf[v, u]
+            canvas[v[nearer], u[nearer]] = cc[nearer]
+            zbuf[v[nearer], u[nearer]] = np.minimum(zbuf[v[nearer], u[nearer]], zz[nearer])
+    both = np.hstack([img, canvas])
+    cv2.putText(both, f"input {im.name}", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1)
+    cv2.putText(both, f"dense cloud, {len(X)} points, same camera, {splat}x{splat} px splats", (w + 8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), both)
 
 
 def main() -> None:
@@ -94,8 +152,11 @@ def main() -> None:
     ap.add_argument("--phones", type=int, default=4)
     ap.add_argument("--gt-poses", action="store_true", help="use the GT cameras instead of running sparse")
     ap.add_argument("--gt-masks", action="store_true", help="write subject masks from the GT mesh")
-    ap.add_argument("--level", type=int, default=None)
+    ap.add_argument("--level", type=int, default=None, help="pyramid level (default: automatic, see DenseConfig)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="DenseConfig field override (repeatable)")
     ap.add_argument("--json", type=Path, help="write the figures here")
+    ap.add_argument("--png", type=Path, help="render the cloud from a registered camera beside its image (PNG)")
+    ap.add_argument("--png-view", type=int, default=0, help="index of that camera (sorted by name)")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
@@ -107,12 +168,16 @@ def main() -> None:
         cap = ws.root / "capture"
     if args.gt_masks and cap is not None:
         write_gt_masks(ws, cap)
-    cfg = dense.DenseConfig() if args.level is None else dense.DenseConfig(level=args.level)
+    over: dict[str, object] = {} if args.level is None else {"level": args.level}
+    for kv in args.set:
+        key, val = kv.split("=", 1)
+        over[key] = json.loads(val)
+    cfg = dense.DenseConfig(**over)  # type: ignore[arg-type]
     t0 = time.perf_counter()
     ply = dense.run(ws, cfg, overwrite=True)
     total = time.perf_counter() - t0
     fig = ws.read_report()["stages"]["dense"]
-    print(f"dense: {fig['points']} points ({fig['two_view_points']} two-view) from {fig['seeds']} seeds, {total:.1f} s total")
+    print(f"dense (level {fig['level']}): {fig['points']} points ({fig['two_view_points']} two-view) from {fig['seeds']} seeds, {total:.1f} s total")
     print(f"  undistort {fig['seconds_undistort']:.2f} s, seed matching {fig['seconds_seed_matching']:.2f} s, "
           f"seed optimisation {fig['seconds_seed_optimisation']:.2f} s")
     print("  round  waves  added  optimised  patches  expand_s  filter_s")
@@ -128,6 +193,11 @@ def main() -> None:
         out["score"] = sc
         print(f"  accuracy(90%) {sc['accuracy_rel'] * 100:.3f}% of diagonal, completeness@0.6% {sc['completeness'] * 100:.1f}% "
               f"over {sc['num_gt_points']} GT points seen by >= 2 phones; spurious {sc['spurious_share'] * 100:.1f}%")
+        per = ", ".join(f"{m} images {sc[f'accuracy_rel_{m}_images'] * 100:.3f}%" for m in (2, 3, 4) if f"accuracy_rel_{m}_images" in sc)
+        print(f"  accuracy(90%) per support: {per}; normal error median {sc['normal_error_median_deg']:.1f} deg, "
+              f"90% {sc['normal_error_p90_deg']:.1f} deg; camera rotation error median {sc['rotation_error_median_deg']:.3f} deg")
+    if args.png:
+        splat_png(ws, ply, args.png, args.png_view, splat=2 * 2 ** int(fig["level"]))  # one cell of the patch grid
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
 

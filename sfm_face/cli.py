@@ -305,8 +305,9 @@ def _print_evaluation(figures: dict[str, Any]) -> None:
     if "surface" in figures:
         s = figures["surface"]
         console.print(
-            f"[bold]{figures['geometry']} geometry[/] {s['num_points']} points: accuracy (90%) {100 * s['accuracy_rel']:.3f}% of the "
-            f"GT diagonal, completeness {100 * s['completeness']:.1f}% within {100 * s['threshold_rel']:.2f}% of the diagonal",
+            f"[bold]{figures['geometry']} geometry[/] {s['num_points']} points on the subject: accuracy (90%) {100 * s['accuracy_rel']:.3f}% of the "
+            f"GT diagonal, completeness {100 * s['completeness']:.1f}% within {100 * s['threshold_rel']:.2f}% of the diagonal "
+            f"(aligned by {figures.get('alignment', 'camera centres')})",
             highlight=False,
         )
 
@@ -506,7 +507,7 @@ def dense_cmd(
     workspace: Annotated[Path, typer.Argument(help="Workspace with a sparse model (sparse/0) from `sfm-face sparse`.")],
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo the stage even if dense/points.ply is current.")] = False,
     config_file: Annotated[Path | None, typer.Option("--config", help="JSON object of DenseConfig options (see docs/dense.md); CLI options override it.")] = None,
-    level: Annotated[int | None, typer.Option(help="Pyramid level of the patches: 0 full size (default), 1 half (PMVS2's default, faster).")] = None,
+    level: Annotated[int | None, typer.Option(help="Pyramid level of the patches: 0 full size, 1 half (PMVS2's default, faster); default: 0 up to 4 MP of registered pixels, else 1.")] = None,
     min_images: Annotated[int | None, typer.Option(help="Images a patch needs, reference included (default 3, PMVS2).")] = None,
     two_view: Annotated[bool | None, typer.Option("--two-view/--no-two-view", help="Accept 2-image patches with a stricter NCC (default: when <= 4 images).")] = None,
     rounds: Annotated[int | None, typer.Option(help="Expand + filter rounds (default 3).")] = None,

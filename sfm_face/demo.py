@@ -38,7 +38,9 @@ class DemoConfig:
         default_factory=lambda: StillsConfig(rig=PhoneRigConfig(num_phones=4, width=960, height=540, arc_deg=90.0, height_jitter=0.05))
     )  # the capture: 4 phones, 960x540 (a phone video frame at qHD), 90 degree arc
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)  # every stage after the capture, defaults
-    evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)  # the comparison with the truth
+    # The comparison with the truth. ICP on: 4 camera centres on an arc fix the similarity poorly
+    # about the arc's chord (a 1-2 degree tilt that would dominate the surface figures).
+    evaluate: EvaluateConfig = field(default_factory=lambda: EvaluateConfig(icp=True))
 
 
 def capture(workspace: Workspace, config: DemoConfig, *, overwrite: bool = False, progress: Progress | None = None) -> Path:

@@ -87,14 +87,42 @@ def test_optimise_recovers_depth_and_normal_of_a_plane() -> None:
     n0 /= np.linalg.norm(n0, axis=1, keepdims=True)
     S = np.ones((B, 3), bool)
     S[:, 1] = False
-    c, n = optimise(views, cams, np.ones(B, np.int64), start, n0, S, mu=7, level=0, iterations=6, depth_step_px=2.0,
-                    normal_step_deg=16.0)
+    cfg = DenseConfig()
+    c, n = optimise(views, cams, np.ones(B, np.int64), start, n0, S, mu=7, level=0, iterations=cfg.optimise_iterations,
+                    depth_step_px=cfg.depth_step_px, normal_step_deg=cfg.normal_step_deg,
+                    depth_only=cfg.depth_only_iterations, lm_iterations=cfg.lm_iterations)
     depth_err = np.linalg.norm(c - truth, axis=1) / s_true
     ang = np.degrees(np.arccos(np.clip(n @ PLANE_NORMAL, -1, 1)))
-    # Measured (6 iterations, mu=7, level 0): depth error median 0.05%, max 0.66%; normal error median 7,
-    # max 28 degrees: the depth is recovered tightly, the normal only loosely by a 7-pixel patch (see docs/dense.md).
-    assert np.median(depth_err) < 2e-3 and np.max(depth_err) < 1.2e-2, depth_err
-    assert np.median(ang) < 10.0, ang
+    # Measured (defaults: 2 depth-only coordinate steps, 4 Levenberg-Marquardt steps): depth error median 0.022%,
+    # max 0.057%; normal error median 1.2, max 5.6 degrees. The coordinate search alone (5 iterations, normals
+    # searched from the first) stopped at median 7 degrees: at a wrong depth its normal search wanders off.
+    assert np.median(depth_err) < 5e-4 and np.max(depth_err) < 2e-3, depth_err
+    assert np.median(ang) < 2.0 and np.max(ang) < 8.0, ang
+
+
+def test_homography_warp_matches_the_grid_points() -> None:
+    """The plane-induced homography puts the samples where the grid points on the patch plane project."""
+    from sfm_face.dense.photo import patch_points, project, ref_grid, sample, warp_samples
+
+    views = plane_views()
+    cams = Cameras.of(views)
+    rng = np.random.default_rng(3)
+    B = 5
+    centre = PLANE_POINT + rng.normal(scale=0.05, size=(B, 3))
+    normal = PLANE_NORMAL + rng.normal(scale=0.2, size=(B, 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    ref = np.ones(B, np.int64)
+    g = ref_grid(views, cams, ref, centre, mu=7, level=0)
+    X, _, ok = patch_points(cams, ref, centre, normal, 7, 0)
+    assert ok.all()
+    which = np.zeros((B, 3), bool)
+    which[:, 2] = True
+    bn, slot_view = warp_samples(views, cams, g, ref, centre, normal, which, mu=7)
+    assert (slot_view[:, 0] == 2).all()
+    uv, _ = project(cams, 2, X)
+    want = sample(views[2].pyramid[0], uv, 0)
+    want = (want - want.mean(1, keepdims=True)) / want.std(1, keepdims=True)
+    np.testing.assert_allclose(bn[:, 0], want, atol=2e-3)
 
 
 def test_ply_round_trip(tmp_path: Path) -> None:
@@ -160,8 +188,8 @@ def test_head_capture_accuracy(head_capture: Path) -> None:
     assert run(ws, cfg) == out and out.stat().st_mtime_ns == mtime
 
 
-ACC_TOL = 0.013  # measured 0.86% of the diagonal (head, 480x270, level 1); margin 1.5x
-COMPL_TOL = 0.25  # measured 33% at 0.6% of the diagonal
+ACC_TOL = 0.0105  # measured 0.77% of the diagonal (head, 480x270, level 1; 0.86% before the LM normal refinement); margin 1.35x
+COMPL_TOL = 0.30  # measured 36.9% at 0.6% of the diagonal (33% before)
 
 
 def _text_model(folder: Path, names: list[str]) -> None:

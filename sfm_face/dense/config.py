@@ -13,29 +13,37 @@ class DenseConfig:
     comment says they were measured with ``scripts/bench_dense.py`` (see docs/dense.md).
     """
 
-    level: int = 0  # pyramid level of the reference samples (PMVS2 uses 1; 0 measured on Spot 960x540: accuracy 0.34% vs 0.57% of the diagonal)
+    level: int | None = None  # pyramid level of the reference samples; None: 0 up to `auto_level_pixels`, else 1 (PMVS2 uses 1)
+    auto_level_pixels: float = 4.0e6  # registered pixels in all (measured: Spot 4 x 960x540 = 2.1 MP at level 0 in ~8 s; temple 16 x 640x480 = 4.9 MP at level 1 in ~48 s)
     patch_size: int = 7  # mu: the patch is a mu x mu grid of samples (PMVS2 `wsize` 7)
     cell_size: int = 2  # beta1: cell side in pixels at `level` (PMVS2 `csize` 2)
     min_images: int = 3  # images (reference included) a patch needs (PMVS2 `minImageNum` 3)
     two_view: bool | None = None  # accept 2-image patches with `two_view_ncc`; None: when <= 4 images are registered
-    two_view_ncc: float = 0.8  # stricter NCC for a 2-image patch (measured: 0.8 keeps grazing surfaces, drops ghosts)
+    two_view_ncc: float = 0.88  # stricter NCC for a 2-image patch (measured on Spot, our sparse: accuracy 0.28% vs 0.30% at 0.85, 0.42% at 0.7)
     ncc_before: float = 0.4  # alpha0: NCC an image needs before optimisation (Furukawa & Ponce 2010, Sec. 4.1)
     ncc_after: float = 0.7  # alpha1: NCC an image needs after optimisation (PMVS2 `threshold` 0.7)
     ncc_relax_per_round: float = 0.05  # alpha1 drops by this each round (PMVS2 lowers its threshold by 0.05 per iteration)
     rounds: int = 3  # n: expand + filter rounds (Furukawa & Ponce 2010: 3)
     max_waves: int = 400  # expansion waves per round at most (a wave grows every patch by one cell)
-    optimise_iterations: int = 5  # coordinate-search iterations over depth and the two normal angles (measured)
+    optimise_iterations: int = 2  # coordinate-search iterations (depth only while < depth_only_iterations)
+    depth_only_iterations: int = 2  # coordinate-search iterations that move the depth only (measured: the normal search at a wrong depth wanders off)
+    lm_iterations: int = 4  # Levenberg-Marquardt steps on depth + 2 normal angles after the coordinate search (plane test: normal 1.2 deg)
+    max_optimise_views: int = 4  # optimise over at most this many views (best NCC first) besides the reference; 0: all
     depth_step_px: float = 2.0  # first depth step, in pixels of displacement in the other images; halved per iteration
     normal_step_deg: float = 16.0  # first normal-angle step in degrees; halved per iteration (measured)
-    max_view_angle_deg: float = 75.0  # images seeing a patch beyond this angle from its normal are not in V (PMVS2 uses 60-80)
+    max_view_angle_deg: float = 85.0  # images seeing a patch beyond this angle from its normal are not in V (measured on Spot: 85 gains 2% completeness over 75)
     min_texture: float = 2.0  # std of the reference samples (8-bit grey levels) below which a patch is untextured (measured)
     harris_features: int = 3000  # Harris corners per image for seeds (Shi & Tomasi 1994 goodFeaturesToTrack)
     dog_features: int = 3000  # difference-of-Gaussian (SIFT detector) blobs per image for seeds
+    seed_block_px: int = 32  # features are thinned to the strongest `seed_per_block` per block of this side (PMVS2: 32)
+    seed_per_block: int = 4  # per detector (PMVS2: 4); 0 keeps them all
     epipolar_px: float = 2.0  # a seed match lies this close to the epipolar line (Furukawa & Ponce 2010: 2 px)
     seed_neighbours: int = 4  # each image is matched with this many neighbours (smallest angle between optical axes)
     use_sparse_points: bool = True  # the sparse model's 3D points seed patches too
     depth_margin_cells: float = 2.0  # depth tests: a patch is in front of / behind another beyond this many cell footprints
+    slope_margin_max_deg: float = 80.0  # depth margins grow with the patch's slope in the view up to this angle (pmvs._margin); 0: off
     neighbour_share: float = 0.25  # neighbourhood filter: share of n-adjacent neighbours needed (Furukawa & Ponce 2010: 0.25)
+    two_view_neighbour_share: float = 0.6  # the neighbourhood filter share for 2-image patches (measured on Spot: accuracy 0.22% vs 0.25% with 0.25)
     min_component: int = 30  # connected groups of fewer patches are removed (measured)
     max_patches: int = 2_000_000  # stop expanding beyond this many patches (memory guard, ~0.2 GiB)
     batch: int = 4096  # patches optimised together (bounds memory: batch x 9 x images x mu^2 floats)

@@ -9,6 +9,7 @@ pyramid levels, waves and rounds only.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -113,6 +114,23 @@ def footprint(cams: Cameras, j: NDArray[np.int64] | int, depth: NDArray[np.float
     return depth * cfg.cell_size * (2.0**cfg.level) / cams.K[j, 0, 0]
 
 
+def _margin(cams: Cameras, j: int, centre: NDArray[np.float64], normal: NDArray[np.float64], z: NDArray[np.float64],
+            cfg: DenseConfig) -> NDArray[np.float64]:
+    """Depth margin of the depth tests in view j: ``depth_margin_cells`` footprints plus the depth extent of the
+    patch's plane over one cell, footprint x tan(angle between normal and view ray), the angle capped at ``slope_margin_max_deg``.
+
+    Without the second term, patches of one surface seen obliquely in view j fall into the same cell at depths
+    farther apart than the margin and outvote each other (measured on templeSparseRing, round 1: 27k of 67k new
+    patches removed as conflicting).
+    """
+    if cfg.slope_margin_max_deg <= 0:
+        return cfg.depth_margin_cells * footprint(cams, j, z, cfg)
+    to_cam = cams.C[j] - centre
+    cos = np.abs(np.einsum("bi,bi->b", normal, to_cam)) / np.maximum(np.linalg.norm(to_cam, axis=1), 1e-12)
+    tan = np.sqrt(np.maximum(1 - cos**2, 0)) / np.maximum(cos, np.cos(np.radians(cfg.slope_margin_max_deg)))
+    return (cfg.depth_margin_cells + tan) * footprint(cams, j, z, cfg)
+
+
 def visible(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[np.float64], normal: NDArray[np.float64],
             cfg: DenseConfig, *, depth_test: bool) -> NDArray[np.bool_]:
     """V(p): views where each of B patches is in the image, in the mask, faces the camera and (optionally) is not occluded.
@@ -133,7 +151,7 @@ def visible(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[np.flo
             ok &= grid.mask[j][cy, cx]
         if depth_test:
             d = grid.depth[j][cy, cx]
-            ok &= ~(z > d + cfg.depth_margin_cells * footprint(cams, j, z, cfg))
+            ok &= ~(z > d + _margin(cams, j, centre, normal, z, cfg))
         out[:, j] = ok
     return out
 
@@ -156,13 +174,20 @@ def refine(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[np.floa
         ncc0, std = ncc_matrix(views, cams, r, c, n, vis, mu=cfg.patch_size, level=cfg.level)
         S = vis & (np.nan_to_num(ncc0, nan=-1.0) > cfg.ncc_before)
         S[np.arange(len(r)), r] = False
+        if cfg.max_optimise_views > 0 and S.sum(1).max(initial=0) > cfg.max_optimise_views:
+            # Optimise over the best views only (the cost grows with |S|); V* is decided over all of V(p) after.
+            order = np.argsort(-np.where(S, np.nan_to_num(ncc0, nan=-1.0), -np.inf), axis=1, kind="stable")
+            top = np.zeros_like(S)
+            np.put_along_axis(top, order[:, : cfg.max_optimise_views], True, axis=1)
+            S &= top
         keep = inref & (std > cfg.min_texture) & (S.sum(1) + 1 >= need)
         idx = np.nonzero(keep)[0]
         if len(idx) == 0:
             continue
         t0 = time.perf_counter()
         c2, n2 = optimise(views, cams, r[idx], c[idx], n[idx], S[idx], mu=cfg.patch_size, level=cfg.level,
-                          iterations=cfg.optimise_iterations, depth_step_px=cfg.depth_step_px, normal_step_deg=cfg.normal_step_deg)
+                          iterations=cfg.optimise_iterations, depth_step_px=cfg.depth_step_px, normal_step_deg=cfg.normal_step_deg,
+                          depth_only=cfg.depth_only_iterations, lm_iterations=cfg.lm_iterations)
         stats.optimise_seconds += time.perf_counter() - t0
         stats.optimised += len(idx)
         r2 = r[idx]
@@ -240,6 +265,8 @@ def seed_candidates(views: list[View], cams: Cameras, rec_points: NDArray[np.flo
                 continue
             X = _triangulate(cams.K[i] @ np.hstack([cams.R[i], cams.t[i][:, None]]),
                              cams.K[j] @ np.hstack([cams.R[j], cams.t[j][:, None]]), xi[ii_a], xj[jj_a])
+            fin = np.isfinite(X).all(1)
+            ii_a, X = ii_a[fin], X[fin]
             _, zi = project(cams, i, X)
             _, zj = project(cams, j, X)
             lo, hi_ = depth_rng[i]
@@ -365,7 +392,7 @@ def filter_patches(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, *, t
         cx, cy, z, ok = grid.cells(cams, j, P.centre[sel])
         sel, z = sel[ok], z[ok]
         cell = (cy * grid.shape[j][1] + cx)[ok]
-        margin = cfg.depth_margin_cells * footprint(cams, j, z, cfg)
+        margin = _margin(cams, j, P.centre[sel], P.normal[sel], z, cfg)
         zmax = z.max() * 2 + 1
         key = cell * zmax + z
         o = np.argsort(key)
@@ -383,6 +410,8 @@ def filter_patches(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, *, t
     k = P.vstar.sum(1)
     keep = (k * P.score >= conflict) & (nvis >= need)
     info["filter_visibility"] = int((~keep).sum())
+    info["filter_visibility_conflict"] = int((k * P.score < conflict).sum())  # of which: outvoted by patches in their cells
+    info["filter_visibility_occluded"] = int((nvis < need).sum())  # of which: behind front-most patches in too many views
     P = P.take(keep)
     if len(P) == 0:
         return P, info
@@ -395,7 +424,8 @@ def filter_patches(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, *, t
     adj = (np.abs(np.einsum("ij,ij->i", dv, P.normal[a])) + np.abs(np.einsum("ij,ij->i", dv, P.normal[b]))) < 2 * rho
     n_all = np.bincount(a, minlength=len(P)) + np.bincount(b, minlength=len(P))
     n_adj = np.bincount(a[adj], minlength=len(P)) + np.bincount(b[adj], minlength=len(P))
-    keep = n_adj >= cfg.neighbour_share * n_all
+    share = np.where(P.vstar.sum(1) <= 2, cfg.two_view_neighbour_share, cfg.neighbour_share)
+    keep = n_adj >= share * n_all
     info["filter_neighbourhood"] = int((~keep).sum())
     graph = coo_matrix((np.ones(int(adj.sum())), (a[adj], b[adj])), shape=(len(P), len(P)))
     ncomp, labels = connected_components(graph, directed=False)
@@ -408,6 +438,8 @@ def filter_patches(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, *, t
 def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray[np.int64]], cfg: DenseConfig,
             *, progress_task: object | None = None) -> tuple[Patches, Stats]:
     """Seeds, then ``rounds`` x (expansion waves + filters). Returns the patches and timings."""
+    if cfg.level is None:  # callers resolve it (stage.resolve_level); full resolution otherwise
+        cfg = dataclasses.replace(cfg, level=0)
     stats = Stats()
     cams = Cameras.of(views)
     grid = Grid(views, cfg)
@@ -458,21 +490,42 @@ def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray
 
 
 def _features(view: View, cfg: DenseConfig) -> NDArray[np.float64]:
-    """Harris corners and DoG blobs of a view, COLMAP pixel coordinates (N, 2), inside its mask."""
+    """Harris corners and DoG blobs of a view, COLMAP pixel coordinates (N, 2), inside its mask.
+
+    As PMVS2 does, only the ``seed_per_block`` strongest of each detector are kept per block of
+    ``seed_block_px`` pixels (Furukawa & Ponce 2010, Sec. 3: 32 x 32 blocks, 4 features): the
+    seeds spread over the image and the epipolar bands stay short (measured: this makes seed
+    matching on templeSparseRing fast enough; expansion fills in between seeds).
+    """
     grey = view.pyramid[0].astype(np.uint8)
     mask = None if view.mask is None else view.mask.astype(np.uint8) * 255
     pts = []
     if cfg.harris_features > 0:
         h = cv2.goodFeaturesToTrack(grey, cfg.harris_features, 0.001, 3, mask=mask, useHarrisDetector=True, k=0.04)
         if h is not None:
-            pts.append(h.reshape(-1, 2).astype(np.float64))
+            pts.append(_per_block(h.reshape(-1, 2).astype(np.float64), None, view.width, cfg))
     if cfg.dog_features > 0:
         kps = cv2.SIFT_create(nfeatures=cfg.dog_features, contrastThreshold=0.02).detect(grey, mask)
         if kps:
-            pts.append(np.array([k.pt for k in kps], np.float64))
+            pts.append(_per_block(np.array([k.pt for k in kps], np.float64), np.array([k.response for k in kps]), view.width, cfg))
     if not pts:
         return np.zeros((0, 2))
     return np.concatenate(pts) + 0.5
+
+
+def _per_block(xy: NDArray[np.float64], strength: NDArray[np.float64] | None, width: int, cfg: DenseConfig) -> NDArray[np.float64]:
+    """The ``seed_per_block`` strongest points per block (``strength`` None: already strongest first)."""
+    if cfg.seed_per_block <= 0 or len(xy) == 0:
+        return xy
+    order = np.arange(len(xy)) if strength is None else np.argsort(-strength, kind="stable")
+    xy = xy[order]
+    nbx = width // cfg.seed_block_px + 1
+    block = (xy[:, 1] // cfg.seed_block_px).astype(np.int64) * nbx + (xy[:, 0] // cfg.seed_block_px).astype(np.int64)
+    o = np.argsort(block, kind="stable")
+    b = block[o]
+    start = np.searchsorted(b, b, "left")
+    rank = np.arange(len(b)) - start
+    return xy[np.sort(o[rank < cfg.seed_per_block])]
 
 
 def _depth_ranges(cams: Cameras, points: NDArray[np.float64], V: int) -> list[tuple[float, float]]:
@@ -510,9 +563,18 @@ def _fundamental(cams: Cameras, i: int, j: int) -> NDArray[np.float64]:
 
 
 def _triangulate(P1: NDArray[np.float64], P2: NDArray[np.float64], x1: NDArray[np.float64], x2: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Linear (DLT) triangulation of N correspondences (Hartley & Zisserman 2004, Sec. 12.2) -> (N, 3)."""
+    """Linear triangulation of N correspondences (Hartley & Zisserman 2004, Sec. 12.2, inhomogeneous form) -> (N, 3).
+
+    The four DLT equations A [X; 1] = 0 are solved in least squares for X through the 3 x 3 normal
+    equations (one batched solve; an SVD per point was the bottleneck of seed matching).
+    """
     A = np.stack([x1[:, 0, None] * P1[2] - P1[0], x1[:, 1, None] * P1[2] - P1[1],
                   x2[:, 0, None] * P2[2] - P2[0], x2[:, 1, None] * P2[2] - P2[1]], axis=1)
-    _, _, vt = np.linalg.svd(A)
-    X = vt[:, -1]
-    return X[:, :3] / np.where(np.abs(X[:, 3:]) < 1e-12, 1e-12, X[:, 3:])
+    M, b = A[:, :, :3], -A[:, :, 3]
+    MtM = np.einsum("nki,nkj->nij", M, M)
+    rhs = np.einsum("nki,nk->ni", M, b)
+    c0, c1, c2 = MtM[:, :, 0], MtM[:, :, 1], MtM[:, :, 2]
+    adj = np.stack([np.cross(c1, c2), np.cross(c2, c0), np.cross(c0, c1)], axis=1)  # rows of the adjugate (symmetric MtM)
+    det = np.einsum("ni,ni->n", c0, adj[:, 0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.einsum("nij,nj->ni", adj, rhs) / det[:, None]  # NaN / inf when degenerate: dropped by the depth test

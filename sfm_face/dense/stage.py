@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from pathlib import Path
@@ -31,12 +32,22 @@ def points_path(workspace: Workspace) -> Path:
 def _check(config: DenseConfig) -> None:
     if config.patch_size < 3 or config.patch_size % 2 == 0:
         raise ConfigError(f"patch_size={config.patch_size}: must be odd and >= 3; use 5, 7 or 9")
-    if config.level < 0 or config.level > 4:
+    if config.level is not None and (config.level < 0 or config.level > 4):
         raise ConfigError(f"level={config.level}: must be in 0..4; use 0 (full size) or 1 (half)")
     if config.min_images < 2:
         raise ConfigError(f"min_images={config.min_images}: must be >= 2; use 3 (PMVS2) or 2 with two_view")
     if config.cell_size < 1 or config.rounds < 1 or config.optimise_iterations < 1:
         raise ConfigError("cell_size, rounds and optimise_iterations must be >= 1; use the defaults 2, 3 and 5")
+
+
+def resolve_level(config: DenseConfig, rec: object) -> DenseConfig:
+    """``config`` with ``level`` set: when None, 0 up to ``auto_level_pixels`` registered pixels in all, else 1."""
+    if config.level is not None:
+        return config
+    pixels = sum(im.camera.width * im.camera.height for im in rec.images.values() if im.has_pose)  # type: ignore[attr-defined]
+    level = 0 if pixels <= config.auto_level_pixels else 1
+    logger.info("dense: %.1f MP registered, level %d", pixels / 1e6, level)
+    return dataclasses.replace(config, level=level)
 
 
 def _fingerprint(workspace: Workspace) -> list[object]:
@@ -71,7 +82,8 @@ def run(workspace: Workspace, config: DenseConfig, *, overwrite: bool = False, p
         logger.info("dense: %s is current, skipped", out)
         return out
     t0 = time.perf_counter()
-    views, index = load_views(workspace, rec, levels=config.level + 3)
+    config = resolve_level(config, rec)
+    views, index = load_views(workspace, rec, levels=config.level + 3)  # type: ignore[operator]
     t1 = time.perf_counter()
     ids = [pid for pid in rec.points3D]  # type: ignore[attr-defined]
     points = np.array([rec.points3D[p].xyz for p in ids], np.float64).reshape(-1, 3)  # type: ignore[attr-defined]
@@ -100,6 +112,7 @@ def run(workspace: Workspace, config: DenseConfig, *, overwrite: bool = False, p
         "seconds_rounds": [r["expand_seconds"] + r["filter_seconds"] for r in stats.rounds],
         "rounds": stats.rounds,
         "images": len(views),
+        "level": config.level,
         "points": len(P),
         "two_view_points": int((P.vstar.sum(1) == 2).sum()),
         "mean_confidence": float(P.score.mean()) if len(P) else 0.0,

@@ -113,6 +113,7 @@ def run(workspace: Workspace, gt_dir: str | Path, config: EvaluateConfig) -> dic
             pts, gt, threshold_rel=config.threshold_rel, accuracy_quantile=config.accuracy_quantile, min_views=config.min_views
         )
         figures["geometry"] = kind
+        figures["alignment"] = "camera centres + ICP" if config.icp else "camera centres"
         figures["surface"] = scores.as_dict()
         figures["gt_diagonal"] = gt.diagonal
     workspace.update_report("evaluate", figures)
