@@ -83,6 +83,7 @@ class VerifyConfig:
     max_threshold_px: float = 8.0  # upper bound of the adaptive threshold in pixels (guards against wrong models)
     min_inliers: int = 15  # verified pairs need this many inliers (COLMAP min_num_inliers 15)
     polish: bool = False  # robust Sampson polish of F after the linear refit: 3x slower, same registrations (docs/sparse.md)
+    strict_ratio: float = 0.7  # when F fails on all matches, retry on those with Lowe ratio below this (castle: 10 -> 11/11)
     planar_ratio: float = 0.85  # H inliers / F inliers above this marks the pair PLANAR (COLMAP uses 0.8 on ratios)
     seed: int = 0  # random seed of the sampling
 

@@ -144,20 +144,44 @@ def _one_type(
     *,
     ratio_sq: float,
     max_dist: float = np.inf,
-) -> np.ndarray:
-    """Ratio-tested (and mutual) matches of one descriptor type; (M, 2) int64."""
+    squared: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ratio-tested (and mutual) matches of one descriptor type.
+
+    Returns:
+        ((M, 2) int64 matches, (M,) float64 distance ratio d1 / d2 of each, in distance units:
+        the square root is taken when the index returns squared distances).
+    """
     fwd, dfwd = _knn(target_index, query, 2, config.flann_checks)
-    if not config.mutual:
-        return ratio_mutual_matches(fwd, dfwd, np.zeros(0, np.int64), ratio_sq=ratio_sq, mutual=False, max_dist=max_dist)
-    # The mutual check only needs the backward neighbours of targets that passed the ratio test.
     cand = ratio_mutual_matches(fwd, dfwd, np.zeros(0, np.int64), ratio_sq=ratio_sq, mutual=False, max_dist=max_dist)
-    if len(cand) == 0:
-        return cand
-    targets = np.unique(cand[:, 1])
-    back_t, _ = _knn(query_index, np.ascontiguousarray(target[targets]), 1, config.flann_checks)
-    back = np.full(len(target), -1, np.int64)
-    back[targets] = back_t[:, 0]
-    return cand[back[cand[:, 1]] == cand[:, 0]]
+    if config.mutual and len(cand):
+        # The mutual check only needs the backward neighbours of targets that passed the ratio test.
+        targets = np.unique(cand[:, 1])
+        back_t, _ = _knn(query_index, np.ascontiguousarray(target[targets]), 1, config.flann_checks)
+        back = np.full(len(target), -1, np.int64)
+        back[targets] = back_t[:, 0]
+        cand = cand[back[cand[:, 1]] == cand[:, 0]]
+    d = dfwd[cand[:, 0]] if len(cand) else np.zeros((0, 2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(np.isfinite(d[:, 1]) & (d[:, 1] > 0), d[:, 0] / d[:, 1], 1.0)
+    return cand, np.sqrt(ratio) if squared else ratio
+
+
+def match_pair_scored(
+    a: DescriptorIndex, b: DescriptorIndex, num_sift_a: int, num_sift_b: int, config: MatchConfig
+) -> tuple[np.ndarray, int, np.ndarray]:
+    """Fused SIFT + ORB matches of one image pair, with their distance ratios.
+
+    Returns:
+        ((M, 2) int64 keypoint indices into the images' keypoint arrays, number of SIFT matches
+        (the first rows), (M,) Lowe distance ratio of each match).
+    """
+    sift_m, sift_r = _one_type(a.sift, a.sift_index, b.sift, b.sift_index, config, ratio_sq=config.ratio**2)
+    orb_m, orb_r = _one_type(
+        a.orb, a.orb_index, b.orb, b.orb_index, config, ratio_sq=config.ratio, max_dist=config.orb_max_hamming, squared=False
+    )
+    orb_m = orb_m + np.array([num_sift_a, num_sift_b])
+    return np.concatenate([sift_m, orb_m]), len(sift_m), np.concatenate([sift_r, orb_r])
 
 
 def match_pair(a: DescriptorIndex, b: DescriptorIndex, num_sift_a: int, num_sift_b: int, config: MatchConfig) -> tuple[np.ndarray, int]:
@@ -167,10 +191,8 @@ def match_pair(a: DescriptorIndex, b: DescriptorIndex, num_sift_a: int, num_sift
         ((M, 2) int64 keypoint indices into the images' keypoint arrays, number of SIFT matches
         (the first rows)).
     """
-    sift_m = _one_type(a.sift, a.sift_index, b.sift, b.sift_index, config, ratio_sq=config.ratio**2)
-    orb_m = _one_type(a.orb, a.orb_index, b.orb, b.orb_index, config, ratio_sq=config.ratio, max_dist=config.orb_max_hamming)
-    orb_m = orb_m + np.array([num_sift_a, num_sift_b])
-    return np.concatenate([sift_m, orb_m]), len(sift_m)
+    matches, n_sift, _ = match_pair_scored(a, b, num_sift_a, num_sift_b, config)
+    return matches, n_sift
 
 
 def dedupe_fused(matches: np.ndarray, kp1: np.ndarray, kp2: np.ndarray, num_first: int, radius: float = 1.5) -> np.ndarray:
@@ -211,10 +233,28 @@ class PairResult:
     threshold_px: float
 
 
+def _epipolar_sq(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """(N,) squared distances (px^2) of x2 to the epipolar lines F x1."""
+    lines = np.c_[x1, np.ones(len(x1))] @ F.T
+    num = np.sum(lines * np.c_[x2, np.ones(len(x2))], axis=1)
+    return num * num / np.maximum(lines[:, 0] ** 2 + lines[:, 1] ** 2, 1e-300)
+
+
 def verify_pair(
-    kp1: np.ndarray, kp2: np.ndarray, size1: tuple[int, int], size2: tuple[int, int], putative: np.ndarray, config: VerifyConfig
+    kp1: np.ndarray,
+    kp2: np.ndarray,
+    size1: tuple[int, int],
+    size2: tuple[int, int],
+    putative: np.ndarray,
+    config: VerifyConfig,
+    ratios: np.ndarray | None = None,
 ) -> tuple[np.ndarray, bool, int, np.ndarray, np.ndarray, float]:
     """AC-RANSAC verification of one pair's putative matches.
+
+    When no meaningful F exists among all matches (too few inliers among many outliers for
+    uniform sampling) and ``ratios`` are given, AC-RANSAC runs again on the distinctive matches
+    (ratio below ``config.strict_ratio``; the observation behind PROSAC, Chum & Matas 2005) and
+    that model collects its inliers among all matches at its adaptive threshold.
 
     Returns:
         (inlier matches (K, 2), verified, pycolmap config value, F, H, threshold in px).
@@ -233,12 +273,21 @@ def verify_pair(
         seed=config.seed,
     )
     f_res = acransac.estimate_fundamental(x1, x2, size1, size2, rconf)
+    inlier_mask = f_res.inliers if f_res is not None else np.zeros(len(putative), bool)
+    if (f_res is None or not f_res.meaningful) and ratios is not None:
+        strong = ratios < config.strict_ratio
+        if strong.sum() >= max(8, config.min_inliers):
+            sub = acransac.estimate_fundamental(x1[strong], x2[strong], size1, size2, rconf)
+            if sub is not None and sub.meaningful:
+                inlier_mask = _epipolar_sq(sub.model, x1, x2) <= sub.threshold_px**2
+                if inlier_mask.sum() >= config.min_inliers:
+                    f_res = dataclasses.replace(sub, inliers=inlier_mask)
     if f_res is None or not f_res.meaningful:
         return np.zeros((0, 2), np.int64), False, undefined, zeros, zeros, 0.0
-    inliers = putative[f_res.inliers]
+    inliers = putative[inlier_mask]
     # The planar test only asks how many F inliers one homography explains: estimate H on the F
     # inliers (mostly inliers, so AC-RANSAC exits early), not on all putative matches.
-    sel = f_res.inliers
+    sel = inlier_mask
     h_res = acransac.estimate_homography(x1[sel], x2[sel], size1, size2, dataclasses.replace(rconf, max_iterations=128))
     H = zeros
     cfg = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
@@ -348,11 +397,13 @@ def run(
     def one(pair: tuple[int, int]) -> PairResult:
         i, j = pair
         fi, fj = feats[i], feats[j]
-        putative, n_sift = match_pair(index_of(i), index_of(j), fi.num_sift, fj.num_sift, config)
+        putative, n_sift, ratios = match_pair_scored(index_of(i), index_of(j), fi.num_sift, fj.num_sift, config)
         keep = dedupe_fused(putative, fi.keypoints, fj.keypoints, n_sift)
-        putative = putative[keep]
+        putative, ratios = putative[keep], ratios[keep]
         to_verify = putative if len(putative) >= config.min_matches else putative[:0]
-        inl, ok, cfg, F, H, thr = verify_pair(fi.keypoints, fj.keypoints, fi.image_size, fj.image_size, to_verify, verify)
+        inl, ok, cfg, F, H, thr = verify_pair(
+            fi.keypoints, fj.keypoints, fi.image_size, fj.image_size, to_verify, verify, ratios=ratios[: len(to_verify)]
+        )
         return PairResult(putative=putative, num_sift=int(keep[:n_sift].sum()), inliers=inl, verified=ok, config=cfg, F=F, H=H, threshold_px=thr)
 
     results: list[PairResult] = []
