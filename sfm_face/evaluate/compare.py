@@ -31,7 +31,12 @@ from scipy.spatial import cKDTree
 
 from sfm_face.errors import ConfigError, InputError
 from sfm_face.evaluate.poses import CameraPose, umeyama
-from sfm_face.evaluate.surface import SurfaceScores, apply_similarity, distances_to_mesh
+from sfm_face.evaluate.surface import (
+    SurfaceScores,
+    apply_similarity,
+    distances_to_mesh,
+    icp_point_to_plane,
+)
 from sfm_face.workspace import atomic_path
 
 logger = logging.getLogger(__name__)
@@ -195,18 +200,7 @@ def distance_figures(points: np.ndarray, reference: Geometry, *, threshold_rel: 
 
 def align_icp(points: np.ndarray, reference: Geometry, *, max_distance: float, iterations: int = 50) -> np.ndarray:
     """(4, 4) rigid transform reference_from_cloud by point-to-plane ICP (Open3D), from the identity."""
-    import open3d as o3d
-
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(reference.points))
-    dst.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=20))
-    result = o3d.pipelines.registration.registration_icp(
-        src, dst, max_distance, np.eye(4),
-        o3d.pipelines.registration.TransformationEstimationPointToPlane(),
-        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations),
-    )
-    logger.info("ICP: fitness %.3f, inlier RMSE %.4g", result.fitness, result.inlier_rmse)
-    return np.asarray(result.transformation)
+    return icp_point_to_plane(points, reference.points, max_distance=max_distance, iterations=iterations)
 
 
 def read_cameras(path: str | Path) -> dict[str, CameraPose]:

@@ -154,19 +154,29 @@ def apply_similarity(points: np.ndarray, s: float, R: np.ndarray, t: np.ndarray)
     return (s * (R @ points.T)).T + t
 
 
-def icp_refine(points: np.ndarray, gt: SurfaceGroundTruth, *, max_distance: float, iterations: int = 30) -> np.ndarray:
-    """Rigid point-to-plane ICP of ``points`` onto the GT mesh samples; returns the (4, 4) transform."""
+def icp_point_to_plane(points: np.ndarray, target: np.ndarray, *, max_distance: float, iterations: int = 30) -> np.ndarray:
+    """Rigid point-to-plane ICP (Open3D, from the identity) of (N, 3) ``points`` onto (M, 3) ``target``.
+
+    Returns:
+        (4, 4) target_from_points.
+    """
     import open3d as o3d
 
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(gt.points))
+    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target))
     dst.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=20))
     result = o3d.pipelines.registration.registration_icp(
         src, dst, max_distance, np.eye(4),
         o3d.pipelines.registration.TransformationEstimationPointToPlane(),
         o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations),
     )
+    logger.info("ICP: fitness %.3f, inlier RMSE %.4g", result.fitness, result.inlier_rmse)
     return np.asarray(result.transformation)
+
+
+def icp_refine(points: np.ndarray, gt: SurfaceGroundTruth, *, max_distance: float, iterations: int = 30) -> np.ndarray:
+    """ICP of ``points`` onto the GT surface samples; returns the (4, 4) transform."""
+    return icp_point_to_plane(points, gt.points, max_distance=max_distance, iterations=iterations)
 
 
 def visual_hull_mask(
