@@ -119,10 +119,10 @@ def splat_png(ws: Workspace, ply: Path, out: Path, view: int = 0, splat: int = 2
     img = cv2.imread(str(ws.images_dir / im.name))
     h, w = img.shape[:2]
     m = np.array(im.cam_from_world().matrix())
-    K = np.array(im.camera.calibration_matrix())
     x = X @ m[:, :3].T + m[:, 3]
     ok = x[:, 2] > 0
-    uv = (x[ok, :2] / x[ok, 2:3]) @ K[:2, :2].T + K[:2, 2] - 0.5
+    # Through the camera model (radial distortion included): the input image is not undistorted.
+    uv = np.asarray(im.camera.img_from_cam(x[ok])) - 0.5
     z, c = x[ok, 2], col[ok]
     canvas = np.zeros_like(img)
     zbuf = np.full((h, w), np.inf)
