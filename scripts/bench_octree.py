@@ -52,11 +52,12 @@ def _worker(cloud_npz: str, depth: int, out_ply: str, cfg_json: str) -> None:
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     write_mesh_ply(Path(out_ply), mesh)
     print(json.dumps({"seconds": secs, "peak_mib": (peak - base) / 1024.0, "vertices": len(mesh.vertices),
-                      "faces": len(mesh.triangles), "poisson_faces": counts["poisson_triangles"]}))
+                      "faces": len(mesh.triangles), "poisson_faces": counts["poisson_triangles"],
+                      "thinned_points": counts.get("thinned_points", 0)}))
 
 
 def _prepare(source: str, synthetic: int, tmp: Path) -> tuple[Path, object | None, Path | None]:
-    """Write the cloud to mesh into tmp/cloud.npz; returns it, the workspace (or None) and the demo gt dir if any."""
+    """Write the cloud to mesh into tmp/cloud.npz; returns it, the workspace (or None) and the gt (demo gt dir or head mesh)."""
     from sfm_face.surface import MeshConfig
     from sfm_face.surface.cloud import (
         crop,
@@ -73,7 +74,8 @@ def _prepare(source: str, synthetic: int, tmp: Path) -> tuple[Path, object | Non
         from sfm_face.synthetic.mesh import load_mesh, sample_surface
         from sfm_face.synthetic.sample import make_sample_head
 
-        head = load_mesh(make_sample_head(tmp / "head"))
+        head_path = make_sample_head(tmp / "head")
+        head = load_mesh(head_path)
         s = sample_surface(head, synthetic, seed=0)
         rng = np.random.default_rng(0)
         pts = s.points + rng.normal(0, 2e-4, s.points.shape)  # 0.2 mm noise on a 25 cm head
@@ -95,6 +97,8 @@ def _prepare(source: str, synthetic: int, tmp: Path) -> tuple[Path, object | Non
         arrays["colours"] = col
     np.savez(tmp / "cloud.npz", **arrays)
     gt_dir = ws.root / "capture" / "gt" if ws is not None and (ws.root / "capture" / "gt").is_dir() else None  # type: ignore[attr-defined]
+    if synthetic:
+        gt_dir = Path(head_path)  # the sampled head mesh itself: accuracy of the 1M-point mesh
     return tmp / "cloud.npz", ws, gt_dir
 
 

@@ -541,7 +541,7 @@ def mesh_cmd(
     backend: Annotated[str, typer.Option(help="Poisson implementation: open3d (default) or pymeshlab.")] = "open3d",
     source: Annotated[str, typer.Option(help="Cloud to mesh: auto (dense when present, else sparse), dense, sparse.")] = "auto",
     target_faces: Annotated[int, typer.Option(help="Simplify to this many triangles (quadric edge collapse, boundaries kept); 0 = no simplification.")] = 0,
-    density_quantile: Annotated[float | None, typer.Option(help="Trim vertices below this quantile of Poisson density (default 0.02).")] = None,
+    density_quantile: Annotated[float | None, typer.Option(help="Trim vertices below this quantile of Poisson density (default 0.15).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo the stage even if the mesh is current.")] = False,
 ) -> None:
     """Oriented cloud to a trimmed screened-Poisson mesh WS/mesh/poisson_d{D}.ply (Kazhdan & Hoppe 2013)."""

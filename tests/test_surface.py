@@ -131,3 +131,38 @@ def test_stage_needs_a_workspace(tmp_path: Path) -> None:
     ws = Workspace(tmp_path / "empty").create()
     with pytest.raises(InputError, match="sparse"):
         mesh_run(ws, MeshConfig())
+
+
+def test_voxel_thin_averages_per_voxel_and_keeps_opposite_sides() -> None:
+    from sfm_face.surface.poisson import thin_voxel_size, voxel_thin
+
+    pts = np.array([[0.1, 0.1, 0.1], [0.3, 0.3, 0.3], [0.2, 0.2, 0.2], [1.5, 0.2, 0.2]])
+    up, down = [0.0, 0.0, 1.0], [0.0, 0.0, -1.0]
+    nrm = np.array([up, up, down, up])
+    col = np.array([[0.0, 0, 0], [1.0, 1, 1], [0.5, 0.5, 0.5], [0.2, 0.2, 0.2]])
+    p, n, c = voxel_thin(pts, nrm, col, 1.0)
+    assert len(p) == 3  # the two up-facing samples of voxel 0 merge; the down-facing one (other side) stays
+    i = int(np.argmin(np.linalg.norm(p - [0.2, 0.2, 0.2], axis=1) + (n[:, 2] < 0)))
+    assert np.allclose(p[i], [0.2, 0.2, 0.2]) and np.allclose(n[i], up) and np.allclose(c[i], 0.5)
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
+    assert voxel_thin(pts, nrm, None, 0.0)[0] is pts
+    assert thin_voxel_size(pts, depth=2, scale=1.0, cells=0.5) == pytest.approx(0.5 * 1.4 / 4)
+    assert thin_voxel_size(pts, depth=2, scale=1.0, cells=0.0) == 0.0
+
+
+def test_thinning_keeps_accuracy() -> None:
+    pts, nrm = sphere_cloud(60_000, seed=5)
+    mesh, counts = mesh_from_cloud(pts, nrm, None, MeshConfig(octree_depth=6, thin_voxel_cells=1.0))
+    assert counts["thinned_points"] > 10_000
+    assert np.quantile(np.abs(np.linalg.norm(mesh.vertices, axis=1) - 1.0), 0.9) < 0.01
+
+
+def test_largest_components_drops_small_islands() -> None:
+    from sfm_face.surface.poisson import largest_components
+
+    big = poisson(*sphere_cloud(5_000, seed=6), depth=5)
+    small = poisson(*(a * s for a, s in zip(sphere_cloud(2_000, seed=7), (0.2, 1.0), strict=True)), depth=3)
+    merged = type(big)(vertices=np.vstack([big.vertices, small.vertices + 5.0]),
+                       triangles=np.vstack([big.triangles, small.triangles + len(big.vertices)]))
+    out = largest_components(merged, 0.5)
+    assert len(out.triangles) == len(big.triangles) and out.vertices.max() < 2.0

@@ -30,15 +30,23 @@ class MeshConfig:
     octree_depth: int = 10  # max octree depth D; seed 002: 5 outline, 7 shape, 10-12 shape and detail, 10 chosen
     point_weight: float = 4.0  # screening weight alpha (Kazhdan & Hoppe 2013 use 4; PoissonRecon's default)
     scale: float = 1.1  # octree cube / cloud bounding cube (PoissonRecon's default 1.1)
-    linear_fit: bool = False  # place iso-vertices by linear interpolation (PoissonRecon --linearFit; off by default)
+    linear_fit: bool = False  # place iso-vertices by linear interpolation (PoissonRecon --linearFit); measured no
+    # change of accuracy on the 1M head (0.021%) nor on Spot (0.250%): off
+    thin_voxel_cells: float = 2.0  # before Poisson, average the samples per voxel of this many finest octree cells
+    # (cube x scale / 2^depth); 0 = off. 1M-point synthetic head, depth 10: off / 0.5 / 1 / 2 merge 0 / 1.3 / 9.5 /
+    # 43% of the points, Poisson + trim 98 / 127* / 66 / 23 s (*loaded machine), 4.8M / 5.2M / 4.7M / 1.1M faces,
+    # accuracy 90% 0.026 / 0.026 / 0.026 / 0.021% of the diagonal; Spot capture (29k dense points): accuracy
+    # (`sfm-face evaluate`) 0.213 / 0.217 / - / 0.250%. 2 meets the issue's 30 s at depth 10 (docs/surface.md)
     normal_neighbours: int = 20  # k of the k-NN normal estimation when the cloud has none (PCA, Hoppe et al. 1992)
     subject_radius_frames: float = 1.0  # keep points within this many half frame heights (at the median camera
     # distance) of the point the optical axes converge on: a subject every phone frames whole lies inside; the
     # demo's head and all its dense points lie within 0.8, the barn backdrop outside (measured, docs/surface.md)
     crop_quantile: float = 0.01  # robust bounds of the subject cloud: per-axis quantiles [q, 1 - q]
     crop_margin_rel: float = 0.05  # the robust box grown by this fraction of its diagonal on every side
-    density_quantile: float = 0.1  # trim vertices whose Poisson density is below this quantile (unsupported surface);
-    # 0.02 left 10.7% spurious area on the demo's dense cloud, 0.1 with max_distance_rel 0.01 leaves 0.6% (measured)
+    density_quantile: float = 0.15  # trim vertices whose Poisson density is below this quantile (unsupported surface);
+    # demo dense cloud: 0.02 left 10.7% spurious area, 0.1 0.6%; Spot capture (29k dense points, depth 10):
+    # 0.1 / 0.12 / 0.13 / 0.15 leave 1.10 / 0.70 / 0.57 / 0.39% spurious, accuracy 90% over all the mesh
+    # 0.69 / 0.50 / 0.41 / 0.29%, completeness 65.9 / 65.1 / 64.5 / 63.1% (measured, docs/surface.md)
     max_distance_rel: float = 0.01  # trim vertices further than this fraction of the cloud diagonal from any input
     # point (issue 9: no spurious surface beyond 2% of the GT diagonal over more than 1% of the area)
     max_distance_spacings: float = 6.0  # ... or further than this many median point spacings, whichever is larger
@@ -46,4 +54,4 @@ class MeshConfig:
     target_faces: int = 0  # quadric edge collapse to this many triangles (Garland & Heckbert 1997); 0 = keep all;
     # seed 001 animates faces at ~1700 polygons
     min_points: int = 50  # fewer input points (after cropping) is an error: Poisson needs a sampled surface
-    threads: int = -1  # Poisson threads (-1: all cores)
+    threads: int = -1  # Poisson threads (-1: all cores; 1M head at depth 10: 23-25 s, 1 thread 30 s on 2 cores)
