@@ -13,10 +13,10 @@ import argparse
 import time
 from pathlib import Path
 
-from sfm_face.capture.config import KeyframeConfig
+from sfm_face.capture.config import KeyframeConfig, SyncConfig
 from sfm_face.capture.decode import iter_frames, probe
 from sfm_face.capture.keyframes import analyse_video
-from sfm_face.capture.sync import motion_signal
+from sfm_face.capture.sync import motion_cells
 
 
 def main() -> None:
@@ -34,7 +34,8 @@ def main() -> None:
         n = sum(1 for _ in iter_frames(v))
         t_dec = time.perf_counter() - t0
         t0 = time.perf_counter()
-        motion_signal(v, 160)
+        sync_cfg = SyncConfig()
+        motion_cells(v, sync_cfg.visual_max_size, sync_cfg.visual_grid, sync_cfg.visual_cells)
         t_sync = time.perf_counter() - t0
         t0 = time.perf_counter()
         analyse_video(v, KeyframeConfig(analysis_max_size=args.analysis_size))

@@ -97,75 +97,6 @@ def gcc_phat(
     return _peak(corr, lags, valid, lobe)
 
 
-def masked_ncc(
-    x: NDArray[np.floating],
-    y: NDArray[np.floating],
-    *,
-    min_lag: int,
-    max_lag: int,
-    min_overlap: int,
-) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]]:
-    """Normalised cross-correlation (Pearson over the overlap) at every lag, by FFT.
-
-    Each lag uses only the overlapping samples and their own means and variances, so a short
-    overlap is not penalised and a slow trend does not bias it (Padfield 2012, masked FFT NCC).
-    NaN samples are treated as missing.
-
-    Args:
-        x: (N,) signal a on a regular grid.
-        y: (M,) signal b on the same grid spacing.
-        min_lag: Smallest lag (samples).
-        max_lag: Largest lag.
-        min_overlap: Lags with fewer overlapping valid samples are marked invalid.
-
-    Returns:
-        (L,) lags, (L,) correlation in [-1, 1], (L,) validity; ``x[n] ~ y[n - lag]``.
-    """
-    mx = np.isfinite(x).astype(np.float64)
-    my = np.isfinite(y).astype(np.float64)
-    xv = np.where(mx > 0, x, 0.0).astype(np.float64)
-    yv = np.where(my > 0, y, 0.0).astype(np.float64)
-    nfft = sfft.next_fast_len(len(x) + len(y), real=True)
-
-    def xc(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
-        return sfft.irfft(sfft.rfft(a, nfft) * np.conj(sfft.rfft(b, nfft)), nfft)
-
-    n = xc(mx, my)
-    sx = xc(xv, my)
-    sy = xc(mx, yv)
-    sxy = xc(xv, yv)
-    sxx = xc(xv * xv, my)
-    syy = xc(mx, yv * yv)
-    lags = np.arange(min_lag, max_lag + 1)
-    idx = lags % nfft
-    n, sx, sy, sxy, sxx, syy = (a[idx] for a in (n, sx, sy, sxy, sxx, syy))
-    n = np.round(n)
-    valid = n >= max(min_overlap, 2)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        nn = np.maximum(n, 1.0)
-        cov = sxy - sx * sy / nn
-        vx = sxx - sx * sx / nn
-        vy = syy - sy * sy / nn
-        den = np.sqrt(np.maximum(vx, 0.0) * np.maximum(vy, 0.0))
-        corr = np.where(den > 1e-12 * np.maximum(np.abs(sxx) + np.abs(syy), 1e-30), cov / den, 0.0)
-    valid &= den > 0
-    return lags, np.clip(corr, -1.0, 1.0), valid
-
-
-def ncc_peak(
-    x: NDArray[np.floating],
-    y: NDArray[np.floating],
-    *,
-    min_lag: int,
-    max_lag: int,
-    min_overlap: int,
-    lobe: int,
-) -> Peak:
-    """Best lag of :func:`masked_ncc` with parabolic refinement; see there for the arguments."""
-    lags, corr, valid = masked_ncc(x, y, min_lag=min_lag, max_lag=max_lag, min_overlap=min_overlap)
-    return _peak(corr, lags, valid, lobe)
-
-
 @dataclass(frozen=True, kw_only=True)
 class Solution:
     """Offsets solved from pairwise delays."""
@@ -224,94 +155,6 @@ def solve_offsets(
     return Solution(offsets=offsets, weights=w, residuals=d - a @ x)
 
 
-def masked_cca(
-    x: NDArray[np.floating],
-    y: NDArray[np.floating],
-    *,
-    min_lag: int,
-    max_lag: int,
-    min_overlap: int,
-) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]]:
-    """Mean canonical correlation of two multichannel signals at every lag, by FFT.
-
-    Two phones filming the same rigid motion see image velocities that are (to first order)
-    the *same* angular velocity seen through a different linear map per view; the canonical
-    correlations (Hotelling 1936) are invariant to that map, so the score peaks at the true lag
-    whatever the viewpoints. Means and covariances use only the overlap of each lag (masked FFT
-    sums as in :func:`masked_ncc`); NaN rows are missing.
-
-    Args:
-        x: (N, C) signal a on a regular grid.
-        y: (M, C) signal b, same spacing.
-        min_lag: Smallest lag (samples).
-        max_lag: Largest lag.
-        min_overlap: Lags with fewer overlapping valid samples are invalid.
-
-    Returns:
-        (L,) lags, (L,) mean canonical correlation in [0, 1], (L,) validity; ``x[n] ~ y[n - lag]``.
-    """
-    x = np.asarray(x, np.float64).reshape(len(x), -1)
-    y = np.asarray(y, np.float64).reshape(len(y), -1)
-    c = x.shape[1]
-    mx = np.all(np.isfinite(x), axis=1).astype(np.float64)
-    my = np.all(np.isfinite(y), axis=1).astype(np.float64)
-    xv = np.where(mx[:, None] > 0, x, 0.0)
-    yv = np.where(my[:, None] > 0, y, 0.0)
-    # Standardise globally so that the covariance sums are well conditioned.
-    xv = np.where(mx[:, None] > 0, (xv - xv[mx > 0].mean(0)) / (xv[mx > 0].std(0) + 1e-12), 0.0)
-    yv = np.where(my[:, None] > 0, (yv - yv[my > 0].mean(0)) / (yv[my > 0].std(0) + 1e-12), 0.0)
-    nfft = sfft.next_fast_len(len(x) + len(y), real=True)
-    lags = np.arange(min_lag, max_lag + 1)
-    idx = lags % nfft
-    fmx, fmy = sfft.rfft(mx, nfft), sfft.rfft(my, nfft)
-    fx = sfft.rfft(xv, nfft, axis=0)
-    fy = sfft.rfft(yv, nfft, axis=0)
-    fxx = sfft.rfft(xv[:, :, None] * xv[:, None, :], nfft, axis=0)
-    fyy = sfft.rfft(yv[:, :, None] * yv[:, None, :], nfft, axis=0)
-
-    def back(spec: NDArray[np.complex128]) -> NDArray[np.float64]:
-        return sfft.irfft(spec, nfft, axis=0)[idx]
-
-    n = np.round(back(fmx * np.conj(fmy)))
-    sx = back(fx * np.conj(fmy)[:, None])  # (L, C)
-    sy = back(fmx[:, None] * np.conj(fy))
-    sxx = back(fxx * np.conj(fmy)[:, None, None])  # (L, C, C)
-    syy = back(fmx[:, None, None] * np.conj(fyy))
-    sxy = back(fx[:, :, None] * np.conj(fy)[:, None, :])
-    nn = np.maximum(n, 1.0)[:, None, None]
-    cxx = sxx - sx[:, :, None] * sx[:, None, :] / nn
-    cyy = syy - sy[:, :, None] * sy[:, None, :] / nn
-    cxy = sxy - sx[:, :, None] * sy[:, None, :] / nn
-    eye = np.eye(c) * 1e-9
-    valid = n >= max(min_overlap, c + 2)
-    score = np.zeros(len(lags))
-    if valid.any():
-        v = np.flatnonzero(valid)
-        scale = np.maximum(n[v], 1.0)[:, None, None]
-        lx = np.linalg.cholesky(cxx[v] / scale + eye)
-        ly = np.linalg.cholesky(cyy[v] / scale + eye)
-        ix = np.linalg.inv(lx)
-        iy = np.linalg.inv(ly)
-        m = ix @ (cxy[v] / scale) @ np.swapaxes(iy, 1, 2)
-        s = np.linalg.svd(m, compute_uv=False)
-        score[v] = np.clip(s, 0.0, 1.0).mean(axis=1)
-    return lags, score, valid
-
-
-def cca_peak(
-    x: NDArray[np.floating],
-    y: NDArray[np.floating],
-    *,
-    min_lag: int,
-    max_lag: int,
-    min_overlap: int,
-    lobe: int,
-) -> Peak:
-    """Best lag of :func:`masked_cca` with parabolic refinement; see there for the arguments."""
-    lags, corr, valid = masked_cca(x, y, min_lag=min_lag, max_lag=max_lag, min_overlap=min_overlap)
-    return _peak(corr, lags, valid, lobe)
-
-
 def masked_ncc_multi(
     x: NDArray[np.floating],
     y: NDArray[np.floating],
@@ -320,7 +163,7 @@ def masked_ncc_multi(
     max_lag: int,
     min_overlap: int,
 ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
-    """:func:`masked_ncc` of every channel of ``x`` against every channel of ``y``, by FFT.
+    """Masked normalised cross-correlation of every channel of ``x`` against every channel of ``y``, by FFT.
 
     One batched FFT per sum; each (lag, channel pair) is the Pearson correlation over that lag's
     overlap. A row with any NaN is missing (all channels of a video share its timestamps).

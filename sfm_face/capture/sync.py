@@ -111,32 +111,6 @@ def _audio_pair(
     return PairResult(a=a, b=b, method="audio", delay_s=delay, confidence=pk.psr / config.audio_min_psr, psr=pk.psr, peak=pk.value)
 
 
-def motion_signal(path: Path, max_size: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Motion energy of a video: mean |I_j - I_{j-1}| / (t_j - t_{j-1}) of blurred grey frames.
-
-    Dividing by the frame interval makes it a rate, comparable across variable frame rates; the
-    blur (sigma 1 px) keeps sensor and compression noise out of it.
-
-    Args:
-        path: Video file.
-        max_size: Longest side of the grey frames.
-
-    Returns:
-        (F-1,) times (midpoints of consecutive frame PTS, seconds) and (F-1,) energies.
-    """
-    times: list[float] = []
-    energy: list[float] = []
-    prev: NDArray[np.float32] | None = None
-    t_prev = 0.0
-    for fr in iter_frames(path, max_size=max_size, grey=True):
-        cur = cv2.GaussianBlur(fr.image, (0, 0), 1.0).astype(np.float32)
-        if prev is not None and prev.shape == cur.shape:
-            times.append(0.5 * (t_prev + fr.time_s))
-            energy.append(float(np.abs(cur - prev).mean()) / (fr.time_s - t_prev))
-        prev, t_prev = cur, fr.time_s
-    return np.asarray(times), np.asarray(energy)
-
-
 def motion_cells(
     path: Path, max_size: int, grid: int, cells: int
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
