@@ -16,7 +16,7 @@ from pathlib import Path
 from sfm_face.capture.config import KeyframeConfig, SyncConfig
 from sfm_face.capture.decode import iter_frames, probe
 from sfm_face.capture.keyframes import analyse_video
-from sfm_face.capture.sync import motion_cells
+from sfm_face.capture.sync import visual_signals
 
 
 def main() -> None:
@@ -35,7 +35,7 @@ def main() -> None:
         t_dec = time.perf_counter() - t0
         t0 = time.perf_counter()
         sync_cfg = SyncConfig()
-        motion_cells(v, sync_cfg.visual_max_size, sync_cfg.visual_grid, sync_cfg.visual_cells)
+        visual_signals(v, sync_cfg.visual_max_size, sync_cfg.visual_grid, sync_cfg.visual_cells)
         t_sync = time.perf_counter() - t0
         t0 = time.perf_counter()
         analyse_video(v, KeyframeConfig(analysis_max_size=args.analysis_size))

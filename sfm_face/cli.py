@@ -217,6 +217,7 @@ def synth(
     nod: Annotated[float, typer.Option(help="Nod amplitude, degrees.")] = 8.0,
     no_audio: Annotated[str, typer.Option(help="Comma-separated phone numbers (1-based) recorded without audio, e.g. '2,4'.")] = "",
     vfr: Annotated[bool, typer.Option("--vfr", help="Variable frame rate: jittered real timestamps.")] = False,
+    flash: Annotated[bool, typer.Option("--flash", help="Switch a light on (x1.5) for 0.4 s inside every video: a visual sync event.")] = False,
     seed: Annotated[int, typer.Option(help="Seed of noise, offsets and clap time.")] = 0,
 ) -> None:
     """Render a synthetic multi-phone capture of a textured mesh with exact ground truth."""
@@ -237,7 +238,7 @@ def synth(
         except ValueError:
             raise ConfigError(f"--no-audio {no_audio!r}: expected phone numbers like '2,4'") from None
         cfg = VideoConfig(rig=rig, detail=det, texture=tex, duration_s=duration, fps=fps, turn_deg=turn, nod_deg=nod,
-                          drop_audio_phones=dropped, variable_frame_rate=vfr, seed=seed)
+                          drop_audio_phones=dropped, variable_frame_rate=vfr, flash=flash, seed=seed)
         return render_videos(mesh, output, cfg)
 
     with console.status("rendering"):
@@ -340,13 +341,13 @@ def _parse_offsets(text: str | None) -> tuple[float, ...]:
 def sync_cmd(
     videos: Annotated[list[Path], typer.Argument(help="Phone videos, phone1..phoneN in this order (offsets are against the first).")],
     output: Annotated[Path, typer.Option("--output", "-o", help="Workspace folder (created); writes WS/sync.json.")],
-    method: Annotated[str, typer.Option(help="auto (audio, motion where audio is missing or weak), audio, visual.")] = "auto",
+    method: Annotated[str, typer.Option(help="auto (audio; the visual method where audio is missing or weak), audio, visual (a light switched on/off seen by the phones, else motion).")] = "auto",
     offsets: Annotated[str | None, typer.Option(help="Give the offsets by hand: comma-separated seconds, world = offset + local time, e.g. 0,0.42,-1.3.")] = None,
     max_offset: Annotated[float, typer.Option(help="Largest |offset| searched in seconds; 0: any leaving --min-overlap of common time.")] = 0.0,
     min_overlap: Annotated[float, typer.Option(help="Seconds of common time the clips must share (default 0.5).")] = 0.5,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo even if sync.json is current.")] = False,
 ) -> None:
-    """Time offsets of hand-started phone videos from their audio (GCC-PHAT) or motion: WS/sync.json."""
+    """Time offsets of hand-started phone videos from their audio (GCC-PHAT), a light switch or motion: WS/sync.json."""
     from sfm_face.capture import sync as sync_stage
     from sfm_face.capture.config import SyncConfig, SyncMethod
 

@@ -13,7 +13,13 @@ import pytest
 from sfm_face.capture import keyframes, sync
 from sfm_face.capture.config import KeyframeConfig, SyncConfig, SyncMethod
 from sfm_face.capture.decode import iter_frames, probe, read_audio, rotate_image
-from sfm_face.capture.signals import aggregate_peak, gcc_phat, masked_ncc_multi, solve_offsets
+from sfm_face.capture.signals import (
+    aggregate_peak,
+    gcc_phat,
+    light_events,
+    masked_ncc_multi,
+    solve_offsets,
+)
 from sfm_face.workspace import Workspace
 from tests.conftest import shared_dataset
 
@@ -33,6 +39,28 @@ def synthetic_videos(tmp_path_factory: pytest.TempPathFactory) -> Path:
         max_offset_s=0.5,
         variable_frame_rate=True,
         seed=1,
+    )
+    return render_videos(mesh, root / "render", cfg)
+
+
+@pytest.fixture(scope="session")
+def flash_videos(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Like `synthetic_videos` but without audio and with a light switched on and off."""
+    from sfm_face.synthetic.camera import PhoneRigConfig
+    from sfm_face.synthetic.sample import make_sample_head
+    from sfm_face.synthetic.video import VideoConfig, render_videos
+
+    root = tmp_path_factory.mktemp("capture_flash")
+    mesh = make_sample_head(root / "head")
+    cfg = VideoConfig(
+        rig=PhoneRigConfig(num_phones=3, width=320, height=180),
+        duration_s=2.0,
+        fps=30.0,
+        max_offset_s=0.5,
+        variable_frame_rate=True,
+        audio=False,
+        flash=True,
+        seed=4,
     )
     return render_videos(mesh, root / "render", cfg)
 
@@ -113,14 +141,38 @@ def test_audio_sync_under_2ms(synthetic_videos: Path, tmp_path: Path) -> None:
     assert ws.read_report()["stages"]["sync"]["method"] == "audio"
 
 
-@pytest.mark.xfail(
-    reason="cell flow-speed sync gives 1-39 ms on the smooth synthetic turn/nod (seeds 1-3), not < 8.3 ms", strict=False
-)
-def test_visual_sync_under_quarter_frame(synthetic_videos: Path) -> None:
+def test_light_events_subframe_exact() -> None:
+    """A switch at a known instant, integrated over 360-degree exposures, is timed to < 1% frame."""
+    rng = np.random.default_rng(3)
+    fps = 30.0
+    t = np.arange(40) / fps + rng.uniform(-0.3, 0.3, 40) / fps * (np.arange(40) > 0)
+    base = rng.uniform(40, 160, (1, 12, 16))
+    for t_on, t_off in ((0.4213, 0.9057), (0.5, 1.0 + 0.5 / fps)):
+        e = float(np.median(np.diff(t)))
+        lit = np.clip(np.minimum(t + e / 2, t_off) - np.maximum(t - e / 2, t_on), 0, None) / e
+        thumbs = base * (1.0 + 0.5 * lit[:, None, None]) + rng.normal(0, 0.3, (40, 12, 16))
+        ev = light_events(t, thumbs)
+        assert [x.sign for x in ev] == [1, -1]
+        assert abs(ev[0].time_s - t_on) < 0.01 / fps and abs(ev[1].time_s - t_off) < 0.01 / fps
+    assert light_events(t, base + rng.normal(0, 0.3, (40, 12, 16))) == []
+
+
+def test_visual_sync_flash_under_quarter_frame(flash_videos: Path) -> None:
+    data = sync.measure_offsets(_videos(flash_videos), SyncConfig(method=SyncMethod.VISUAL))
+    truth = _gt_offsets(flash_videos)
+    err = [abs(p["offset_s"] - truth[k]) for k, p in data["phones"].items()]
+    assert max(err) < 0.25 / 30.0, err
+    assert {p["method"] for p in data["pairs"]} == {"flash"} and not data["low_confidence"]
+
+
+def test_visual_sync_motion_only(synthetic_videos: Path) -> None:
+    """Without a visual event: the smooth turn/nod gives 1-39 ms, and says it is unsure."""
     data = sync.measure_offsets(_videos(synthetic_videos), SyncConfig(method=SyncMethod.VISUAL))
     truth = _gt_offsets(synthetic_videos)
     err = [abs(p["offset_s"] - truth[k]) for k, p in data["phones"].items()]
-    assert max(err) < 0.25 / 30.0, err
+    assert max(err) < 1.5 / 30.0, err
+    assert {p["method"] for p in data["pairs"]} == {"visual"}
+    assert data["low_confidence"] and any("--offsets" in w for w in data["warnings"])
 
 
 def test_manual_offsets_and_resume(synthetic_videos: Path, tmp_path: Path) -> None:
@@ -186,8 +238,12 @@ def test_pose2sim_decode_mixed_codecs() -> None:
         assert frames[0].image.shape[0] > frames[0].image.shape[1]  # portrait
 
 
-@pytest.mark.xfail(reason="cell flow-speed sync recovers the trims only to 2-6 frames (0, 5.1, -2.6, 9.5 for 0, 7, 3, 12)", strict=False)
-def test_pose2sim_trims_recovered_visually(tmp_path: Path) -> None:
+def test_pose2sim_trims_motion_sync(tmp_path: Path) -> None:
+    """Known trims of the real 60 fps videos, by motion alone (they hold no light switch).
+
+    Measured: 0, 5.1, -2.6, 9.5 frames for trims 0, 7, 3, 12 (cam03 films the other side): not
+    frame-exact, so the result must say it is unsure and point to --offsets.
+    """
     videos = sorted((shared_dataset("pose2sim_demo_singleperson") / "videos").glob("cam0*.mp4"))
     trims = [0, 7, 3, 12]
     copies = []
@@ -195,5 +251,8 @@ def test_pose2sim_trims_recovered_visually(tmp_path: Path) -> None:
         copies.append(tmp_path / v.name)
         _trim_copy(v, copies[-1], s)
     data = sync.measure_offsets(copies, SyncConfig(method=SyncMethod.VISUAL))
-    got = [round(p["offset_s"] * 60) for p in data["phones"].values()]
-    assert got == [t - trims[0] for t in trims]
+    got = np.asarray([p["offset_s"] * 60 for p in data["phones"].values()])
+    err = got - np.asarray([t - trims[0] for t in trims])
+    assert np.abs(err).max() < 7.0, got
+    assert np.median(np.abs(err[1:])) < 3.0, got
+    assert data["low_confidence"] and all("--offsets" in w for w in data["warnings"])

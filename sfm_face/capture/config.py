@@ -9,9 +9,9 @@ from dataclasses import dataclass
 class SyncMethod(enum.StrEnum):
     """How the time offsets between videos are found."""
 
-    AUTO = "auto"  # audio where both videos have a confident audio match, motion energy elsewhere
+    AUTO = "auto"  # audio where both videos have a confident audio match, the visual method elsewhere
     AUDIO = "audio"  # audio only (GCC-PHAT); pairs without audio on both sides are left out
-    VISUAL = "visual"  # motion energy only (the audio is ignored)
+    VISUAL = "visual"  # light switches seen by both videos, else motion (the audio is ignored)
     MANUAL = "manual"  # offsets given by hand (`SyncConfig.offsets_s`)
 
 
@@ -31,6 +31,9 @@ class SyncConfig:
     visual_cells: int = 16  # cells kept per video: those with the highest mean speed (the moving subject)
     visual_top_k: int = 10  # cell pairs (of cells^2) averaged per lag: only some cells of two views see the same motion
     visual_min_ratio: float = 1.1  # visual pairs whose best z-score is below this x the best outside the peak are weak
+    flash_min_step: float = 0.1  # light switches: smallest brightness change counted, log units (0.1: 10%)
+    flash_exposure_frames: float = 1.0  # exposure time / frame interval assumed when timing a switch (phones indoors: ~1)
+    flash_scale_frames: float = 0.1  # residual scale of light-switch pairs in the robust solve, frames
     max_fps_ratio: float = 4.0  # videos whose frame rates differ by more than this factor are refused
     warn_confidence: float = 1.0  # a pair with confidence (PSR / audio_min_psr, or (z ratio - 1) / (visual_min_ratio - 1)) below this is logged
     audio_scale_s: float = 0.0005  # residual scale of audio pairs in the robust solve (0.5 ms: AAC frame jitter, measured)

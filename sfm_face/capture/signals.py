@@ -257,3 +257,108 @@ def aggregate_peak(
     near = valid & (np.abs(lags - lags[i]) <= lobe)
     fine = _peak(score, lags, near, lobe)
     return Peak(lag=fine.lag, value=fine.value, psr=zp.psr, second_ratio=zp.second_ratio)
+
+
+@dataclass(frozen=True, kw_only=True)
+class LightEvent:
+    """A sudden change of the scene's brightness (a light switched on or off, a flash)."""
+
+    time_s: float  # local time of the switch, sub-frame (see :func:`light_events`)
+    sign: int  # +1 brighter, -1 darker
+    step: float  # size of the change, log brightness (0.4 = x1.5)
+
+
+def light_events(
+    times: NDArray[np.float64],
+    thumbs: NDArray[np.floating],
+    *,
+    exposure_frames: float = 1.0,
+    min_step: float = 0.1,
+    noise_factor: float = 8.0,
+) -> list[LightEvent]:
+    """Sub-frame times of the light switches seen in a video.
+
+    Model: frame k integrates the light over its exposure window ``[t_k - e/2, t_k + e/2]``
+    (global shutter, ``e = exposure_frames`` x the median frame interval). A switch at ``t0``
+    inside frame k's window leaves frame k partly in the new state: per pixel,
+    ``f = (I_k - I_{k-1}) / (I_{k+1} - I_{k-1})`` is the fraction of the window after the switch,
+    so ``t0 = t_k + e/2 - f e``. The switch frame is where the median over pixels of
+    ``log I_{k+1} - log I_{k-1}`` (robust to a moving subject) is a local extremum beyond
+    ``min_step`` and ``noise_factor`` x its robust spread over the clip; ``f`` is the median over
+    the pixels that take part in the change (unsaturated, step over half the median step).
+    When no frame is partly exposed (a shutter shorter than the frame interval, the switch in the
+    gap between two exposures) the middle of the two frames is taken: error <= half the gap.
+
+    Args:
+        times: (F,) frame PTS, seconds, increasing.
+        thumbs: (F, H, W) small grey frames (any scale, e.g. 0-255).
+        exposure_frames: Exposure time as a fraction of the frame interval (phones indoors:
+            close to 1).
+        min_step: Smallest change counted, in log brightness (0.1: 10%).
+        noise_factor: Times the robust spread of the per-frame change.
+
+    Returns:
+        Events in time order.
+    """
+    t = np.asarray(times, np.float64)
+    n = len(t)
+    if n < 3:
+        return []
+    x = np.asarray(thumbs, np.float64).reshape(n, -1)
+    lx = np.log(x + 1.0)
+    s = np.zeros(n)
+    s[1:-1] = np.median(lx[2:] - lx[:-2], axis=1)
+    spread = 1.4826 * float(np.median(np.abs(s[1:-1] - np.median(s[1:-1])))) + 1e-6
+    thr = max(min_step, noise_factor * spread)
+    a = np.abs(s)
+    e = exposure_frames * float(np.median(np.diff(t)))  # the shutter does not follow VFR jitter
+    events: list[LightEvent] = []
+    for k in range(1, n - 1):
+        if a[k] < thr or a[k] < a[k - 1] or a[k] <= a[k + 1]:
+            continue
+        before, cur, after = x[k - 1], x[k], x[k + 1]
+        d = after - before
+        ok = (np.maximum(before, after) < 0.98 * x.max()) & (np.sign(d) == np.sign(s[k]))
+        ok &= np.abs(lx[k + 1] - lx[k - 1]) > 0.5 * a[k]
+        if ok.sum() < 4:
+            continue
+        f = float(np.clip(np.median((cur[ok] - before[ok]) / d[ok]), 0.0, 1.0))
+        t0 = float(t[k] + e / 2 - f * e)
+        # No partly exposed frame (a shutter shorter than the frame interval, the switch between
+        # two exposures): the neighbour shows the same full step; take the middle of the gap.
+        # The switch then lies between the end of one exposure and the start of the next.
+        if exposure_frames < 0.9 and f < 0.05 and a[k + 1] > 0.7 * a[k]:
+            t0 = float(0.5 * (t[k] + t[k + 1]))
+        elif exposure_frames < 0.9 and f > 0.95 and a[k - 1] > 0.7 * a[k]:
+            t0 = float(0.5 * (t[k - 1] + t[k]))
+        events.append(LightEvent(time_s=t0, sign=int(np.sign(s[k])), step=float(a[k])))
+    return events
+
+
+def match_light_events(
+    ev_a: list[LightEvent], ev_b: list[LightEvent], *, min_delay: float, max_delay: float, tolerance_s: float
+) -> tuple[float, int] | None:
+    """Delay ``local_a - local_b`` that lines up the most light events of the same sign.
+
+    Every pair of same-sign events gives a candidate delay within ``[min_delay, max_delay]``;
+    the candidate that the most event pairs agree with (within ``tolerance_s``; ties: the
+    larger steps) wins, and the delay is the mean over its agreeing pairs.
+
+    Returns:
+        (delay in seconds, number of events matched), or None when no pair fits.
+    """
+    cands = [
+        (ea.time_s - eb.time_s, ea.step + eb.step)
+        for ea in ev_a
+        for eb in ev_b
+        if ea.sign == eb.sign and min_delay <= ea.time_s - eb.time_s <= max_delay
+    ]
+    if not cands:
+        return None
+    best = (0, 0.0, 0.0)
+    for d, _ in cands:
+        agree = [(c, w) for c, w in cands if abs(c - d) <= tolerance_s]
+        key = (len(agree), sum(w for _, w in agree), float(np.mean([c for c, _ in agree])))
+        if key[:2] > best[:2]:
+            best = key
+    return best[2], best[0]

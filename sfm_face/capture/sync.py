@@ -6,7 +6,9 @@ container clock, and the world clock is the first video's clock (``offset_1 = 0`
 offset means the video started *later* than the first one.
 
 Audio: GCC-PHAT (Knapp & Carter 1976) of every pair, peak refined by a parabola (sub-sample,
-i.e. ~10 us at 48 kHz), confidence = peak-to-sidelobe ratio. Visual fallback: optical-flow
+i.e. ~10 us at 48 kHz), confidence = peak-to-sidelobe ratio. Visual fallback: light switches
+(a torch, a flash, a room light) seen by both videos, timed to a fraction of a frame from the
+partly exposed frame (:func:`sfm_face.capture.signals.light_events`); else optical-flow
 speed of a grid of cells of downscaled grey frames (the moving cells), resampled from each
 video's own timestamps onto a fine common grid; every cell of one video is correlated with
 every cell of the other and the best-agreeing cell pairs pick the lag (Fisher z over the
@@ -32,7 +34,16 @@ from scipy.signal import resample_poly
 
 from sfm_face.capture.config import SyncConfig, SyncMethod
 from sfm_face.capture.decode import VideoInfo, iter_frames, probe, read_audio
-from sfm_face.capture.signals import Peak, aggregate_peak, gcc_phat, masked_ncc_multi, solve_offsets
+from sfm_face.capture.signals import (
+    LightEvent,
+    Peak,
+    aggregate_peak,
+    gcc_phat,
+    light_events,
+    masked_ncc_multi,
+    match_light_events,
+    solve_offsets,
+)
 from sfm_face.config import config_hash, config_to_dict
 from sfm_face.errors import ConfigError, InputError
 from sfm_face.progress import Progress
@@ -50,9 +61,9 @@ class PairResult:
 
     a: int  # index of the first video
     b: int  # index of the second video
-    method: str  # "audio" or "visual"
+    method: str  # "audio", "flash" (light switches) or "visual" (motion)
     delay_s: float  # local_a(event) - local_b(event) = offset_b - offset_a, seconds
-    confidence: float  # normalised: >= 1 is a confident match (PSR / audio_min_psr; visual: (z ratio - 1) / (visual_min_ratio - 1))
+    confidence: float  # normalised: >= 1 is a confident match (PSR / audio_min_psr; flash: events matched; visual: (z ratio - 1) / (visual_min_ratio - 1))
     psr: float  # peak-to-sidelobe ratio of the correlation
     peak: float  # correlation value at the peak
 
@@ -111,10 +122,18 @@ def _audio_pair(
     return PairResult(a=a, b=b, method="audio", delay_s=delay, confidence=pk.psr / config.audio_min_psr, psr=pk.psr, peak=pk.value)
 
 
-def motion_cells(
-    path: Path, max_size: int, grid: int, cells: int
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Optical-flow speed per image cell: the moving parts of a video, as time series.
+@dataclass(frozen=True, kw_only=True)
+class VisualSignals:
+    """What the visual sync reads from one video, in one decoding pass."""
+
+    times: NDArray[np.float64]  # (F-1,) midpoints of consecutive frame PTS, seconds
+    speeds: NDArray[np.float64]  # (F-1, C) optical-flow speed of the C most moving cells, px/s
+    frame_times: NDArray[np.float64]  # (F,) frame PTS, seconds
+    thumbs: NDArray[np.float32]  # (F, h, w) grey frames pooled to ~thumb_size px (light events)
+
+
+def visual_signals(path: Path, max_size: int, grid: int, cells: int, thumb_size: int = 32) -> VisualSignals:
+    """Optical-flow speed per image cell (the moving parts) and small frames (light events).
 
     Dense Farneback flow (2003) between consecutive blurred grey frames, divided by their PTS
     interval (a speed in px/s, comparable across variable frame rates), its magnitude averaged
@@ -127,15 +146,23 @@ def motion_cells(
         max_size: Longest side of the grey frames.
         grid: Cells per side.
         cells: Cells kept.
+        thumb_size: Longest side of the pooled frames kept for :func:`signals.light_events`.
 
     Returns:
-        (F-1,) times (midpoints of consecutive frame PTS, seconds), (F-1, C) speeds.
+        VisualSignals (empty arrays for a video without frames).
     """
     times: list[float] = []
     speeds: list[NDArray[np.float64]] = []
+    frame_times: list[float] = []
+    thumbs: list[NDArray[np.float32]] = []
     prev: NDArray[np.uint8] | None = None
     t_prev = 0.0
     for fr in iter_frames(path, max_size=max_size, grey=True):
+        h0, w0 = fr.image.shape
+        pool = max(1, max(h0, w0) // max(thumb_size, 1))
+        hp, wp = h0 // pool, w0 // pool
+        thumbs.append(fr.image[: hp * pool, : wp * pool].reshape(hp, pool, wp, pool).mean(axis=(1, 3), dtype=np.float32))
+        frame_times.append(fr.time_s)
         cur = cv2.GaussianBlur(fr.image, (0, 0), 1.0)
         if prev is not None and prev.shape == cur.shape and fr.time_s > t_prev:
             flow = cv2.calcOpticalFlowFarneback(prev, cur, None, 0.5, 3, 9, 3, 5, 1.1, 0)
@@ -146,11 +173,13 @@ def motion_cells(
             speeds.append(sp[: gy * hs, : gx * ws].reshape(gy, hs, gx, ws).mean(axis=(1, 3)).ravel())
             times.append(0.5 * (t_prev + fr.time_s))
         prev, t_prev = cur, fr.time_s
+    shapes = {t.shape for t in thumbs}
+    th = np.stack(thumbs) if len(shapes) == 1 else np.zeros((0, 1, 1), np.float32)
     if not speeds:
-        return np.zeros(0), np.zeros((0, 0))
+        return VisualSignals(times=np.zeros(0), speeds=np.zeros((0, 0)), frame_times=np.asarray(frame_times), thumbs=th)
     x = np.asarray(speeds, dtype=np.float64)
     keep = np.argsort(x.mean(axis=0))[::-1][: max(1, cells)]
-    return np.asarray(times), x[:, np.sort(keep)]
+    return VisualSignals(times=np.asarray(times), speeds=x[:, np.sort(keep)], frame_times=np.asarray(frame_times), thumbs=th)
 
 
 def _grid_signal(times: NDArray[np.float64], values: NDArray[np.float64], step: float) -> tuple[NDArray[np.float64], float]:
@@ -187,6 +216,27 @@ def _visual_pair(
     delay = (ga - gb) + pk.lag * step
     conf = max(pk.second_ratio - 1.0, 1e-4) / max(config.visual_min_ratio - 1.0, 1e-9)
     return PairResult(a=a, b=b, method="visual", delay_s=delay, confidence=conf, psr=pk.psr, peak=pk.value)
+
+
+def _flash_pair(
+    a: int, b: int, lights: dict[int, list[LightEvent]], infos: list[VideoInfo], config: SyncConfig
+) -> PairResult | None:
+    """Delay from light switches seen by both videos (see :func:`signals.light_events`)."""
+    lo, hi = _lag_window(infos[a], infos[b], config)
+    fps = min(infos[a].fps, infos[b].fps)
+    m = match_light_events(lights.get(a, []), lights.get(b, []), min_delay=lo, max_delay=hi, tolerance_s=1.0 / fps)
+    if m is None:
+        return None
+    delay, count = m
+    return PairResult(a=a, b=b, method="flash", delay_s=delay, confidence=float(count), psr=float(count), peak=1.0)
+
+
+def _pair_scale(p: PairResult, infos: list[VideoInfo], config: SyncConfig) -> float:
+    """Expected precision (seconds) of a pair's delay, the residual scale of the robust solve."""
+    if p.method == "audio":
+        return config.audio_scale_s
+    fps = min(infos[p.a].fps, infos[p.b].fps)
+    return (config.flash_scale_frames if p.method == "flash" else config.visual_scale_frames) / fps
 
 
 def measure_offsets(
@@ -255,21 +305,32 @@ def measure_offsets(
                 step = 1.0 / (fps_max * config.visual_upsample)
                 want = sorted({k for ab in need for k in ab})
                 signals: dict[int, tuple[NDArray[np.float64], float]] = {}
+                lights: dict[int, list[LightEvent]] = {}
                 with progress.task("sync: motion", total=len(want)) as task:
                     for k in want:
-                        t, e = motion_cells(videos[k], config.visual_max_size, config.visual_grid, config.visual_cells)
-                        if len(t) < 4:
+                        vsig = visual_signals(videos[k], config.visual_max_size, config.visual_grid, config.visual_cells)
+                        if len(vsig.times) < 4:
                             raise InputError(
-                                f"{videos[k]}: only {len(t) + 1} frames, too few to sync by motion; give longer clips or --offsets"
+                                f"{videos[k]}: only {len(vsig.times) + 1} frames, too few to sync by motion; give longer clips or --offsets"
                             )
-                        sig, g0 = _grid_signal(t, e, step)
-                        signals[k] = (sig, g0)
+                        signals[k] = _grid_signal(vsig.times, vsig.speeds, step)
+                        lights[k] = light_events(
+                            vsig.frame_times, vsig.thumbs, exposure_frames=config.flash_exposure_frames, min_step=config.flash_min_step
+                        )
+                        if lights[k]:
+                            logger.info(
+                                "%s: light switches at %s s",
+                                names[k],
+                                ", ".join(f"{e.time_s:.4f} ({'on' if e.sign > 0 else 'off'})" for e in lights[k]),
+                            )
                         task.advance()
                 for a, b in need:
-                    r = _visual_pair(a, b, signals, step, infos, config)
+                    r = _flash_pair(a, b, lights, infos, config)
+                    if r is None:
+                        r = _visual_pair(a, b, signals, step, infos, config)
                     if r is not None:
                         pairs.append(r)
-                        logger.info("%s-%s visual: delay %.5f s, NCC %.3f, confidence %.2f", names[a], names[b], r.delay_s, r.peak, r.confidence)
+                        logger.info("%s-%s %s: delay %.5f s, confidence %.2f", names[a], names[b], r.method, r.delay_s, r.confidence)
         offsets, conf, per_method = _solve(n, pairs, infos, config, videos, warnings)
     _check_overlap(videos, infos, offsets)
     for k in range(1, n):
@@ -355,12 +416,7 @@ def _solve(
         )
     idx = np.asarray([(p.a, p.b) for p in usable], dtype=np.int64)
     delays = np.asarray([p.delay_s for p in usable])
-    scales = np.asarray(
-        [
-            config.audio_scale_s if p.method == "audio" else config.visual_scale_frames / min(infos[p.a].fps, infos[p.b].fps)
-            for p in usable
-        ]
-    )
+    scales = np.asarray([_pair_scale(p, infos, config) for p in usable])
     conf = np.asarray([min(p.confidence, 10.0) for p in usable])
     # Weak pairs keep a small weight: enough to connect the graph, never enough to outvote.
     prior = np.where(conf >= 1.0, conf, 1e-3 * conf) / scales**2
@@ -370,7 +426,7 @@ def _solve(
     per_method = ["reference"] + ["none"] * (n - 1)
     for p, r in zip(usable, sol.residuals, strict=True):
         # A pair that the solve rejected (large residual) does not vouch for its videos.
-        c = p.confidence if abs(r) < 3.0 * (config.audio_scale_s if p.method == "audio" else config.visual_scale_frames / min(infos[p.a].fps, infos[p.b].fps)) else 0.0
+        c = p.confidence if abs(r) < 3.0 * _pair_scale(p, infos, config) else 0.0
         for k in (p.a, p.b):
             if k and c > per_conf[k]:
                 per_conf[k] = c

@@ -238,6 +238,7 @@ class RenderScene:
         world_from_subject: NDArray[np.float64],
         *,
         rng: np.random.Generator | None,
+        gain: float = 1.0,
     ) -> NDArray[np.uint8]:
         """Render one image.
 
@@ -245,6 +246,7 @@ class RenderScene:
             camera: The camera.
             world_from_subject: (4, 4) pose of the subject.
             rng: Noise generator; None renders without sensor noise.
+            gain: Factor on the radiance before noise (exposure x light level; a flash).
 
         Returns:
             (H, W, 3) uint8 RGB image.
@@ -274,7 +276,7 @@ class RenderScene:
                 out[back] = self._shade_backdrop(prim[back].astype(np.int64), bary[back])
 
         img = out.reshape(camera.height, camera.width, 3)
-        img *= 255.0
+        img *= 255.0 * gain
         if rng is not None and self.config.noise_sigma > 0:
             noise = rng.standard_normal(img.shape, dtype=np.float32)
             noise *= self.config.noise_sigma

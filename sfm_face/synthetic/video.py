@@ -8,6 +8,12 @@ sample i of phone k is at world time offset_k + i / audio_rate. A clap (a broadb
 a 0.2 ms attack and ~10 ms decay) is emitted at world time `clap_time_s`, inside every
 recording, and reaches all phones at that instant (no propagation delay).
 
+Light flash (``flash=True``): a room light is switched on at world time ``flash_on_s`` and off
+``flash_duration_s`` later (a phone torch pointed at the subject, a light switch), scaling the
+scene's radiance by ``flash_gain``. Each frame integrates the light over its exposure window
+``[t - e/2, t + e/2]`` (global shutter, ``e = exposure_frames / fps``), so the frame that
+straddles a switch is partly brightened: that fraction holds the sub-frame time of the switch.
+
 Subject motion (rotation about the subject centre = world origin):
 
     world_from_subject(t) = Ry(yaw(t)) @ Rx(pitch(t)) @ world_from_subject_rest
@@ -27,7 +33,8 @@ On-disk layout written by `render_videos(mesh_path, out_dir, config)`:
       gt/scene.json                      rest pose, cameras and config
 
 `sync.json`: {"fps", "duration_s", "variable_frame_rate", "time_base": "1/90000",
-"audio_rate", "clap_time_s" (world), "phones": {"phoneK": {"offset_s", "has_audio",
+"audio_rate", "clap_time_s" (world), "flash_on_s", "flash_off_s" (world, null without
+flash), "exposure_s", "phones": {"phoneK": {"offset_s", "has_audio",
 "frame_pts" (ints in time_base), "frame_times_s" (local, = PTS seconds),
 "clap_local_s" (= clap_time_s - offset_s)}}}.
 
@@ -93,6 +100,10 @@ class VideoConfig:
     # move a threshold onset ~1 ms early); pcm_s16le is exact
     room_noise_rms: float = 0.003  # RMS of the low-pass room noise (about -50 dBFS)
     clap_peak: float = 0.8  # peak amplitude of the clap
+    flash: bool = False  # switch a light on and off inside every recording (a visual sync event)
+    flash_duration_s: float = 0.4  # how long the light stays on, seconds
+    flash_gain: float = 1.5  # radiance factor while the light is on
+    exposure_frames: float = 1.0  # exposure time as a fraction of the frame interval (1: 360-degree shutter)
     crf: int = 18  # x264 constant rate factor (18: visually lossless)
     preset: str = "veryfast"  # x264 speed preset
     seed: int = 0  # seed of offsets, clap time, jitter, noise
@@ -127,6 +138,11 @@ def _validate(config: VideoConfig) -> None:
         )
     if not 0 <= config.vfr_jitter < 0.5:
         raise ConfigError(f"vfr_jitter={config.vfr_jitter}: must be in [0, 0.5) to keep frames ordered")
+    if config.flash and not (0 < config.exposure_frames <= 1 and config.flash_gain > 0 and config.flash_duration_s > 0):
+        raise ConfigError(
+            f"flash: exposure_frames={config.exposure_frames}, flash_gain={config.flash_gain}, flash_duration_s="
+            f"{config.flash_duration_s}: need 0 < exposure_frames <= 1 and positive gain and duration"
+        )
     if config.audio_codec not in ("aac", "pcm_s16le"):
         raise ConfigError(f"audio_codec={config.audio_codec!r}: use 'aac' or 'pcm_s16le'")
     if config.rig.width % 2 or config.rig.height % 2:
@@ -309,6 +325,14 @@ def render_videos(mesh_path: Path | str, out_dir: Path | str, config: VideoConfi
     clap_time = lo + margin + rng.random() * (hi - lo - 2 * margin)
     clap_seed = int(rng.integers(2**31))
     n_audio = round(config.duration_s * config.audio_rate)
+    exposure = config.exposure_frames / config.fps
+    flash_on = flash_off = None
+    if config.flash:
+        # Its own generator, so that switching the flash on changes nothing else of the capture.
+        frng = np.random.default_rng([config.seed, 99])
+        dur = min(config.flash_duration_s, 0.3 * (hi - lo))
+        flash_on = lo + margin + frng.random() * max(hi - lo - 2 * margin - dur, 0.0)
+        flash_off = flash_on + dur
 
     sync: dict[str, object] = {
         "fps": config.fps,
@@ -317,6 +341,9 @@ def render_videos(mesh_path: Path | str, out_dir: Path | str, config: VideoConfi
         "time_base": f"{TIME_BASE.numerator}/{TIME_BASE.denominator}",
         "audio_rate": config.audio_rate,
         "clap_time_s": clap_time,
+        "flash_on_s": flash_on,
+        "flash_off_s": flash_off,
+        "exposure_s": exposure,
         "phones": {},
     }
     poses: dict[str, object] = {
@@ -341,14 +368,19 @@ def render_videos(mesh_path: Path | str, out_dir: Path | str, config: VideoConfi
                 clap_rng_seed=clap_seed,
             )
         pose_list = [subject_pose(float(t), config, rest) for t in world_t]
+        gains = np.ones(n_frames)
+        if flash_on is not None and flash_off is not None:
+            lit = np.clip(np.minimum(world_t + exposure / 2, flash_off) - np.maximum(world_t - exposure / 2, flash_on), 0.0, None)
+            gains += (config.flash_gain - 1.0) * lit / exposure
 
         def render_frame(
             j: int,
             cam: PinholeCamera = cam,
             pose_list: list[NDArray[np.float64]] = pose_list,
             noise_rng: np.random.Generator = noise_rng,
+            gains: NDArray[np.float64] = gains,
         ) -> NDArray[np.uint8]:
-            return setup.scene.render(cam, pose_list[j], rng=noise_rng)
+            return setup.scene.render(cam, pose_list[j], rng=noise_rng, gain=float(gains[j]))
 
         ts = time.perf_counter()
         _write_mp4(
