@@ -7,6 +7,7 @@ from fractions import Fraction
 from pathlib import Path
 
 import av
+import cv2
 import numpy as np
 import pytest
 
@@ -256,3 +257,26 @@ def test_pose2sim_trims_motion_sync(tmp_path: Path) -> None:
     assert np.abs(err).max() < 7.0, got
     assert np.median(np.abs(err[1:])) < 3.0, got
     assert data["low_confidence"] and all("--offsets" in w for w in data["warnings"])
+
+
+def test_interpolate_frame_between_shifted_images() -> None:
+    """A textured image moving 4 px between two frames: the synthesized frame sits alpha of the way."""
+    from sfm_face.capture.keyframes import bracketing_frames, interpolate_frame
+
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (160, 200)).astype(np.float32), (0, 0), 2.0)
+    base = cv2.normalize(base, None, 0, 255, cv2.NORM_MINMAX)
+
+    def shifted(dx: float) -> np.ndarray:
+        m = np.float32([[1, 0, dx], [0, 1, 0.5 * dx]])
+        return cv2.warpAffine(base, m, (200, 160), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT).astype(np.uint8)
+
+    a, b = shifted(0.0), shifted(4.0)
+    for alpha in (0.25, 0.5):
+        got = interpolate_frame(a, b, alpha).astype(np.float64)
+        want = shifted(4.0 * alpha).astype(np.float64)
+        inner = (slice(20, -20), slice(20, -20))
+        err = np.abs(got - want)[inner].mean()
+        assert err < 0.25 * np.abs(a.astype(np.float64) - want)[inner].mean(), (alpha, err)
+    other, frac = bracketing_frames(np.array([0.0, 0.1, 0.2, 0.3]), np.array([1, 2, 0, 3]), np.array([0.13, 0.18, 0.0, 0.31]))
+    assert other.tolist() == [2, 1, 1, 3] and np.allclose(frac, [0.3, 0.2, 0.0, 0.0])  # at the clip end: itself

@@ -55,3 +55,37 @@ class KeyframeConfig:
     kmeans_attempts: int = 5  # cv2.kmeans restarts (k-means++ seeding, Arthur & Vassilvitskii 2007)
     seed: int = 0  # random seed of K-means
     image_format: str = "png"  # written image format (png: lossless, what COLMAP reads)
+    resample: bool = True  # synthesize each phone's image at the exact instant from its two frames around it
+    # (optical flow): phones are not genlocked, their nearest frames are up to half a frame apart, and a turning
+    # head moves in that time (rig mode on Spot: phone baselines 2.2% off without, see docs/rig.md)
+    resample_min_ms: float = 1.0  # images whose nearest frame is closer to the instant than this are not resampled
+
+
+class MaskMode(enum.StrEnum):
+    """Where the subject masks of stage `masks` come from."""
+
+    NONE = "none"  # no masks: features and densification use the whole image (hand-held phones)
+    MOTION = "motion"  # static phones: the subject is what differs from the clip's median background
+    FILE = "file"  # copied from a folder in COLMAP's mask layout (`MaskConfig.folder`)
+
+
+@dataclass(frozen=True, kw_only=True)
+class MaskConfig:
+    """Subject masks of the keyframes (stage `masks`); see docs/masks.md for the measurements."""
+
+    mode: MaskMode = MaskMode.NONE  # opt-in: with moving phones the background moves and motion masks fail
+    analysis_max_size: int = 480  # longest side of the frames the masks are computed on (upsampled after); 480: ~15 ms/frame
+    background_frames: int = 50  # frames sampled evenly over the clip for the per-pixel median background
+    blur_sigma: float = 1.0  # Gaussian blur (analysis px) of frame and background before differencing: noise, block artefacts
+    threshold_k: float = 6.0  # a pixel is subject where max-channel |frame - background| > k x robust noise (best of 4/6/8 on synthetic)
+    min_threshold: float = 6.0  # floor of that threshold, grey levels (compressed video: the noise estimate can be ~0); 4/6/8/10/12 measured on synthetic, 6 best
+    open_px: int = 3  # morphological opening, analysis px: removes speckle
+    close_px: int = 7  # morphological closing, analysis px: joins limbs split by background-coloured parts
+    min_area_fraction: float = 0.002  # connected components smaller than this fraction of the frame are dropped
+    keep_ratio: float = 0.2  # components smaller than this x the largest are dropped (reflections, a bystander's hand)
+    fill_holes: bool = True  # fill holes not connected to the border (parts of the subject that look like the background)
+    margin_px: int = 8  # dilation of the final mask in full-resolution px, so edge features keep their support
+    grabcut: bool = False  # refine with GrabCut (Rother et al. 2004) seeded by the motion mask; slower, see docs/masks.md
+    grabcut_iterations: int = 3  # GrabCut iterations when `grabcut` is on
+    warn_coverage: float = 0.6  # a mask covering more than this fraction of the frame (or nothing) is logged as suspect
+    folder: str | None = None  # FILE mode: folder holding phoneK/frame_NNNN.png.png (COLMAP mask layout)

@@ -137,6 +137,59 @@ def candidate_instants(
     return inst, idx, res
 
 
+def interpolate_frame(a: NDArray[np.uint8], b: NDArray[np.uint8], alpha: float) -> NDArray[np.uint8]:
+    """The image between frames ``a`` (alpha 0) and ``b`` (alpha 1), by optical flow.
+
+    DIS optical flow (Kroeger et al. 2016) both ways, intermediate flows as in Super SloMo
+    (Jiang et al. 2018): ``F_t0 = -(1-a) a F_01 + a^2 F_10``, ``F_t1 = (1-a)^2 F_01 - a (1-a) F_10``,
+    then ``I_t = (1-a) I_0(x + F_t0) + a I_1(x + F_t1)`` (bilinear). Good for the small motion of
+    a head between two frames (a few pixels); occlusions are blended, not reasoned about.
+
+    Args:
+        a: (H, W, 3) or (H, W) uint8 frame at alpha 0.
+        b: Same shape, at alpha 1.
+        alpha: Fraction of the interval, in [0, 1].
+
+    Returns:
+        The synthesized frame, like ``a``.
+    """
+    if alpha <= 0.0:
+        return a
+    ga = a if a.ndim == 2 else cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
+    gb = b if b.ndim == 2 else cv2.cvtColor(b, cv2.COLOR_BGR2GRAY)
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    f01 = dis.calc(ga, gb, None)
+    f10 = dis.calc(gb, ga, None)
+    ft0 = -(1.0 - alpha) * alpha * f01 + alpha * alpha * f10
+    ft1 = (1.0 - alpha) ** 2 * f01 - alpha * (1.0 - alpha) * f10
+    h, w = ga.shape
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    wa = cv2.remap(a, gx + ft0[..., 0], gy + ft0[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    wb = cv2.remap(b, gx + ft1[..., 0], gy + ft1[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    out = (1.0 - alpha) * wa.astype(np.float32) + alpha * wb.astype(np.float32)
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+def bracketing_frames(times: NDArray[np.float64], nearest: NDArray[np.int64], local: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """The other frame around each instant and the fraction of the way to it.
+
+    Args:
+        times: (F,) local frame times of one phone.
+        nearest: (I,) the nearest frame of each instant.
+        local: (I,) the instants on this phone's clock.
+
+    Returns:
+        (I,) index of the frame on the other side of the instant (= nearest at the clip's ends),
+        (I,) alpha in [0, 0.5]: (instant - t_nearest) / (t_other - t_nearest).
+    """
+    side = np.where(local >= times[nearest], 1, -1)
+    other = np.clip(nearest + side, 0, len(times) - 1)
+    gap = times[other] - times[nearest]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        alpha = np.where(other != nearest, (local - times[nearest]) / np.where(gap == 0, 1.0, gap), 0.0)
+    return other.astype(np.int64), np.clip(alpha, 0.0, 0.5)
+
+
 def choose_instants(
     features: NDArray[np.float32],
     quality: NDArray[np.float64],
@@ -220,10 +273,16 @@ def select_keyframes(
         blocks.append(_block_normalise(f[:, hist_len:]))
     fused = np.hstack(blocks)
     pick = cand[choose_instants(fused, rel_sharp[cand].min(axis=1), inst[cand], config)]
+    other = np.empty((len(pick), n), np.int64)
+    alpha = np.zeros((len(pick), n))
+    for k in range(n):
+        other[:, k], alpha[:, k] = bracketing_frames(stats[k]["times"], idx[pick, k], inst[pick] - offsets[k])
     return {
         "names": names,
         "instants": inst[pick],
         "frame_index": idx[pick],
+        "other_index": other,
+        "alpha": alpha,
         "residual_s": res[pick],
         "frame_times_s": np.stack([stats[k]["times"][idx[pick, k]] for k in range(n)], 1),
         "sharpness": np.stack([stats[k]["sharpness"][idx[pick, k]] for k in range(n)], 1),
@@ -290,23 +349,43 @@ def run(
     sel = select_keyframes(videos, offsets, config, progress=progress)
     t_sel = time.perf_counter() - t0
     frame_names = [f"frame_{i + 1:04d}.{config.image_format}" for i in range(len(sel["instants"]))]
+    resampled = np.zeros((len(frame_names), len(videos)), bool)
     with atomic_dir(workspace.images_dir) as tmp, progress.task("keyframes: write", total=len(videos)) as task:
         for k, v in enumerate(videos):
             d = tmp / names[k]
             d.mkdir(parents=True)
-            want = {int(j): i for i, j in enumerate(sel["frame_index"][:, k])}
-            # Two instants can share a frame on a slow phone: write it under each name.
-            by_frame: dict[int, list[int]] = {}
-            for i, j in enumerate(sel["frame_index"][:, k]):
-                by_frame.setdefault(int(j), []).append(i)
-            for fr in iter_frames(v, indices=set(want)):
-                for i in by_frame.get(fr.index, []):
-                    if not cv2.imwrite(str(d / frame_names[i]), fr.image):
+            # Per instant: the nearest frame, and the frame on the other side when the image is
+            # synthesized at the instant (resample). Frames are kept only while a job needs them.
+            jobs = []
+            for i in range(len(frame_names)):
+                j, o, al = int(sel["frame_index"][i, k]), int(sel["other_index"][i, k]), float(sel["alpha"][i, k])
+                use = config.resample and abs(float(sel["residual_s"][i, k])) > config.resample_min_ms / 1000.0 and o != j and al > 0
+                jobs.append((i, j, o if use else j, al if use else 0.0))
+            refs: dict[int, int] = {}
+            for _, j, o, _ in jobs:
+                for f in {j, o}:
+                    refs[f] = refs.get(f, 0) + 1
+            cache: dict[int, NDArray[np.uint8]] = {}
+            pending = list(jobs)
+            for fr in iter_frames(v, indices=set(refs)):
+                cache[fr.index] = fr.image
+                done = [job for job in pending if job[1] in cache and job[2] in cache]
+                for i, j, o, al in done:
+                    img = cache[j] if o == j else interpolate_frame(cache[j], cache[o], al)
+                    if not cv2.imwrite(str(d / frame_names[i]), img):
                         raise InputError(f"{d / frame_names[i]}: cannot write the image; check the disk")
+                    pending.remove((i, j, o, al))
+                    for f in {j, o}:
+                        refs[f] -= 1
+                        if refs[f] == 0:
+                            cache.pop(f, None)
+            resampled[:, k] = [o != j for _, j, o, _ in jobs]
             task.advance()
     result = {
         "format_version": FORMAT_VERSION,
-        "convention": sync_stage.CONVENTION + "; residual_s = frame world time - instant",
+        "convention": sync_stage.CONVENTION
+        + "; residual_s = nearest frame's world time - instant; resampled: the image is synthesized at the instant "
+        "from frames frame_index and other_index (alpha of the way), so image_residual_s = 0",
         "offsets_s": dict(zip(names, offsets.tolist(), strict=True)),
         "phones": {nm: str(v.absolute()) for nm, v in zip(names, videos, strict=True)},
         "candidates": sel["candidates"],
@@ -320,6 +399,10 @@ def run(
                         "frame_index": int(sel["frame_index"][i, k]),
                         "frame_time_s": float(sel["frame_times_s"][i, k]),
                         "residual_s": float(sel["residual_s"][i, k]),
+                        "resampled": bool(resampled[i, k]),
+                        "other_index": int(sel["other_index"][i, k]),
+                        "alpha": float(sel["alpha"][i, k]) if resampled[i, k] else 0.0,
+                        "image_residual_s": 0.0 if resampled[i, k] else float(sel["residual_s"][i, k]),
                         "sharpness": float(sel["sharpness"][i, k]),
                     }
                     for k, nm in enumerate(names)
@@ -342,6 +425,8 @@ def run(
             "candidates": sel["candidates"],
             "rejected_blur": sel["rejected_blur"],
             "max_residual_ms": float(res.max() * 1000.0),
+            "resampled_images": int(resampled.sum()),
+            "max_image_residual_ms": float((np.where(resampled, 0.0, res) if len(frame_names) else res).max() * 1000.0),
             "mean_residual_ms": float(res.mean() * 1000.0),
         },
     )

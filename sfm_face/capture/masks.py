@@ -1,0 +1,346 @@
+"""Stage `masks`: subject masks of the keyframes, from motion against static phones.
+
+With static phones the room is static and only the subject moves. Per phone, the background is
+the per-pixel median of ``background_frames`` frames sampled evenly over the clip (a pixel shows
+the room in most of them; the temporal median background of Cucchiara et al. 2003); a frame's
+subject is where it differs from that background by more than ``threshold_k`` times the frame's
+robust noise (1.4826 x the median absolute difference, which the room dominates). Opening,
+closing, a connected-component filter and hole filling (Soille 2003) turn that into one blob;
+GrabCut (Rother et al. 2004) can refine its edges. The mask is upsampled to the video's full
+upright resolution and dilated by ``margin_px``.
+
+Output: ``WS/masks/phoneK/frame_NNNN.png.png`` (COLMAP's layout: the mask of image ``a.png`` is
+``a.png.png``), 8-bit, 255 on the subject, 0 elsewhere; feature extraction keeps keypoints where
+the mask is > 0 and the dense stage uses it too. Limits: see docs/masks.md.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from sfm_face.capture.config import MaskConfig, MaskMode
+from sfm_face.capture.decode import iter_frames, probe
+from sfm_face.capture.keyframes import keyframes_path
+from sfm_face.config import config_hash, config_to_dict
+from sfm_face.errors import ConfigError, InputError
+from sfm_face.progress import Progress
+from sfm_face.workspace import Workspace, atomic_dir
+
+logger = logging.getLogger(__name__)
+
+STAGE = "masks"
+
+
+# -- pure functions --------------------------------------------------------------------------------
+def _blur(image: NDArray[Any], sigma: float) -> NDArray[np.float32]:
+    img = image.astype(np.float32)
+    return cv2.GaussianBlur(img, (0, 0), sigma) if sigma > 0 else img
+
+
+def background_model(frames: Sequence[NDArray[np.uint8]] | NDArray[np.uint8], config: MaskConfig | None = None) -> NDArray[np.float32]:
+    """Per-pixel median of sampled frames, blurred like the frames it is compared with.
+
+    Args:
+        frames: N frames, (N, H, W, 3) uint8 BGR (or a sequence of (H, W, 3)), all the same size.
+        config: Blur options (default :class:`MaskConfig`).
+
+    Returns:
+        (H, W, 3) float32 background.
+    """
+    config = config or MaskConfig()
+    stack = np.asarray(frames)
+    if stack.ndim != 4 or stack.shape[-1] != 3 or len(stack) == 0:
+        raise ValueError(f"background_model: frames have shape {stack.shape}, expected (N, H, W, 3) with N >= 1")
+    # Row blocks keep the temporary sort buffer of np.median small.
+    med = np.empty(stack.shape[1:], np.float32)
+    step = max(1, 2_000_000 // max(1, stack.shape[0] * stack.shape[2] * 3))
+    for r in range(0, stack.shape[1], step):
+        med[r : r + step] = np.median(stack[:, r : r + step], axis=0)
+    return _blur(med, config.blur_sigma)
+
+
+def _fill_holes(mask: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    # Flood the background from a one-pixel frame around the image: what it cannot reach is a hole.
+    h, w = mask.shape
+    big = np.zeros((h + 2, w + 2), np.uint8)
+    big[1:-1, 1:-1] = mask
+    cv2.floodFill(big, np.zeros((h + 4, w + 4), np.uint8), (0, 0), 128)
+    return np.where(big[1:-1, 1:-1] == 128, 0, 255).astype(np.uint8)
+
+
+def _ellipse(size: int) -> NDArray[np.uint8]:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+
+
+def _grabcut(frame: NDArray[np.uint8], mask: NDArray[np.uint8], config: MaskConfig) -> NDArray[np.uint8]:
+    """GrabCut seeded by the motion mask: eroded core sure subject, far outside sure background."""
+    if not mask.any() or mask.all():
+        return mask
+    band = max(3, 2 * config.close_px + 1)
+    gc = np.full(mask.shape, cv2.GC_PR_BGD, np.uint8)
+    gc[cv2.dilate(mask, _ellipse(band)) == 0] = cv2.GC_BGD
+    gc[mask > 0] = cv2.GC_PR_FGD
+    gc[cv2.erode(mask, _ellipse(band)) > 0] = cv2.GC_FGD
+    bgd = np.zeros((1, 65), np.float64)
+    fgd = np.zeros((1, 65), np.float64)
+    cv2.grabCut(frame, gc, None, bgd, fgd, config.grabcut_iterations, cv2.GC_INIT_WITH_MASK)
+    return np.where((gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD), 255, 0).astype(np.uint8)
+
+
+def subject_mask(frame: NDArray[np.uint8], background: NDArray[np.float32], config: MaskConfig | None = None) -> NDArray[np.uint8]:
+    """The moving subject of one frame, at the frame's size (no margin).
+
+    Args:
+        frame: (H, W, 3) uint8 BGR, the size of the background.
+        background: (H, W, 3) float32 from :func:`background_model`.
+        config: Threshold, morphology, component and GrabCut options.
+
+    Returns:
+        (H, W) uint8, 255 on the subject, 0 elsewhere.
+    """
+    config = config or MaskConfig()
+    if frame.ndim != 3 or frame.shape[2] != 3 or frame.shape != background.shape:
+        raise ValueError(f"subject_mask: frame {frame.shape} and background {background.shape} must both be (H, W, 3)")
+    diff = np.abs(_blur(frame, config.blur_sigma) - background).max(axis=2)
+    noise = 1.4826 * float(np.median(diff))
+    fg = ((diff > max(config.threshold_k * noise, config.min_threshold)) * 255).astype(np.uint8)
+    if config.open_px > 1:
+        fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, _ellipse(config.open_px))
+    if config.close_px > 1:
+        fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, _ellipse(config.close_px))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
+    if n > 1:
+        area = stats[1:, cv2.CC_STAT_AREA]
+        keep = np.zeros(n, bool)
+        keep[1:] = (area >= config.min_area_fraction * fg.size) & (area >= config.keep_ratio * area.max())
+        fg = np.where(keep[labels], 255, 0).astype(np.uint8)
+    if config.fill_holes:
+        fg = _fill_holes(fg)
+    if config.grabcut:
+        fg = _grabcut(frame, fg, config)
+    return fg
+
+
+def sample_indices(num_frames: int, count: int) -> list[int]:
+    """``count`` frame indices spread evenly over ``[0, num_frames)`` (all when fewer)."""
+    if num_frames <= 0:
+        return []
+    return sorted({int(round(x)) for x in np.linspace(0, num_frames - 1, min(max(count, 1), num_frames))})
+
+
+def motion_masks(video: Path, frame_indices: list[int], config: MaskConfig | None = None) -> dict[int, NDArray[np.uint8]]:
+    """Subject masks of some frames of a static-phone video, at its full upright resolution.
+
+    One streaming pass: the ``background_frames`` sampled frames and the requested frames are
+    kept at the analysis size, so memory grows with those counts, not with the clip's length.
+
+    Args:
+        video: Video file.
+        frame_indices: 0-based frame indices (decode order, as in keyframes.json).
+        config: Options (default :class:`MaskConfig`).
+
+    Returns:
+        {frame index: (H, W) uint8 mask, 255 on the subject}, H x W the displayed video size.
+
+    Raises:
+        InputError: unreadable video, or a frame index past its end.
+    """
+    config = config or MaskConfig()
+    video = Path(video)
+    info = probe(video)
+    samples = set(sample_indices(info.num_frames, config.background_frames))
+    wanted = {int(i) for i in frame_indices}
+    bg_frames: list[NDArray[np.uint8]] = []
+    small: dict[int, NDArray[np.uint8]] = {}
+    for fr in iter_frames(video, max_size=config.analysis_max_size, indices=samples | wanted):
+        if fr.index in samples:
+            bg_frames.append(fr.image)
+        if fr.index in wanted:
+            small[fr.index] = fr.image
+    missing = sorted(wanted - set(small))
+    if missing:
+        raise InputError(
+            f"{video}: has no frame {missing[0]} (it decodes {info.num_frames} frames); "
+            "the video changed since `sfm-face keyframes`: rerun it with --overwrite"
+        )
+    background = background_model(bg_frames, config)
+    out: dict[int, NDArray[np.uint8]] = {}
+    for i, img in small.items():
+        m = subject_mask(img, background, config)
+        if m.shape != (info.height, info.width):
+            m = np.where(cv2.resize(m, (info.width, info.height), interpolation=cv2.INTER_LINEAR) >= 128, 255, 0).astype(np.uint8)
+        if config.margin_px > 0:
+            m = cv2.dilate(m, _ellipse(2 * config.margin_px + 1))
+        out[i] = m
+    return out
+
+
+# -- stage -----------------------------------------------------------------------------------------
+def _validate(config: MaskConfig) -> None:
+    if config.analysis_max_size < 16 or config.background_frames < 3:
+        raise ConfigError(
+            f"analysis_max_size={config.analysis_max_size}, background_frames={config.background_frames}: "
+            "need >= 16 and >= 3; use the defaults 480 and 50"
+        )
+    if config.threshold_k <= 0 or config.min_threshold < 0 or config.margin_px < 0 or config.open_px < 0 or config.close_px < 0:
+        raise ConfigError(
+            f"threshold_k={config.threshold_k}, min_threshold={config.min_threshold}, margin_px={config.margin_px}, "
+            f"open_px={config.open_px}, close_px={config.close_px}: threshold_k must be > 0, the others >= 0"
+        )
+    if not (0 <= config.min_area_fraction < 1 and 0 <= config.keep_ratio <= 1 and 0 < config.warn_coverage <= 1):
+        raise ConfigError(
+            f"min_area_fraction={config.min_area_fraction}, keep_ratio={config.keep_ratio}, warn_coverage="
+            f"{config.warn_coverage}: fractions must lie in [0, 1); use the defaults 0.002, 0.2 and 0.6"
+        )
+    if config.mode == MaskMode.FILE and not config.folder:
+        raise ConfigError("--mask-mode file needs a mask folder (--mask-folder DIR, COLMAP layout phoneK/frame_NNNN.png.png)")
+
+
+def _read_keyframes(workspace: Workspace) -> dict[str, Any]:
+    path = keyframes_path(workspace)
+    data = workspace.read_json(path)
+    if data is None:
+        raise InputError(f"{path}: no keyframes; run `sfm-face keyframes VIDEO... -o {workspace.root}` first")
+    if not isinstance(data.get("phones"), dict) or not isinstance(data.get("keyframes"), list):
+        raise InputError(f"{path}: not a keyframes file (no phones/keyframes lists); rerun `sfm-face keyframes --overwrite`")
+    return data
+
+
+def _image_size(path: Path) -> tuple[int, int] | None:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    return None if img is None else (int(img.shape[0]), int(img.shape[1]))
+
+
+def _file_masks(folder: Path, names: list[str], sizes: dict[str, tuple[int, int]]) -> dict[str, NDArray[np.uint8]]:
+    """Read the user's masks of ``names`` (COLMAP layout) and check them against the image sizes."""
+    if not folder.is_dir():
+        raise InputError(f"{folder}: no such mask folder; give the folder holding phoneK/frame_NNNN.png.png")
+    out = {}
+    for name in names:
+        src = folder / f"{name}.png"
+        if not src.is_file():
+            raise InputError(
+                f"{src}: no mask for image {name}; give one mask per keyframe image in COLMAP's layout "
+                "(images/a.png -> masks/a.png.png) or use --mask-mode motion"
+            )
+        m = cv2.imread(str(src), cv2.IMREAD_GRAYSCALE)
+        if m is None:
+            raise InputError(f"{src}: unreadable mask file; replace it with an 8-bit PNG")
+        h, w = sizes[name.split("/")[0]]
+        if m.shape != (h, w):
+            raise InputError(f"{src}: mask is {m.shape[1]}x{m.shape[0]} but the image is {w}x{h}; resize the mask to the image")
+        out[name] = np.where(m > 0, 255, 0).astype(np.uint8)
+    return out
+
+
+def _source_signature(folder: Path, names: list[str]) -> list[Any]:
+    sig = []
+    for name in names:
+        p = folder / f"{name}.png"
+        st = p.stat() if p.is_file() else None
+        sig.append([name, st.st_size if st else None, st.st_mtime_ns if st else None])
+    return sig
+
+
+def run(workspace: Workspace, config: MaskConfig | None = None, *, overwrite: bool = False, progress: Progress | None = None) -> Path:
+    """Stage `masks`: one subject mask per keyframe image, ``WS/masks/phoneK/frame_NNNN.png.png``.
+
+    Reads ``WS/keyframes.json`` (stage `keyframes`). MOTION computes the masks from the videos
+    (static phones only), FILE copies them from ``config.folder``, NONE removes ``WS/masks`` so
+    the later stages use whole images.
+
+    Args:
+        workspace: Workspace.
+        config: Options (default :class:`MaskConfig`, mode NONE).
+        overwrite: Redo even when the outputs are current.
+        progress: Optional progress reporting.
+
+    Returns:
+        Path of ``WS/masks`` (absent in mode NONE).
+
+    Raises:
+        InputError: keyframes.json missing; FILE mode: a mask missing, unreadable or mis-sized.
+        ConfigError: invalid options.
+    """
+    config = config or MaskConfig()
+    progress = progress or Progress()
+    _validate(config)
+    workspace.require()
+    kf = _read_keyframes(workspace)
+    out = workspace.masks_dir
+    if config.mode == MaskMode.NONE:
+        if out.exists():
+            shutil.rmtree(out)
+            logger.info("masks: mode none, removed %s", out)
+        workspace.invalidate_stage(STAGE)
+        workspace.update_report(STAGE, {"mode": str(config.mode), "seconds": 0.0})
+        return out
+    phones: dict[str, str] = kf["phones"]
+    frames = [(k["name"], {nm: int(p["frame_index"]) for nm, p in k["phones"].items()}) for k in kf["keyframes"]]
+    names = [f"{nm}/{f}" for nm in phones for f, _ in frames]
+    folder = Path(config.folder).expanduser().absolute() if config.folder else None
+    extra = _source_signature(folder, names) if folder is not None and config.mode == MaskMode.FILE else None
+    digest = config_hash(config, phones, frames, extra)
+    if not overwrite and workspace.stage_is_current(STAGE, digest, [out]):
+        logger.info("masks: current, skipped (%s)", out)
+        return out
+    t0 = time.perf_counter()
+    sizes = {}
+    for nm in phones:
+        if not frames:
+            continue
+        first = workspace.images_dir / nm / frames[0][0]
+        size = _image_size(first)
+        if size is None:
+            raise InputError(f"{first}: keyframe image missing or unreadable; rerun `sfm-face keyframes --overwrite`")
+        sizes[nm] = size
+    user = _file_masks(folder, names, sizes) if config.mode == MaskMode.FILE and folder is not None else {}
+    figures: dict[str, Any] = {"mode": str(config.mode), "phones": {}}
+    suspect = 0
+    with atomic_dir(out) as tmp, progress.task("masks", total=len(phones)) as task:
+        for nm, video in phones.items():
+            ts = time.perf_counter()
+            (tmp / nm).mkdir(parents=True)
+            if config.mode == MaskMode.MOTION:
+                by_index = motion_masks(Path(video), [idx[nm] for _, idx in frames], config)
+                masks = {f"{nm}/{f}": by_index[idx[nm]] for f, idx in frames}
+            else:
+                masks = {f"{nm}/{f}": user[f"{nm}/{f}"] for f, _ in frames}
+            cover = []
+            for name, m in masks.items():
+                if m.shape != sizes[nm]:
+                    raise InputError(
+                        f"{video}: frames are {m.shape[1]}x{m.shape[0]} but {workspace.images_dir / name} is "
+                        f"{sizes[nm][1]}x{sizes[nm][0]}; rerun `sfm-face keyframes --overwrite`"
+                    )
+                frac = float(np.count_nonzero(m)) / m.size
+                cover.append(frac)
+                if frac == 0.0 or frac > config.warn_coverage:
+                    suspect += 1
+                    logger.warning(
+                        "%s: mask covers %.0f%% of the frame (the background or the phone moved?); "
+                        "check it, or use --mask-mode none", name, 100 * frac,
+                    )
+                dst = tmp / f"{name}.png"
+                if not cv2.imwrite(str(dst), m):
+                    raise InputError(f"{dst}: cannot write the mask; check the disk")
+            figures["phones"][nm] = {
+                "mean_coverage": float(np.mean(cover)) if cover else 0.0,
+                "seconds": time.perf_counter() - ts,
+            }
+            task.advance()
+    figures["masks"] = len(names)
+    figures["suspect"] = suspect
+    figures["seconds"] = time.perf_counter() - t0
+    workspace.mark_stage_done(STAGE, digest, {"outputs": [str(out)], "config": config_to_dict(config)})
+    workspace.update_report(STAGE, figures)
+    return out
