@@ -18,6 +18,7 @@ from rich.console import Console
 from rich.logging import RichHandler
 
 from sfm_face import __version__
+from sfm_face.capture.config import MaskConfig, MaskMode
 from sfm_face.config import (
     CameraMode,
     FeatureConfig,
@@ -124,6 +125,7 @@ def sparse(
     pair_mode: Annotated[PairMode | None, typer.Option(help="Pairs to match: auto (exhaustive up to 80 images, else retrieval), exhaustive, sequential, retrieval.")] = None,
     camera_mode: Annotated[CameraMode | None, typer.Option(help="Shared intrinsics: auto (one camera per phone model and size), single, per-image.")] = None,
     camera_params: Annotated[str | None, typer.Option(help="Force intrinsics in COLMAP order of the camera model, e.g. 'f,cx,cy,k' for SIMPLE_RADIAL.")] = None,
+    intrinsics: Annotated[Path | None, typer.Option(help="Calibrated intrinsics (the JSON of `sfm-face calibrate`), held fixed; an image gets the camera named like its folder or file stem (cam01 <-> int_cam01_img).")] = None,
     init_min_inliers: Annotated[int | None, typer.Option(help="Inliers the first image pair needs (default 50; COLMAP 100).")] = None,
     init_min_tri_angle: Annotated[float | None, typer.Option(help="Triangulation angle in degrees the first pair needs (default 8; COLMAP 16).")] = None,
     threads: Annotated[int | None, typer.Option(help="Matching threads (default 2).")] = None,
@@ -140,7 +142,8 @@ def sparse(
             features=_override(base.features, max_image_size=max_image_size, max_sift_features=max_sift, max_orb_features=max_orb, orb=(None if max_orb is None else max_orb > 0)),
             matching=_override(base.matching, pair_mode=pair_mode, num_threads=threads),
             verify=base.verify,
-            mapper=_override(base.mapper, camera_mode=camera_mode, camera_params=camera_params, init_min_num_inliers=init_min_inliers, init_min_tri_angle=init_min_tri_angle),
+            mapper=_override(base.mapper, camera_mode=camera_mode, camera_params=camera_params, init_min_num_inliers=init_min_inliers, init_min_tri_angle=init_min_tri_angle,
+                             intrinsics=str(intrinsics) if intrinsics else None),
         )
 
     cfg = _guard(build)
@@ -160,6 +163,9 @@ def run_cmd(
     offsets: Annotated[str | None, typer.Option(help="Videos: time offsets in seconds, comma-separated, instead of measuring them.")] = None,
     num_keyframes: Annotated[int | None, typer.Option("--num-keyframes", "-n", help="Videos: number of synchronized instants to reconstruct from.")] = None,
     octree_depth: Annotated[int | None, typer.Option(help="Poisson octree depth (default 10).")] = None,
+    mode: Annotated[str, typer.Option(help="Videos: auto (rig when the phones stood still), static (the phones at one instant), rig (every instant as one pose of the phone rig around the moving subject; docs/rig.md), all.")] = "auto",
+    mask_mode: Annotated[str, typer.Option(help="Videos: subject masks: auto (motion in rig mode, none in static mode), none, motion, file.")] = "auto",
+    mask_folder: Annotated[Path | None, typer.Option(help="--mask-mode file: folder holding phoneK/frame_NNNN.png.png.")] = None,
 ) -> None:
     """The whole pipeline: videos (sync, keyframes) or photos -> sparse -> dense -> mesh -> textured mesh."""
     from sfm_face import pipeline
@@ -175,6 +181,11 @@ def run_cmd(
             stage = pipeline.Stage(until)
         except ValueError:
             raise ConfigError(f"--until {until!r}: choose sparse, dense, mesh or texture") from None
+        try:
+            vmode = pipeline.VideoMode(mode)
+        except ValueError:
+            raise ConfigError(f"--mode {mode!r}: choose auto, static, rig or all") from None
+        mcfg = None if mask_mode == "auto" else _mask_config(mask_mode, mask_folder)
         sync_cfg = base.sync
         if offsets is not None:
             sync_cfg = dataclasses.replace(sync_cfg, method=SyncMethod.MANUAL, offsets_s=_parse_offsets(offsets))
@@ -184,6 +195,8 @@ def run_cmd(
             sync=sync_cfg,
             keyframes=_override(base.keyframes, num_keyframes=num_keyframes),
             mesh=_override(base.mesh, octree_depth=octree_depth),
+            video_mode=vmode,
+            masks=mcfg,
         )
 
     cfg = _guard(build)
@@ -382,6 +395,7 @@ def keyframes_cmd(
     every: Annotated[float, typer.Option("--every", help="Spacing of candidate instants in seconds; 0: every frame of the slowest video.")] = 0.0,
     analysis_size: Annotated[int, typer.Option(help="Longest side of the frames analysed (features, sharpness).")] = 320,
     offsets: Annotated[str | None, typer.Option(help="Offsets by hand when WS/sync.json is missing (see `sfm-face sync --offsets`).")] = None,
+    resample: Annotated[bool, typer.Option("--resample/--no-resample", help="Synthesize each phone's image at the exact instant from its two nearest frames (optical flow) instead of taking the nearest frame.")] = True,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo even if the keyframes are current.")] = False,
 ) -> None:
     """Synchronised keyframes (one image per phone per instant) in COLMAP's rig layout; runs `sync` first if needed."""
@@ -391,7 +405,7 @@ def keyframes_cmd(
     ws = Workspace(output)
     _guard(ws.create)
     _setup_logging(_state["verbose"], ws)
-    cfg = KeyframeConfig(num_keyframes=num_keyframes, every_s=every, analysis_max_size=analysis_size)
+    cfg = KeyframeConfig(num_keyframes=num_keyframes, every_s=every, analysis_max_size=analysis_size, resample=resample)
     scfg = _guard(lambda: SyncConfig(offsets_s=_parse_offsets(offsets))) if offsets else None
     with RichProgress(console) as progress:
         path = _guard(kf_stage.run, videos, ws, cfg, sync_config=scfg, overwrite=overwrite, progress=progress)
@@ -401,6 +415,34 @@ def keyframes_cmd(
         f"(max residual {fig.get('max_residual_ms', float('nan')):.1f} ms); {path}",
         highlight=False,
     )
+
+
+@app.command("masks")
+def masks_cmd(
+    output: Annotated[Path, typer.Argument(help="Workspace with keyframes (`sfm-face keyframes`); writes WS/masks/phoneK/frame_NNNN.png.png.")],
+    mask_mode: Annotated[str, typer.Option(help="motion (static phones: the subject against the clip's median background), file (from --mask-folder) or none (remove the masks).")] = "motion",
+    mask_folder: Annotated[Path | None, typer.Option(help="--mask-mode file: folder holding phoneK/frame_NNNN.png.png (COLMAP mask layout).")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo even if the masks are current.")] = False,
+) -> None:
+    """Subject masks of the keyframes, used by features and densification (see docs/masks.md)."""
+    from sfm_face.capture import masks as masks_stage
+
+    ws = Workspace(output)
+    _setup_logging(_state["verbose"], ws)
+    cfg = _guard(_mask_config, mask_mode, mask_folder)
+    with RichProgress(console) as progress:
+        path = _guard(masks_stage.run, ws, cfg, overwrite=overwrite, progress=progress)
+    fig = ws.read_report().get("stages", {}).get("masks", {})
+    cover = ", ".join(f"{k} {100 * v['mean_coverage']:.0f}%" for k, v in fig.get("phones", {}).items())
+    console.print(f"[bold green]masks[/] {fig.get('masks', 0)} masks in {path} (mean coverage {cover or '-'}; suspect {fig.get('suspect', 0)})", highlight=False)
+
+
+def _mask_config(mode: str, folder: Path | None) -> MaskConfig:
+    try:
+        m = MaskMode(mode)
+    except ValueError:
+        raise ConfigError(f"--mask-mode {mode!r}: use none, motion or file") from None
+    return MaskConfig(mode=m, folder=str(folder) if folder else None)
 
 
 @app.command("stereo")

@@ -28,6 +28,7 @@ class CameraMode(enum.StrEnum):
     AUTO = "auto"  # one camera per (EXIF make/model, image size); same-model phones share one
     SINGLE = "single"  # all images share one camera (must all have the same size)
     PER_IMAGE = "per-image"  # every image gets its own intrinsics
+    PER_FOLDER = "per-folder"  # one camera per top-level folder (phone1/, phone2/, ...): one per phone, as a rig needs
 
 
 class PairMode(enum.StrEnum):
@@ -121,6 +122,19 @@ class MapperConfig:
     ba_refine_extra_params: bool = True  # refine radial distortion (from `extra_params_min_images` images on)
     extra_params_min_images: int = 8  # with fewer images distortion is kept at 0: 4 views on an arc cannot separate it
     # from the focal length (4-phone Spot: f 4% off and 0.2 deg with it refined, 0.05% and 0.09 deg without)
+    rig: bool = False  # rig mode (static phones, moving subject): images phoneK/NAME with the same NAME are one
+    # instant of a rig whose sensors are the phones; one camera per phone folder, then a rig bundle adjustment
+    # (sfm_face/sfm/rig.py, docs/rig.md)
+    rig_refine_distortion: bool = False  # rig mode: refine radial distortion; off because each phone sees the subject in
+    # the same part of its frame at every instant, so distortion trades with focal length (Spot 640x360: focal 4-7%
+    # off with it, 0.2-2% without)
+    rig_shared_focal: bool = True  # rig mode: phones filming at one image size share the median of their focal
+    # lengths, kept fixed in the rig adjustment (Spot: baselines 0.2-0.3% off instead of 1-2%; sfm/rig.py)
+    rig_min_motion_deg: float = 3.0  # rig mode: below this rotation of the subject between instants, warn that rig
+    # mode adds no new views
+    intrinsics: str = ""  # known intrinsics: path of the JSON written by `sfm-face calibrate`; each image gets the camera
+    # whose name equals its folder (or, for images not in a folder, its file stem) or one of its `_`/`-`/`.`-separated
+    # parts (image cam01.png or cam01/x.png <-> int_cam01_img); "" = intrinsics from EXIF/prior (docs/rig.md)
     num_threads: int = -1  # pycolmap threads (-1: all cores)
     seed: int = 0  # pycolmap random seed, for repeatable runs
 

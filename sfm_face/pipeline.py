@@ -11,6 +11,7 @@ Stages, each resumable (skipped when current) and each with its own progress bar
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import logging
 import os
@@ -18,7 +19,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sfm_face.capture.config import KeyframeConfig, SyncConfig
+import numpy as np
+
+from sfm_face.capture.config import KeyframeConfig, MaskConfig, MaskMode, SyncConfig
 from sfm_face.config import SparseConfig
 from sfm_face.dense.config import DenseConfig
 from sfm_face.errors import ConfigError, InputError
@@ -34,13 +37,19 @@ VIDEO_SUFFIXES = frozenset({".mp4", ".mov", ".m4v", ".mkv", ".avi", ".webm", ".3
 
 
 class VideoMode(enum.StrEnum):
-    """What the sparse stage reconstructs from synchronized video keyframes."""
+    """What the sparse stage reconstructs from synchronized video keyframes (`--mode`)."""
 
+    # rig when the phones stood still (the motion masks find a subject against a static
+    # background in nearly every keyframe), else static
+    AUTO = "auto"
     # The phones at one instant (seed 002): the subject moves between instants, so images of
     # different instants do not show one rigid scene. The instant whose sharpest-to-blurriest
-    # phone is sharpest is used. (Rig mode, all instants relative to the subject, is issue 5.)
-    SINGLE_INSTANT = "single-instant"
-    ALL = "all"  # every keyframe of every phone as one scene (only for a static subject)
+    # phone is sharpest is used.
+    STATIC = "static"
+    # Static phones, moving subject: every instant is one pose of the phone rig relative to the
+    # subject, reconstructed in the subject's frame from the masked subject (docs/rig.md).
+    RIG = "rig"
+    ALL = "all"  # every keyframe of every phone as one rigid scene (only for a subject that did not move)
 
 
 class Stage(enum.StrEnum):
@@ -61,12 +70,14 @@ class PipelineConfig:
 
     sync: SyncConfig = field(default_factory=SyncConfig)  # videos only: time offsets
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)  # videos only: synchronized instants
+    masks: MaskConfig | None = None  # videos only: subject masks; None: motion masks when the phones stood still
+    # (auto), none otherwise
     sparse: SparseConfig = field(default_factory=SparseConfig)  # features, matching, mapping
     dense: DenseConfig = field(default_factory=DenseConfig)  # PMVS-style patches
     mesh: MeshConfig = field(default_factory=MeshConfig)  # screened Poisson
     texture: TextureConfig = field(default_factory=TextureConfig)  # texture atlas
     until: Stage = Stage.TEXTURE  # last stage to run
-    video_mode: VideoMode = VideoMode.SINGLE_INSTANT  # videos: which keyframes the sparse stage uses
+    video_mode: VideoMode = VideoMode.AUTO  # videos: which keyframes the sparse stage uses, and how
 
 
 def classify_inputs(inputs: list[Path]) -> tuple[str, list[Path]]:
@@ -108,6 +119,85 @@ def best_instant_images(workspace: Workspace) -> list[str]:
     return names
 
 
+def choose_mode(workspace: Workspace, config: PipelineConfig, *, progress: Progress | None = None) -> tuple[VideoMode, MaskConfig, str]:
+    """The video mode and mask options to use, with the reason in words.
+
+    In ``auto`` and ``rig`` mode with masks left to auto, motion masks are computed first and
+    read: when most are empty the subject did not move relative to the phones, so rig mode
+    would add nothing and one instant is reconstructed (static mode), with a warning saying so;
+    in ``auto``, when more than ``AUTO_SUSPECT_SHARE`` of them cover most of the frame the
+    background moved (hand-held phones) and static mode runs without masks. Otherwise rig mode
+    with those masks.
+    """
+    from sfm_face.capture import masks
+
+    mode = config.video_mode
+    if config.masks is not None:
+        mcfg = config.masks
+        if mode is VideoMode.AUTO:
+            mode = VideoMode.RIG if mcfg.mode is not MaskMode.NONE else VideoMode.STATIC
+            return mode, mcfg, f"masks given ({mcfg.mode})"
+        return mode, mcfg, "given"
+    if mode is VideoMode.STATIC or mode is VideoMode.ALL:
+        return mode, MaskConfig(mode=MaskMode.NONE), "given"
+    # Rig mode wants tight masks: background texture in a margin is static relative to the phones,
+    # not to the subject, and pulls the rig off (Spot 640x360: 0.8-2.2 deg with the 8 px margin,
+    # 0.1-0.35 deg without; docs/rig.md).
+    motion = MaskConfig(mode=MaskMode.MOTION, margin_px=RIG_MASK_MARGIN_PX)
+    masks.run(workspace, motion, progress=progress)
+    cover = mask_coverages(workspace)
+    n = max(len(cover), 1)
+    empty = sum(c < STILL_COVERAGE for c in cover) / n
+    large = sum(c > motion.warn_coverage for c in cover) / n
+    if empty > 0.5:
+        why = (
+            f"the subject did not move relative to the phones ({100 * empty:.0f}% of the motion masks are empty): "
+            "rig mode adds nothing here, so one instant is reconstructed (static mode)"
+        )
+        logger.warning("%s", why)
+        return VideoMode.STATIC, MaskConfig(mode=MaskMode.NONE), why
+    if mode is VideoMode.RIG:
+        if large > AUTO_SUSPECT_SHARE:
+            logger.warning("rig mode: %.0f%% of the motion masks cover most of the frame; did the phones move?", 100 * large)
+        return mode, motion, "given"
+    if large <= AUTO_SUSPECT_SHARE:
+        return VideoMode.RIG, motion, f"static phones: {100 * (1 - large):.0f}% of the motion masks find a moving subject on a still background"
+    return VideoMode.STATIC, MaskConfig(mode=MaskMode.NONE), f"the background moves in {100 * large:.0f}% of the motion masks (hand-held phones?)"
+
+
+def mask_coverages(workspace: Workspace) -> list[float]:
+    """Share of each mask in ``WS/masks`` that is subject (> 0)."""
+    import cv2
+
+    out = []
+    for p in sorted(workspace.masks_dir.rglob("*.png")) if workspace.masks_dir.is_dir() else []:
+        m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        if m is not None:
+            out.append(float(np.count_nonzero(m)) / m.size)
+    return out
+
+
+#: A motion mask covering less than this share of the frame is empty: nothing moved there.
+STILL_COVERAGE = 0.002
+
+def _max_image_side(workspace: Workspace) -> int:
+    import cv2
+
+    names = workspace.image_names()
+    img = cv2.imread(str(workspace.images_dir / names[0]), cv2.IMREAD_UNCHANGED) if names else None
+    return int(max(img.shape[:2])) if img is not None else 0
+
+
+#: Rig mode: images up to this long side are densified at pyramid level 0 (see `run`).
+RIG_LEVEL0_MAX_SIDE = 1280
+
+#: Dilation of the motion masks in rig mode, full-resolution pixels.
+RIG_MASK_MARGIN_PX = 0
+
+#: ``--mode auto``: largest share of suspect motion masks for which the phones count as static.
+AUTO_SUSPECT_SHARE = 0.1
+
+
 def run_after_sparse(workspace: Workspace, config: PipelineConfig, *, overwrite: bool = False, progress: Progress | None = None) -> dict[str, Path]:
     """Dense, mesh and texture on a workspace whose sparse model exists (as far as ``until``)."""
     from sfm_face import dense
@@ -135,7 +225,7 @@ def run(
 ) -> dict[str, Path]:
     """Videos or photos to every output; returns {stage: output path}."""
     from sfm_face import sparse
-    from sfm_face.capture import keyframes, sync
+    from sfm_face.capture import keyframes, masks, sync
 
     progress = progress or Progress()
     if config.until not in _ORDER:
@@ -148,13 +238,26 @@ def run(
         out["sync"] = sync.run(files, workspace, config.sync, overwrite=overwrite, progress=progress)
         out["keyframes"] = keyframes.run(files, workspace, config.keyframes, sync_config=config.sync, overwrite=overwrite, progress=progress)
         images: Path = workspace.images_dir
-        if config.video_mode is VideoMode.SINGLE_INSTANT:
+        mode, masks_cfg, why = choose_mode(workspace, config, progress=progress)
+        out["masks"] = masks.run(workspace, masks_cfg, overwrite=overwrite, progress=progress)
+        sparse_cfg = config.sparse
+        if mode is VideoMode.STATIC:
             workspace.write_image_list(best_instant_images(workspace))
         else:
             workspace.clear_image_list()
-    else:
-        images = files[0]
-    out["sparse"] = sparse.run(images, workspace, config.sparse, overwrite=overwrite, progress=progress)
+            if mode is VideoMode.RIG:
+                sparse_cfg = dataclasses.replace(sparse_cfg, mapper=dataclasses.replace(sparse_cfg.mapper, rig=True))
+        workspace.update_report("pipeline", {"mode": str(mode), "why": why, "mask_mode": str(masks_cfg.mode)})
+        logger.info("videos: mode %s (%s), masks %s", mode, why, masks_cfg.mode)
+        out["sparse"] = sparse.run(images, workspace, sparse_cfg, overwrite=overwrite, progress=progress)
+        after = config
+        if mode is VideoMode.RIG and config.dense.level is None and _max_image_side(workspace) <= RIG_LEVEL0_MAX_SIDE:
+            # Rig mode multiplies the images; the automatic level goes by total pixels and would
+            # halve small images (Spot 640x360, 40 images: accuracy 0.84% at level 1, 0.57% at 0).
+            after = dataclasses.replace(config, dense=dataclasses.replace(config.dense, level=0))
+        out.update(run_after_sparse(workspace, after, overwrite=overwrite, progress=progress))
+        return out
+    out["sparse"] = sparse.run(files[0], workspace, config.sparse, overwrite=overwrite, progress=progress)
     out.update(run_after_sparse(workspace, config, overwrite=overwrite, progress=progress))
     return out
 

@@ -126,6 +126,12 @@ class _Report:
                 f"{mapping['models']} disconnected models (images per model {mapping.get('models_registered_images')}); "
                 "the report shows sparse/0, the largest"
             )
+        rig = mapping.get("rig", {})
+        if isinstance(rig, dict) and rig.get("warning"):
+            self.warnings.append(f"rig: {rig['warning']}")
+        pipe = self.stages.get("pipeline", {})
+        if isinstance(pipe, dict) and "did not move" in str(pipe.get("why", "")):
+            self.warnings.append(f"mode: {pipe['why']}")
         feats = self.stages.get("features", {})
         if feats.get("images_without_features"):
             self.warnings.append(f"images without features: {', '.join(map(str, feats['images_without_features']))}")
@@ -231,6 +237,12 @@ class _Report:
                f"{_esc(_fmt(float(scene.observation_errors.mean()) if len(scene.observation_errors) else float('nan')))} px.</p>")
         if missing:
             txt += f"<p><b>Not registered:</b> {_esc(', '.join(missing))}</p>"
+        rig = m.get("rig")
+        if isinstance(rig, dict) and rig.get("instants"):
+            txt += (f"<p><b>Rig mode</b> (static phones, the subject turned {_esc(_fmt(rig.get('subject_motion_deg', float('nan'))))} deg): "
+                    f"{rig.get('registered_instants', 0)} of {len(rig['instants'])} instants fully registered.</p>")
+            txt += _table([[k, f"{v['registered_images']}/{v['images']}", float(v["reprojection_error_px"])] for k, v in rig["instants"].items()],
+                          ["instant", "phones registered", "mean error (px)"])
         return (txt + _img(viz.figure_to_png(viz.reprojection_figure(scene), dpi=80), "reprojection errors")
                 + "<details><summary>per image</summary>" + _table(rows, ["image", "observations", "mean error (px)"]) + "</details>")
 

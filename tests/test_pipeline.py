@@ -35,7 +35,7 @@ def head_videos(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_videos_to_sparse_model_of_one_instant(head_videos: Path, tmp_path: Path) -> None:
     videos = sorted((head_videos / "videos").glob("phone*.mp4"))
     ws = tmp_path / "ws"
-    result = CliRunner().invoke(app, ["run", *map(str, videos), "-o", str(ws), "--until", "sparse", "-n", "4"])
+    result = CliRunner().invoke(app, ["run", *map(str, videos), "-o", str(ws), "--until", "sparse", "-n", "4", "--mode", "static"])
     assert result.exit_code == 0, result.output
     w = Workspace(ws)
     names = w.image_names()

@@ -112,6 +112,7 @@ def score_points(
     threshold_rel: float = 0.006,
     accuracy_quantile: float = 0.9,
     min_views: int = 2,
+    seen: np.ndarray | None = None,
 ) -> SurfaceScores:
     """Accuracy and completeness of ``points`` (already in the GT frame) against ``gt``.
 
@@ -121,17 +122,19 @@ def score_points(
         threshold_rel: completeness threshold as a fraction of the GT diagonal (0.6%: issue default).
         accuracy_quantile: share of points the accuracy distance covers (0.9, Middlebury).
         min_views: GT points seen by fewer cameras are not counted in completeness.
+        seen: (P,) bool, the GT points that count in completeness; overrides ``min_views``.
     """
     diag = gt.diagonal
+    if seen is None:
+        seen = gt.visible.sum(1) >= min_views
     if len(points) == 0:
         return SurfaceScores(
             accuracy=float("inf"), accuracy_rel=float("inf"), completeness=0.0, threshold=threshold_rel * diag,
-            threshold_rel=threshold_rel, num_points=0, num_gt_points=int((gt.visible.sum(1) >= min_views).sum()),
+            threshold_rel=threshold_rel, num_points=0, num_gt_points=int(seen.sum()),
             mean_distance=float("inf"), chamfer=float("inf"), spurious_share=0.0,
         )
     d_rec = distances_to_mesh(points, gt.vertices, gt.triangles)
     acc = float(np.quantile(d_rec, accuracy_quantile))
-    seen = gt.visible.sum(1) >= min_views
     gt_pts = gt.points[seen]
     d_gt, _ = cKDTree(points).query(gt_pts, k=1, workers=-1)
     thr = threshold_rel * diag

@@ -170,7 +170,11 @@ def run(workspace: Workspace, config: FeatureConfig, *, overwrite: bool = False,
     names = workspace.image_names()
     if len(names) < 2:
         raise InputError(f"{workspace.images_dir}: fewer than 2 images in the workspace; run `sfm-face sparse IMAGES -o {workspace.root}`")
-    image_stamps = {n: _stamp(workspace.images_dir / n) for n in names}
+    # Masks restrict the features: a changed mask makes the features stale too.
+    image_stamps = {
+        n: [_stamp(workspace.images_dir / n), _stamp(workspace.mask_path(n)) if workspace.mask_path(n).exists() else None]
+        for n in names
+    }
     digest = config_hash(config, image_stamps)
     outputs = [workspace.features_path(n) for n in names]
     if not overwrite and workspace.stage_is_current(STAGE, digest, outputs):

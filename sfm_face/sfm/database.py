@@ -5,12 +5,20 @@ Cameras: images are grouped into shared intrinsics (``CameraMode``): by default 
 camera per image size. Rigs and frames are created by pycolmap's own image import (one trivial
 rig per camera, one frame per image), so the database is exactly what COLMAP would make.
 Keypoints get +0.5 px (OpenCV pixel centres at integers, COLMAP's at +0.5; docs/conventions.md).
+
+Known intrinsics (``MapperConfig.intrinsics``, the JSON of `sfm-face calibrate`): each image gets
+the calibrated camera whose name matches it (:func:`match_intrinsics`), as an OPENCV camera
+(FULL_OPENCV when the file has k3..k6) with a prior focal length; images matched to one
+calibration at one size share a camera, ``camera_mode`` and ``camera_params`` do not apply.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import re
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +45,8 @@ def camera_groups(workspace: Workspace, names: list[str], mode: CameraMode) -> l
         sizes.add((bitmap.width, bitmap.height))
         if mode is CameraMode.SINGLE:
             key = "single"
+        elif mode is CameraMode.PER_FOLDER:
+            key = f"{name.split('/')[0] if '/' in name else ''}/{bitmap.width}x{bitmap.height}"
         else:
             model = bitmap.exif_camera_model() or ""
             key = model if model else f"no-exif-{bitmap.width}x{bitmap.height}"
@@ -71,6 +81,114 @@ def _make_camera(path: Path, config: MapperConfig) -> pycolmap.Camera:
     return camera
 
 
+# ----------------------------------------------------------------------------- known intrinsics
+
+
+@dataclass(frozen=True, kw_only=True)
+class KnownIntrinsics:
+    """One camera of an intrinsics file written by `sfm-face calibrate` (OpenCV conventions)."""
+
+    name: str  # camera name in the file (the folder of its board photos, e.g. int_cam01_img)
+    K: np.ndarray  # (3, 3) OpenCV camera matrix (pixel centres at integer coordinates)
+    dist: np.ndarray  # (8,) OpenCV k1 k2 p1 p2 k3 k4 k5 k6, missing trailing terms 0
+    image_size: tuple[int, int]  # (width, height) of the board photos, pixels
+
+
+def read_intrinsics(path: str | Path) -> dict[str, KnownIntrinsics]:
+    """Cameras of an intrinsics JSON (``{"cameras": {name: {K, dist, image_size, ...}}}``, `sfm-face calibrate`)."""
+    path = Path(path).expanduser()
+    if not path.is_file():
+        raise InputError(f"{path}: no such intrinsics file; write it with `sfm-face calibrate PHOTOS... -o intrinsics.json` or fix mapper.intrinsics")
+    try:
+        cams = json.loads(path.read_text(encoding="utf-8"))["cameras"]
+        out: dict[str, KnownIntrinsics] = {}
+        for name, cam in cams.items():
+            K = np.asarray(cam["K"], dtype=np.float64)
+            dist = np.asarray(cam.get("dist", []), dtype=np.float64).ravel()
+            w, h = (int(v) for v in cam["image_size"])
+            if K.shape != (3, 3) or dist.size > 8 or w <= 0 or h <= 0:
+                raise ValueError(f"camera {name!r}: K {K.shape}, {dist.size} distortion terms, size {w}x{h}")
+            out[str(name)] = KnownIntrinsics(name=str(name), K=K, dist=np.pad(dist, (0, 8 - dist.size)), image_size=(w, h))
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise InputError(f"{path}: not an intrinsics file of `sfm-face calibrate` ({exc}); write it with `sfm-face calibrate PHOTOS... -o intrinsics.json`") from None
+    if not out:
+        raise InputError(f"{path}: the intrinsics file holds no camera; calibrate with `sfm-face calibrate PHOTOS... -o intrinsics.json`")
+    return out
+
+
+def image_key(name: str) -> str:
+    """What an image is matched on: its first folder (``cam01/frame_0001.png``), else its file stem (``cam01.png``)."""
+    return name.split("/")[0] if "/" in name else Path(name).stem
+
+
+def match_intrinsics(names: list[str], cameras: dict[str, KnownIntrinsics], *, where: str = "intrinsics") -> dict[str, str]:
+    """Image name -> calibration name.
+
+    Rule (case-insensitive): the image's key (:func:`image_key`) equals the calibration name or one
+    of its parts split at ``_``, ``-``, ``.`` or spaces, so ``cam01.png`` and ``cam01/x.png`` match
+    ``int_cam01_img`` or ``cam01`` (but not ``cam011``). Exactly one calibration must match.
+
+    Raises:
+        InputError: an image matches no calibration. ConfigError: it matches several.
+    """
+    parts = {c: {c.lower(), *(p for p in re.split(r"[_\-. ]+", c.lower()) if p)} for c in cameras}
+    out: dict[str, str] = {}
+    for name in names:
+        key = image_key(name).lower()
+        hits = sorted(c for c, ps in parts.items() if key in ps)
+        if not hits:
+            raise InputError(
+                f"{name}: no camera of {where} matches this image (key {key!r}, cameras {', '.join(sorted(cameras))}); "
+                "name the image or its folder after its calibration (cam01.png or cam01/ for int_cam01_img)"
+            )
+        if len(hits) > 1:
+            raise ConfigError(f"{name}: several cameras of {where} match this image ({', '.join(hits)}); give the calibrations distinct names")
+        out[name] = hits[0]
+    return out
+
+
+def known_camera(cal: KnownIntrinsics, width: int, height: int, *, where: str = "image") -> pycolmap.Camera:
+    """A COLMAP camera from a calibration, at the image size (same size, or the same aspect ratio scaled).
+
+    The principal point moves by +0.5 px into COLMAP's pixel convention (docs/conventions.md);
+    a scaled image scales K about the image corner in that convention.
+    """
+    cw, ch = cal.image_size
+    sx, sy = width / cw, height / ch
+    if abs(sx / sy - 1) > 1e-3:
+        raise InputError(
+            f"{where}: size {width}x{height} is not the size of calibration {cal.name!r} ({cw}x{ch}) nor that size scaled; "
+            "calibrate at the image size, or write K for the crop into the file (docs/rig.md)"
+        )
+    K = cal.K
+    params = [sx * K[0, 0], sy * K[1, 1], sx * (K[0, 2] + 0.5), sy * (K[1, 2] + 0.5)]
+    d = cal.dist
+    model = "OPENCV" if not np.any(d[4:]) else "FULL_OPENCV"
+    params += list(d[:4]) if model == "OPENCV" else list(d)
+    camera = pycolmap.Camera(model=model, width=width, height=height, params=params)
+    camera.has_prior_focal_length = True
+    return camera
+
+
+def known_camera_groups(workspace: Workspace, names: list[str], config: MapperConfig) -> tuple[list[list[str]], list[pycolmap.Camera]]:
+    """Images grouped by (rig folder, calibration, size), and the calibrated camera of each group."""
+    if config.camera_params:
+        raise ConfigError("mapper.intrinsics and --camera-params both given; use one of them")
+    cals = read_intrinsics(config.intrinsics)
+    which = match_intrinsics(names, cals, where=str(config.intrinsics))
+    groups: dict[tuple[str, str, int, int], list[str]] = defaultdict(list)
+    for name in names:
+        bitmap = pycolmap.Bitmap.read(str(workspace.images_dir / name), False)
+        if bitmap is None or bitmap.is_empty:
+            raise InputError(f"{workspace.images_dir / name}: pycolmap cannot read this image; re-export it as JPEG/PNG")
+        folder = name.split("/")[0] if config.rig and "/" in name else ""
+        groups[(folder, which[name], bitmap.width, bitmap.height)].append(name)
+    cameras = [known_camera(cals[cal], w, h, where=str(workspace.images_dir / group[0])) for (_, cal, w, h), group in groups.items()]
+    for (_, cal, w, h), group in groups.items():
+        logger.info("%d image(s) %dx%d: intrinsics of %r", len(group), w, h, cal)
+    return list(groups.values()), cameras
+
+
 def write_database(workspace: Workspace, config: MapperConfig) -> tuple[Path, dict[str, int]]:
     """Build ``database.db`` from ``features/`` and ``matches.npz`` (atomically).
 
@@ -79,11 +197,15 @@ def write_database(workspace: Workspace, config: MapperConfig) -> tuple[Path, di
     """
     data = workspace.read_npz(workspace.matches_path)
     names = [str(n) for n in data["names"]]
-    groups = camera_groups(workspace, names, config.camera_mode)
+    known: list[pycolmap.Camera] | None = None
+    if config.intrinsics:
+        groups, known = known_camera_groups(workspace, names, config)
+    else:
+        groups = camera_groups(workspace, names, CameraMode.PER_FOLDER if config.rig else config.camera_mode)
     with atomic_path(workspace.database_path, suffix=".db") as tmp:
         tmp.unlink()
         db = pycolmap.Database.open(str(tmp))
-        cameras = [_make_camera(workspace.images_dir / group[0], config) for group in groups]
+        cameras = known if known is not None else [_make_camera(workspace.images_dir / group[0], config) for group in groups]
         camera_ids = [db.write_camera(cam) for cam in cameras]
         db.close()
         for cam_id, group in zip(camera_ids, groups, strict=True):

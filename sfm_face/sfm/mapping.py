@@ -23,6 +23,7 @@ from sfm_face.errors import InputError, ReconstructionError
 from sfm_face.features.match import STAGE as MATCHING_STAGE
 from sfm_face.progress import Progress
 from sfm_face.sfm.database import write_database
+from sfm_face.sfm.rig import apply_rig
 from sfm_face.workspace import Workspace, atomic_dir
 
 logger = logging.getLogger(__name__)
@@ -38,7 +39,12 @@ def pipeline_options(config: MapperConfig, num_images: int = 0) -> pycolmap.Incr
     opts.init_num_trials = config.init_num_trials
     opts.ba_refine_focal_length = config.ba_refine_focal_length
     opts.ba_refine_principal_point = config.ba_refine_principal_point
-    opts.ba_refine_extra_params = config.ba_refine_extra_params and num_images >= config.extra_params_min_images
+    opts.ba_refine_extra_params = (
+        config.ba_refine_extra_params and num_images >= config.extra_params_min_images and (config.rig_refine_distortion or not config.rig)
+    )
+    if config.intrinsics:  # calibrated cameras (`sfm-face calibrate`) are held fixed
+        opts.ba_refine_focal_length = opts.ba_refine_principal_point = opts.ba_refine_extra_params = False
+        opts.mapper.abs_pose_refine_focal_length = False
     opts.mapper.abs_pose_refine_extra_params = opts.ba_refine_extra_params
     opts.num_threads = config.num_threads
     opts.random_seed = config.seed
@@ -212,6 +218,7 @@ def run(workspace: Workspace, config: MapperConfig, *, overwrite: bool = False, 
                     models = retry
         if not models:
             raise ReconstructionError(f"mapping failed: {explain_failure(workspace, config)}")
+        rig_figs = apply_rig(workspace.database_path, models[0], config) if config.rig else None
         for k, rec in enumerate(models):
             out = tmp / str(k)
             out.mkdir()
@@ -232,6 +239,8 @@ def run(workspace: Workspace, config: MapperConfig, *, overwrite: bool = False, 
         **reconstruction_figures(best),
         "models_registered_images": [int(m.num_reg_images()) for m in models],
     }
+    if rig_figs is not None:
+        figures["rig"] = rig_figs
     if len(registered) < n_images:
         figures["unregistered"] = explain_failure(workspace, config, registered)
         logger.warning("%d of %d images registered; %s", len(registered), n_images, figures["unregistered"])

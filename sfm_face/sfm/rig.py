@@ -1,0 +1,199 @@
+"""Rig mode: static phones filming a moving subject, reconstructed in the subject's frame.
+
+Relative to the subject the phones move together: each synchronized instant is one pose of a
+rig whose sensors are the phones (COLMAP's rigs and frames). The keyframe layout says which
+image is which: ``phoneK/frame_NNNN.png``, the folder is the sensor and the file name the
+frame (the same name = the same instant).
+
+After the incremental mapping has registered the images one by one (each with its own pose),
+:func:`apply_rig` hands pycolmap the rig configuration with phone1 as the reference sensor:
+``pycolmap.apply_rig_config`` derives every phone's ``sensor_from_rig`` from the registered
+images (COLMAP's rig configurator) and groups the images of one instant into one frame, then a
+bundle adjustment refines ``rig_from_world`` per instant and ``sensor_from_rig`` per phone
+(shared by every instant) with the points. ``cam_from_world`` of an image is then
+``sensor_from_rig(phone) @ rig_from_world(instant)``.
+
+If the subject did not move between the instants there are no new views: every frame pose is
+the same. :func:`rig_figures` measures the largest rotation between frame poses and
+:func:`apply_rig` logs a plain warning below ``MapperConfig.rig_min_motion_deg``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pycolmap
+
+from sfm_face.config import MapperConfig
+from sfm_face.errors import ConfigError
+
+logger = logging.getLogger(__name__)
+
+
+def rig_sensors(names: list[str]) -> list[str]:
+    """The phone folders (``phone1`` ...) of rig-layout image names, reference first (sorted).
+
+    Raises:
+        ConfigError: images outside folders, or fewer than two folders.
+    """
+    loose = [n for n in names if "/" not in n]
+    if loose:
+        raise ConfigError(
+            f"{loose[0]}: rig mode needs the keyframe layout images/phoneK/frame_NNNN.png (one folder per phone); "
+            "run from videos (`sfm-face run VIDEO...`) or use --mode static"
+        )
+    folders = sorted({n.split("/")[0] for n in names}, key=_natural)
+    if len(folders) < 2:
+        raise ConfigError(f"{folders[0]}/: rig mode needs two or more phone folders; use --mode static")
+    return folders
+
+
+def _natural(s: str) -> tuple[Any, ...]:
+    import re
+
+    return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s))
+
+
+def _rotation_deg(r: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def rig_figures(rec: pycolmap.Reconstruction) -> dict[str, Any]:
+    """Per instant (frame) what registered and how well; the subject's motion between instants.
+
+    Returns:
+        {"instants": {frame name: {"registered_images", "images", "reprojection_error_px"}},
+        "registered_instants", "subject_motion_deg" (largest rotation between two frame poses),
+        "sensor_from_rig": {phone: {"rotation_deg", "translation"}}}.
+    """
+    err_sum: dict[int, float] = defaultdict(float)
+    err_n: dict[int, int] = defaultdict(int)
+    for p in rec.points3D.values():
+        for el in p.track.elements:
+            err_sum[el.image_id] += p.error
+            err_n[el.image_id] += 1
+    instants: dict[str, dict[str, Any]] = {}
+    rots: list[np.ndarray] = []
+    for frame in rec.frames.values():
+        ids = [d.id for d in frame.data_ids]
+        imgs = [rec.images[i] for i in ids if i in rec.images]
+        if not imgs:
+            continue
+        name = Path(imgs[0].name).name
+        reg = [im for im in imgs if im.has_pose]
+        n_obs = sum(err_n[im.image_id] for im in reg)
+        instants[name] = {
+            "registered_images": len(reg),
+            "images": len(imgs),
+            "reprojection_error_px": float(sum(err_sum[im.image_id] for im in reg) / n_obs) if n_obs else float("nan"),
+        }
+        if frame.has_pose:
+            rots.append(np.asarray(frame.rig_from_world.rotation.matrix()))
+    motion = 0.0
+    for i in range(len(rots)):
+        for j in range(i + 1, len(rots)):
+            motion = max(motion, _rotation_deg(rots[i] @ rots[j].T))
+    sensors: dict[str, Any] = {}
+    for rig in rec.rigs.values():
+        for sid in rig.sensor_ids():
+            cam = rec.cameras[sid.id] if sid.id in rec.cameras else None
+            phone = next((Path(im.name).parts[0] for im in rec.images.values() if im.camera_id == sid.id), str(sid.id))
+            if rig.is_ref_sensor(sid):
+                sensors[phone] = {"reference": True}
+            elif rig.has_sensor_from_rig(sid):
+                pose = rig.sensor_from_rig(sid)
+                sensors[phone] = {
+                    "rotation_deg": _rotation_deg(np.asarray(pose.rotation.matrix())),
+                    "translation": [float(v) for v in pose.translation],
+                    "camera_id": int(cam.camera_id) if cam is not None else None,
+                }
+    return {
+        "instants": dict(sorted(instants.items())),
+        "registered_instants": sum(1 for v in instants.values() if v["registered_images"] == v["images"]),
+        "subject_motion_deg": motion,
+        "sensor_from_rig": sensors,
+    }
+
+
+def share_focal_lengths(rec: pycolmap.Reconstruction) -> dict[str, float]:
+    """Give the cameras of one image size the median of their focal lengths (in place).
+
+    A rig needs one camera per phone, so COLMAP refines each phone's focal length on its own;
+    with a narrow field of view the focal length trades with the phone's distance to the subject,
+    and the phones' baselines come out ~1-2% wrong (Spot 640x360, per-phone focal lengths 0.2-2%
+    off). Phones of one model film at one size with one focal length: the median of their
+    estimates is kept fixed in the rig adjustment (baselines 0.2-0.3% off; a common focal error
+    mostly scales the model). Videos give no EXIF, so the image size stands for the model.
+
+    Returns:
+        {"WxH": focal length} per size shared by two or more cameras.
+    """
+    groups: dict[tuple[int, int], list[pycolmap.Camera]] = defaultdict(list)
+    for cam in rec.cameras.values():
+        groups[(int(cam.width), int(cam.height))].append(cam)
+    out: dict[str, float] = {}
+    for (w, h), cams in groups.items():
+        if len(cams) < 2:
+            continue
+        idx = [list(c.focal_length_idxs()) for c in cams]
+        f = float(np.median([np.asarray(c.params)[i].mean() for c, i in zip(cams, idx, strict=True)]))
+        for c, i in zip(cams, idx, strict=True):
+            p = np.asarray(c.params, np.float64).copy()
+            p[i] = f
+            c.params = p
+        out[f"{w}x{h}"] = f
+    return out
+
+
+def apply_rig(database_path: Path, rec: pycolmap.Reconstruction, config: MapperConfig) -> dict[str, Any]:
+    """Turn a model of rig-layout images into a rig model (in place) and bundle-adjust it.
+
+    Args:
+        database_path: The COLMAP database (its rigs and frames are rewritten to match).
+        rec: The model from incremental mapping; modified in place.
+        config: Mapping options (``ba_refine_*``, ``rig_min_motion_deg``).
+
+    Returns:
+        :func:`rig_figures` of the adjusted model, with ``warning`` when the subject did not move.
+
+    Raises:
+        ConfigError: images not in the rig layout.
+    """
+    names = [im.name for im in rec.images.values()]
+    phones = rig_sensors(names)
+    cfg = pycolmap.RigConfig(
+        cameras=[pycolmap.RigConfigCamera(image_prefix=f"{p}/", ref_sensor=(k == 0)) for k, p in enumerate(phones)]
+    )
+    db = pycolmap.Database.open(str(database_path))
+    try:
+        pycolmap.apply_rig_config([cfg], db, rec)
+    finally:
+        db.close()
+    calibrated = bool(config.intrinsics)  # intrinsics from a file are kept as they are
+    shared = share_focal_lengths(rec) if config.rig_shared_focal and not calibrated else {}
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = config.ba_refine_focal_length and not shared and not calibrated
+    opts.refine_principal_point = config.ba_refine_principal_point and not calibrated
+    opts.refine_extra_params = config.ba_refine_extra_params and config.rig_refine_distortion and not calibrated
+    opts.refine_sensor_from_rig = True
+    opts.refine_rig_from_world = True
+    opts.print_summary = False
+    pycolmap.bundle_adjustment(rec, opts)
+    figs = rig_figures(rec)
+    figs["shared_focal_px"] = shared
+    if figs["subject_motion_deg"] < config.rig_min_motion_deg:
+        figs["warning"] = (
+            f"the subject turned at most {figs['subject_motion_deg']:.2f} deg relative to the phones between the instants "
+            f"(< {config.rig_min_motion_deg:g}): rig mode adds no new views here; the result is that of one instant "
+            "(use --mode static, or film while the head turns)"
+        )
+        logger.warning("%s", figs["warning"])
+    logger.info(
+        "rig: %d phones, %d/%d instants fully registered, subject motion %.1f deg",
+        len(phones), figs["registered_instants"], len(figs["instants"]), figs["subject_motion_deg"],
+    )
+    return figs

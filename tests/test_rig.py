@@ -1,0 +1,115 @@
+"""Rig mode on synthetic videos of Spot turning in front of 4 static phones, against ground truth."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from sfm_face import pipeline
+from sfm_face.capture.config import KeyframeConfig, MaskConfig, MaskMode
+from sfm_face.dense.ply import read_points_ply
+from sfm_face.evaluate.rig import evaluate, load_rig_ground_truth
+from sfm_face.workspace import Workspace
+from tests.conftest import shared_dataset
+
+KEYFRAMES = KeyframeConfig(num_keyframes=8)  # 6 instants leave the rig weaker (phone4 0.5-0.7 deg, docs/rig.md)
+
+
+def _render(out: Path, *, turn: float, nod: float, size: tuple[int, int], duration: float) -> Path:
+    from sfm_face.synthetic.camera import PhoneRigConfig
+    from sfm_face.synthetic.video import VideoConfig, render_videos
+
+    mesh = shared_dataset("spot_cow") / "cow.obj"
+    cfg = VideoConfig(
+        rig=PhoneRigConfig(num_phones=4, width=size[0], height=size[1]),
+        duration_s=duration,
+        fps=15.0,
+        max_offset_s=0.5,
+        turn_deg=turn,
+        nod_deg=nod,
+        seed=2,
+    )
+    return render_videos(mesh, out, cfg)
+
+
+@pytest.fixture(scope="module")
+def spot_turning(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """4 phones at 640x360, 3 s at 15 fps, the head turning 40 degrees and nodding."""
+    return _render(tmp_path_factory.mktemp("rig") / "capture", turn=40.0, nod=8.0, size=(640, 360), duration=3.0)
+
+
+def _videos(capture: Path) -> list[str]:
+    return [str(p) for p in sorted((capture / "videos").glob("phone*.mp4"))]
+
+
+def _scores(ws: Workspace, capture: Path, *, instants: list[str] | None, icp: bool) -> dict:
+    kf = json.loads((ws.root / "keyframes.json").read_text())
+    gt = load_rig_ground_truth(capture, kf)
+    rec = pycolmap.Reconstruction(str(ws.sparse_model_dir(0)))
+    pts = read_points_ply(ws.root / "dense" / "points.ply")
+    xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=1)
+    return evaluate(rec, xyz, gt, instants=instants, icp=icp)
+
+
+@pytest.fixture(scope="module")
+def rig_run(spot_turning: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Workspace, dict]:
+    ws = Workspace(tmp_path_factory.mktemp("rig_ws") / "ws")
+    cfg = pipeline.PipelineConfig(keyframes=KEYFRAMES, until=pipeline.Stage.DENSE)  # mode auto
+    pipeline.run(_videos(spot_turning), ws, cfg)
+    return ws, _scores(ws, spot_turning, instants=None, icp=False)
+
+
+def test_auto_mode_picks_rig_and_registers_every_instant(rig_run: tuple[Workspace, dict]) -> None:
+    ws, figs = rig_run
+    stages = ws.read_report()["stages"]
+    assert stages["pipeline"]["mode"] == "rig" and stages["pipeline"]["mask_mode"] == "motion"
+    rig = stages["mapping"]["rig"]
+    assert rig["registered_instants"] >= 0.9 * len(rig["instants"])
+    assert figs["registered_instants"] >= 0.9 * figs["instants"]
+    assert all(v["reprojection_error_px"] < 1.0 for v in rig["instants"].values())
+    assert rig["subject_motion_deg"] > 10.0
+    rec = pycolmap.Reconstruction(str(ws.sparse_model_dir(0)))
+    assert rec.num_rigs() == 1 and rec.num_frames() == len(rig["instants"])
+
+
+def test_rig_relative_poses_match_the_static_phones(rig_run: tuple[Workspace, dict]) -> None:
+    _, figs = rig_run
+    rel = figs["relative_poses"]
+    assert sorted(rel) == ["phone2", "phone3", "phone4"]
+    # Measured: 0.04-0.20 deg, 0.13-0.17% of the baseline (640x360, 8 instants; docs/rig.md).
+    assert max(v["rotation_deg"] for v in rel.values()) < 0.5, rel
+    assert max(v["translation_share"] for v in rel.values()) < 0.01, rel
+
+
+def test_rig_mode_beats_the_single_instant(rig_run: tuple[Workspace, dict], spot_turning: Path, tmp_path: Path) -> None:
+    """Completeness over the surface seen by 2+ phones at any instant, rig vs the best instant."""
+    _, rig = rig_run
+    ws = Workspace(tmp_path / "static")
+    cfg = pipeline.PipelineConfig(
+        keyframes=KEYFRAMES,
+        until=pipeline.Stage.DENSE,
+        video_mode=pipeline.VideoMode.STATIC,
+        masks=MaskConfig(mode=MaskMode.MOTION, margin_px=pipeline.RIG_MASK_MARGIN_PX),
+    )
+    pipeline.run(_videos(spot_turning), ws, cfg)
+    best = Path(pipeline.best_instant_images(ws)[0]).name
+    single = _scores(ws, spot_turning, instants=[best], icp=True)
+    c_rig, c_one = rig["surface"]["completeness"], single["surface"]["completeness"]
+    assert c_rig >= c_one + 0.15, (c_rig, c_one)
+    # Measured at 640x360: 0.57% (the pixel is 0.3% of the diagonal here); see docs/rig.md.
+    assert rig["surface"]["accuracy_rel"] < 0.008, rig["surface"]
+
+
+def test_still_head_says_rig_mode_adds_nothing(tmp_path: Path) -> None:
+    capture = _render(tmp_path / "still", turn=0.0, nod=0.0, size=(640, 360), duration=2.0)
+    ws = Workspace(tmp_path / "ws")
+    cfg = pipeline.PipelineConfig(keyframes=KeyframeConfig(num_keyframes=4), until=pipeline.Stage.SPARSE, video_mode=pipeline.VideoMode.RIG)
+    pipeline.run(_videos(capture), ws, cfg)
+    stages = ws.read_report()["stages"]
+    assert stages["pipeline"]["mode"] == "static"
+    assert "did not move" in stages["pipeline"]["why"] and "rig mode adds nothing" in stages["pipeline"]["why"]
+    assert stages["mapping"]["registered_images"] == 4
