@@ -30,30 +30,36 @@ def look_at(centre: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndar
     return R, -R @ centre
 
 
-def texture(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """A smooth, aperiodic grey texture on plane coordinates (a, b), values in [30, 225]."""
+def texture(a: np.ndarray, b: np.ndarray, freq: float = 1.0) -> np.ndarray:
+    """A smooth, aperiodic grey texture on plane coordinates (a, b), values in [30, 225]; ``freq`` scales its frequencies."""
+    a, b = a * freq, b * freq
     v = np.sin(28.1 * a + 1.3) + np.sin(21.3 * b + 0.4) + 0.7 * np.sin(16.1 * a + 25.3 * b) + 0.6 * np.cos(38.7 * a - 12.1 * b)
     return 127.5 + 29 * v
 
 
-def plane_views() -> list[View]:
-    """Three pinhole views of the textured plane, rendered analytically (ray-plane intersection per pixel)."""
+def plane_view(C: np.ndarray, name: str, freq: float = 1.0, supersample: int = 1) -> View:
+    """A pinhole view from C (looking at PLANE_POINT) of the textured plane, rendered analytically (ray-plane intersection
+    per pixel; with ``supersample`` s, the mean of s x s rays per pixel, as a sensor integrates over its pixels)."""
     K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]])
     e1 = np.cross(PLANE_NORMAL, [1.0, 0, 0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(PLANE_NORMAL, e1)
-    views = []
-    for k, cx in enumerate((-0.9, 0.0, 0.9)):
-        C = np.array([cx, 0.1 * k, 0.0])
-        R, t = look_at(C, PLANE_POINT)
-        u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-        d = np.stack([(u - K[0, 2]) / F, (v - K[1, 2]) / F, np.ones_like(u)], -1) @ R  # R^T d_cam
-        s = ((PLANE_POINT - C) @ PLANE_NORMAL) / (d @ PLANE_NORMAL)
-        X = C + s[..., None] * d - PLANE_POINT
-        img = texture(X @ e1, X @ e2).astype(np.float32)
-        rgb = np.repeat(np.clip(img, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
-        views.append(View(name=f"v{k}.png", K=K, R=R, t=t, pyramid=[img, cv2.pyrDown(img)], rgb=rgb, mask=None))
-    return views
+    R, t = look_at(C, PLANE_POINT)
+    img = np.zeros((H, W), np.float32)
+    for sy in range(supersample):
+        for sx in range(supersample):
+            u, v = np.meshgrid(np.arange(W) + (sx + 0.5) / supersample, np.arange(H) + (sy + 0.5) / supersample)
+            d = np.stack([(u - K[0, 2]) / F, (v - K[1, 2]) / F, np.ones_like(u)], -1) @ R  # R^T d_cam
+            s = ((PLANE_POINT - C) @ PLANE_NORMAL) / (d @ PLANE_NORMAL)
+            X = C + s[..., None] * d - PLANE_POINT
+            img += texture(X @ e1, X @ e2, freq).astype(np.float32) / supersample**2
+    rgb = np.repeat(np.clip(img, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+    return View(name=name, K=K, R=R, t=t, pyramid=[img, cv2.pyrDown(img)], rgb=rgb, mask=None)
+
+
+def plane_views(freq: float = 1.0, supersample: int = 1) -> list[View]:
+    """Three views of the textured plane from side-by-side cameras."""
+    return [plane_view(np.array([cx, 0.1 * k, 0.0]), f"v{k}.png", freq, supersample) for k, cx in enumerate((-0.9, 0.0, 0.9))]
 
 
 def test_ncc_is_one_on_the_true_plane_and_lower_off_it() -> None:
@@ -112,17 +118,98 @@ def test_homography_warp_matches_the_grid_points() -> None:
     normal = PLANE_NORMAL + rng.normal(scale=0.2, size=(B, 3))
     normal /= np.linalg.norm(normal, axis=1, keepdims=True)
     ref = np.ones(B, np.int64)
-    g = ref_grid(views, cams, ref, centre, mu=7, level=0)
-    X, _, ok = patch_points(cams, ref, centre, normal, 7, 0)
-    assert ok.all()
     which = np.zeros((B, 3), bool)
     which[:, 2] = True
+    g = ref_grid(views, cams, ref, centre, normal, which, mu=7, level=0)
+    X, _, ok = patch_points(cams, ref, centre, normal, 7, 0)
+    assert ok.all()
     bn, slot_view = warp_samples(views, cams, g, ref, centre, normal, which, mu=7)
     assert (slot_view[:, 0] == 2).all()
     uv, _ = project(cams, 2, X)
     want = sample(views[2].pyramid[0], uv, 0)
     want = (want - want.mean(1, keepdims=True)) / want.std(1, keepdims=True)
     np.testing.assert_allclose(bn[:, 0], want, atol=2e-3)
+
+
+def _plane_point_seen_from(cams: Cameras, ref: int, uv: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    d = np.append((uv - [W / 2, H / 2]) / F, 1.0) @ cams.R[ref]
+    s = ((PLANE_POINT - cams.C[ref]) @ normal) / (d @ normal)
+    return cams.C[ref] + s * d
+
+
+def test_stretched_grid_follows_the_foreshortening() -> None:
+    """A pair whose other view sees the patch at a grazing angle (80 degrees) gets a grid stretched so that its steps
+    there are about ``stretch_px`` pixels along both axes; the warp still samples where the grid points project."""
+    from sfm_face.dense.photo import project, ref_grid, sample, warp_samples
+
+    side = np.cross(PLANE_NORMAL, [0.0, 1.0, 0.0])
+    side /= np.linalg.norm(side)
+    a = np.radians(80)
+    grazing = plane_view(PLANE_POINT + 4.0 * (np.cos(a) * PLANE_NORMAL + np.sin(a) * side), "graze.png", freq=2.0, supersample=8)
+    views = plane_views(freq=2.0, supersample=4)[1:2] + [grazing]
+    cams = Cameras.of(views)
+    ref, centre, normal = np.array([0]), PLANE_POINT[None], PLANE_NORMAL[None]
+    which = np.array([[False, True]])
+    g1 = ref_grid(views, cams, ref, centre, normal, which, mu=7, level=0)
+    gs = ref_grid(views, cams, ref, centre, normal, which, mu=7, level=0, max_stretch=12, stretch_px=1.0, stretch_filter=1.5)
+    assert g1.stretch[0, 0] == 1 and 3 < gs.stretch[0, 0] < 12, gs.stretch
+    np.testing.assert_allclose(g1.offsets(7)[0, 0], grid_offsets_7(), atol=1e-6)  # the square grid is unchanged
+
+    def steps_in_grazing_view(g: object) -> tuple[float, float]:
+        uvr = g.uv0[0] + g.offsets(7)[0, 0]  # (49, 2) reference pixels
+        X = np.stack([_plane_point_seen_from(cams, 0, u, PLANE_NORMAL) for u in uvr])
+        uv2, _ = project(cams, 1, X)
+        grid2 = uv2.reshape(7, 7, 2)
+        return float(np.linalg.norm(np.diff(grid2, axis=1), axis=2).mean()), float(np.linalg.norm(np.diff(grid2, axis=0), axis=2).mean())
+
+    sq = steps_in_grazing_view(g1)
+    assert min(sq) < 0.4, sq  # the square grid: a fraction of a pixel along the compressed axis
+    st = steps_in_grazing_view(gs)
+    assert min(st) > 0.85 and max(st) < 1.6, st
+    bn, _ = warp_samples(views, cams, gs, ref, centre, normal, which, mu=7)
+    uvr = gs.uv0[0] + gs.offsets(7)[0, 0]
+    uv2, _ = project(cams, 1, np.stack([_plane_point_seen_from(cams, 0, u, PLANE_NORMAL) for u in uvr]))
+    want = sample(views[1].pyramid[0], uv2[None], 0)
+    want = (want - want.mean(1, keepdims=True)) / want.std(1, keepdims=True)
+    np.testing.assert_allclose(bn[0, 0], want[0], atol=2e-3)
+    # The prefiltered, stretched grid correlates better with the grazing view than the square one.
+    nsq, _ = ncc_matrix(views, cams, ref, centre, normal, which, mu=7, level=0)
+    nst, _ = ncc_matrix(views, cams, ref, centre, normal, which, mu=7, level=0, max_stretch=12, stretch_px=1.0, stretch_filter=1.5)
+    assert nst[0, 1] > nsq[0, 1] and nst[0, 1] > 0.9, (nsq, nst)
+
+
+def grid_offsets_7() -> np.ndarray:
+    from sfm_face.dense.photo import grid_offsets
+
+    return grid_offsets(7, 0)
+
+
+def test_two_view_peak_test_passes_the_true_plane_and_rejects_untextured_stripes() -> None:
+    """`_sharp_along_depth`: a textured patch at its true depth peaks sharply; one on texture that is constant
+    along the epipolar lines (smooth horizontal stripes in the images of side-by-side cameras) does not."""
+    from sfm_face.dense.pmvs import _sharp_along_depth
+
+    views = plane_views(freq=2.0, supersample=4)  # texture of 3-8 pixel wavelengths
+    cams = Cameras.of(views)
+    cfg = DenseConfig(level=0)
+    uv = np.array([[75.0, 55.0], [85.0, 62.0], [70.0, 64.0]])
+    centre = np.stack([_plane_point_seen_from(cams, 1, u, PLANE_NORMAL) for u in uv])
+    normal = np.repeat(PLANE_NORMAL[None], len(uv), axis=0)
+    ref = np.ones(len(uv), np.int64)
+    Vs = np.zeros((len(uv), 3), bool)
+    Vs[:, 2] = True
+    ncc, _ = ncc_matrix(views, cams, ref, centre, normal, Vs, mu=7, level=0)
+    assert (ncc[:, 2] > 0.99).all()
+    assert _sharp_along_depth(views, cams, ref, centre, normal, Vs, ncc[:, 2].astype(np.float64), Vs | (ref[:, None] == np.arange(3)), cfg).all()
+    # Stripes along image y: every depth along the ray matches equally well.
+    stripes = []
+    for v in views:
+        img = np.tile(127.5 + 60 * np.sin(np.arange(H) * 2 * np.pi / 16)[:, None], (1, W)).astype(np.float32)
+        stripes.append(View(name=v.name, K=v.K, R=v.R, t=v.t, pyramid=[img, cv2.pyrDown(img)], rgb=v.rgb, mask=None))
+    ncc_s, _ = ncc_matrix(stripes, cams, ref, centre, normal, Vs, mu=7, level=0)
+    absolute = DenseConfig(level=0, two_view_sharp_rel=0.0)  # the relative term lets near-perfect matches peak broadly
+    assert not _sharp_along_depth(stripes, cams, ref, centre, normal, Vs, np.nan_to_num(ncc_s[:, 2], nan=-1.0).astype(np.float64),
+                                  Vs | (ref[:, None] == np.arange(3)), absolute).any()
 
 
 def test_ply_round_trip(tmp_path: Path) -> None:
@@ -188,8 +275,8 @@ def test_head_capture_accuracy(head_capture: Path) -> None:
     assert run(ws, cfg) == out and out.stat().st_mtime_ns == mtime
 
 
-ACC_TOL = 0.0105  # measured 0.77% of the diagonal (head, 480x270, level 1; 0.86% before the LM normal refinement); margin 1.35x
-COMPL_TOL = 0.30  # measured 36.9% at 0.6% of the diagonal (33% before)
+ACC_TOL = 0.0105  # measured 0.80% of the diagonal (head, 480x270, level 1; 0.77% before the grazing-view changes, 0.86% before the LM normal refinement); margin 1.3x
+COMPL_TOL = 0.30  # measured 36.0% at 0.6% of the diagonal (36.9% before the grazing-view changes, 33% before the LM)
 
 
 def _text_model(folder: Path, names: list[str]) -> None:

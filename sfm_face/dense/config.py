@@ -18,8 +18,11 @@ class DenseConfig:
     patch_size: int = 7  # mu: the patch is a mu x mu grid of samples (PMVS2 `wsize` 7)
     cell_size: int = 2  # beta1: cell side in pixels at `level` (PMVS2 `csize` 2)
     min_images: int = 3  # images (reference included) a patch needs (PMVS2 `minImageNum` 3)
-    two_view: bool | None = None  # accept 2-image patches with `two_view_ncc`; None: when <= 4 images are registered
-    two_view_ncc: float = 0.88  # stricter NCC for a 2-image patch (measured on Spot, our sparse: accuracy 0.28% vs 0.30% at 0.85, 0.42% at 0.7)
+    two_view: bool | None = None  # accept 2-image patches (`two_view_ncc`, sharp NCC peak); None: when <= 4 images are registered
+    two_view_sharp_px: float = 1.0  # a 2-image patch's NCC must peak sharply: tested this many pixels (at `level`) of displacement in the other view either way
+    two_view_sharp_drop: float = 0.1  # ... where its NCC must be lower by this much (pmvs._sharp_along_depth); 0: no test (measured on Spot, see docs/dense.md)
+    two_view_sharp_rel: float = 2.0  # ... or by this times (1 - NCC) where that is less (a near-perfect match may peak broadly on smooth texture); 0: off
+    two_view_ncc: float = 0.6  # NCC a 2-image patch needs besides alpha1 (>= 0.6 in all rounds, so moot at 0.6) and the sharp peak (measured on Spot: NCC > 0.88 alone 80.3%, peak test 82.4%)
     ncc_before: float = 0.4  # alpha0: NCC an image needs before optimisation (Furukawa & Ponce 2010, Sec. 4.1)
     ncc_after: float = 0.7  # alpha1: NCC an image needs after optimisation (PMVS2 `threshold` 0.7)
     ncc_relax_per_round: float = 0.05  # alpha1 drops by this each round (PMVS2 lowers its threshold by 0.05 per iteration)
@@ -31,8 +34,13 @@ class DenseConfig:
     max_optimise_views: int = 4  # optimise over at most this many views (best NCC first) besides the reference; 0: all
     depth_step_px: float = 2.0  # first depth step, in pixels of displacement in the other images; halved per iteration
     normal_step_deg: float = 16.0  # first normal-angle step in degrees; halved per iteration (measured)
+    max_stretch: float = 12.0  # foreshortening-aware grids: a pair's grid is stretched up to this factor along the axis the other view compresses (photo.ref_grid); 1: square grids
+    stretch_max_images: int = 2  # ... for patches whose V(p) holds at most this many images (measured on Spot: stretching 3-4-image patches too costs 0.05% accuracy)
+    stretch_px: float = 0.75  # a stretched grid's step in the other view, in pixels at `level` (measured: 0.75 sharper NCC peaks than 1, 0.5 less complete)
+    stretch_filter: float = 1.5  # width of the box prefilter of a stretched grid's reference samples, in grid steps (measured: 1.5 > 1 > 0)
     max_view_angle_deg: float = 85.0  # images seeing a patch beyond this angle from its normal are not in V (measured on Spot: 85 gains 2% completeness over 75)
-    min_texture: float = 2.0  # std of the reference samples (8-bit grey levels) below which a patch is untextured (measured)
+    two_view_max_view_angle_deg: float = 88.0  # the same when 2-image patches are accepted (measured on Spot with stretched grids: 79.4% vs 76.0% at 85; on templeSparseRing 88 costs 60% more time)
+    min_texture: float = 2.0  # std of the reference samples (8-bit grey levels) below which a patch is untextured (measured: 0.5 gains 1-2% completeness on Spot, but costs templeSparseRing 30% more candidates on its dark background)
     harris_features: int = 3000  # Harris corners per image for seeds (Shi & Tomasi 1994 goodFeaturesToTrack)
     dog_features: int = 3000  # difference-of-Gaussian (SIFT detector) blobs per image for seeds
     seed_block_px: int = 32  # features are thinned to the strongest `seed_per_block` per block of this side (PMVS2: 32)
@@ -45,5 +53,7 @@ class DenseConfig:
     neighbour_share: float = 0.25  # neighbourhood filter: share of n-adjacent neighbours needed (Furukawa & Ponce 2010: 0.25)
     two_view_neighbour_share: float = 0.6  # the neighbourhood filter share for 2-image patches (measured on Spot: accuracy 0.22% vs 0.25% with 0.25)
     min_component: int = 30  # connected groups of fewer patches are removed (measured)
+    reference_max_angle_deg: float = 60.0  # an expansion candidate takes the view of its cell as reference unless that view sees its plane beyond this angle: then the most frontal view of the parent's V* (pmvs.expand_candidates); 90: always the cell's view
+    max_cell_trials: int = 3  # an empty cell receives expansion candidates this many times per round at most (PMVS2 counts trials per cell); 0: no limit
     max_patches: int = 2_000_000  # stop expanding beyond this many patches (memory guard, ~0.2 GiB)
     batch: int = 4096  # patches optimised together (bounds memory: batch x 9 x images x mu^2 floats)

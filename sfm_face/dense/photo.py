@@ -129,51 +129,155 @@ def _normalise(a: NDArray[np.float32]) -> tuple[NDArray[np.float32], NDArray[np.
     return a / np.maximum(std, 1e-6)[:, None], std
 
 
+_STRETCH_MIN = 1.5  # a pair's grid is stretched only when it needs at least this factor (else the square grid, as before)
+
+
 @dataclass(frozen=True, kw_only=True)
 class RefGrid:
-    """What stays fixed while a patch moves along its reference ray and turns: rays and reference samples."""
+    """What stays fixed while a patch moves along its reference ray and turns: its grids and reference samples.
+
+    Every view compared with the reference (slot k of :func:`view_slots`) has its own mu x mu grid in the
+    reference image, uv0 + i a1 + k a2 (i, k = -(mu-1)/2 .. (mu-1)/2): square (a1, a2 = 2^level pixels along
+    x, y) unless the view sees the patch foreshortened, then stretched along the direction that view
+    compresses (see :func:`ref_grid`); the reference samples of a stretched grid are box-filtered along the stretch.
+    """
 
     C: NDArray[np.float64]  # (B, 3) reference camera centres
     uv0: NDArray[np.float64]  # (B, 2) reference pixel of the grid centre
-    corners: NDArray[np.float64]  # (B, 4, 3) unit world rays through the grid corners (edge-on test)
-    an: NDArray[np.float32]  # (B, M) normalised reference samples (zero mean, unit std)
-    std: NDArray[np.float32]  # (B,) std of the reference samples, grey levels
-    offsets: NDArray[np.float64]  # (M, 2) grid offsets in reference pixels
+    ray: NDArray[np.float64]  # (B, 3) unit world ray through uv0
+    axes: NDArray[np.float64]  # (B, K, 2, 2) grid steps per slot in reference pixels: axes[..., 0] = a1, axes[..., 1] = a2
+    an: NDArray[np.float32]  # (B, M) normalised reference samples (zero mean, unit std) of the square grid
+    an_slot: NDArray[np.float32] | None  # (B, K, M) per slot, where any slot is stretched; None: all square (an serves every slot)
+    std: NDArray[np.float32]  # (B,) std of the reference samples, grey levels (texture measure): the largest over the square and stretched grids
+    stretch: NDArray[np.float32]  # (B, K) stretch factor of each slot's grid (1: square)
+    slot: NDArray[np.int64]  # (B, V) slot of each view (-1: none)
+    slot_view: NDArray[np.int64]  # (B, K) view of each slot (-1: none)
 
     def take(self, idx: NDArray[np.int64]) -> RefGrid:
-        return RefGrid(C=self.C[idx], uv0=self.uv0[idx], corners=self.corners[idx], an=self.an[idx], std=self.std[idx],
-                       offsets=self.offsets)
+        return RefGrid(C=self.C[idx], uv0=self.uv0[idx], ray=self.ray[idx], axes=self.axes[idx], an=self.an[idx],
+                       an_slot=None if self.an_slot is None else self.an_slot[idx], std=self.std[idx],
+                       stretch=self.stretch[idx], slot=self.slot[idx], slot_view=self.slot_view[idx])
+
+    def ref_samples(self) -> NDArray[np.float32]:
+        """(B, K, M) normalised reference samples per slot (a broadcast view where all are square)."""
+        if self.an_slot is not None:
+            return self.an_slot
+        return np.broadcast_to(self.an[:, None, :], (len(self.an), self.slot_view.shape[1], self.an.shape[1]))
+
+    def offsets(self, mu: int) -> NDArray[np.float64]:
+        """(B, K, M, 2) grid offsets in reference pixels around uv0."""
+        return np.einsum("bkij,mj->bkmi", self.axes, grid_offsets(mu, 0))
 
 
-def ref_grid(views: list[View], cams: Cameras, ref: NDArray[np.int64], centre: NDArray[np.float64], *, mu: int, level: int) -> RefGrid:
-    """Rays and reference samples of B patches whose centres project to the same reference pixel."""
+def _homography(cams: Cameras, j: int, rs: NDArray[np.int64], normal: NDArray[np.float64], q: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(n, 3, 3) plane-induced homographies from reference pixels (views rs) to view j (Hartley & Zisserman 2004, Sec. 13.1).
+
+    X = C_R + s A u~ with A = R_R^T K_R^-1 and s = q / (n . A u~), q = n . (c - C_R), so
+    x_j ~ H u~ with H = K_j (R_j C_R + t_j) (n^T A) / q + K_j R_j A.
+    """
+    nA = np.einsum("bi,bik->bk", normal, cams.A[rs])
+    return cams.e[j, rs][:, :, None] * (nA / q[:, None])[:, None, :] + cams.KRA[j, rs]
+
+
+def ref_grid(
+    views: list[View], cams: Cameras, ref: NDArray[np.int64], centre: NDArray[np.float64], normal: NDArray[np.float64],
+    which: NDArray[np.bool_], *, mu: int, level: int, max_stretch: float | NDArray[np.float64] = 1.0, stretch_px: float = 1.0,
+    stretch_filter: float = 1.0,
+) -> RefGrid:
+    """Grids and reference samples of B patches for the views in ``which`` (B, V) but the reference.
+
+    Foreshortening-aware footprint: J, the Jacobian at uv0 of the homography from the reference to view j
+    (at the patch's current plane), has singular values sqrt(l0) <= sqrt(l1) with right singular vectors
+    w0, w1 in the reference image. A square grid of 2^level pixels lands in j with steps sqrt(l0) 2^level
+    along w0: on a grazing view (~80 degrees from the normal) a fraction of a pixel, so the 7 x 7 samples
+    hold about one pixel of j along w0 while the reference samples carry detail j cannot show. The grid of
+    that pair is then laid along w1 (steps 2^level) and w0 (steps g 2^level), with
+    g = min(stretch_px / sqrt(l0), sqrt(l1 / l0)) capped at ``max_stretch``: in j both steps are about
+    ``stretch_px`` x 2^level pixels (at most isotropic). The reference samples of a stretched grid are the
+    mean of ceil(g stretch_filter) taps spread over ``stretch_filter`` steps along w0 (a box prefilter of
+    about one pixel of j), so both images compare the same band of frequencies. Pairs with g < 1.5 keep
+    the square grid. ``max_stretch`` may be per patch (B,); below 1.5 a patch keeps square grids only.
+
+    Measured on Spot (GT patches seen by 2 phones): NCC at the GT median 0.74 with square grids, 0.85
+    stretched (stretch_px 0.75, stretch_filter 1.5); beyond 80 degrees 0.52 -> 0.76.
+    """
+    B, V = which.shape
+    M = mu * mu
     x = np.einsum("bij,bj->bi", cams.R[ref], centre) + cams.t[ref]
     uv0 = x[:, :2] / x[:, 2:3]
     uv0 = np.einsum("bij,bj->bi", cams.K[ref][:, :2, :2], uv0) + cams.K[ref][:, :2, 2]
-    offs = grid_offsets(mu, level)
-    uv = uv0[:, None, :] + offs[None]
-    corners = rays(cams, ref, uv[:, [0, mu - 1, mu * mu - mu, mu * mu - 1]])
-    a = np.empty((len(ref), mu * mu), np.float32)
+    step = 2.0**level
+    base = grid_offsets(mu, level)
+    slot, slot_view = view_slots(which, ref)
+    K = slot_view.shape[1]
+    axes = np.zeros((B, K, 2, 2))
+    axes[..., 0, 0] = step
+    axes[..., 1, 1] = step
+    gs = np.ones((B, K))
+    cap = np.broadcast_to(np.asarray(max_stretch, np.float64), (B,))
+    if (cap >= _STRETCH_MIN).any() and K > 0:
+        q = np.einsum("bi,bi->b", normal, centre - cams.C[ref])
+        for j in range(V):
+            sel = np.nonzero((slot[:, j] >= 0) & (np.abs(q) > 1e-12) & (cap >= _STRETCH_MIN))[0]
+            if len(sel) == 0:
+                continue
+            H = _homography(cams, j, ref[sel], normal[sel], q[sel])
+            u0 = uv0[sel]
+            xh = H[:, :, 0] * u0[:, 0, None] + H[:, :, 1] * u0[:, 1, None] + H[:, :, 2]
+            zh = np.where(np.abs(xh[:, 2]) < 1e-12, 1e-12, xh[:, 2])
+            J = (H[:, :2, :2] - (xh[:, :2] / zh[:, None])[:, :, None] * H[:, 2, None, :2]) / zh[:, None, None]
+            lam, W = np.linalg.eigh(np.einsum("nki,nkj->nij", J, J))  # ascending eigenvalues, eigenvectors in columns
+            lam = np.maximum(lam, 1e-12)
+            gj = np.clip(np.minimum(stretch_px / np.sqrt(lam[:, 0]), np.sqrt(lam[:, 1] / lam[:, 0])), 1.0, cap[sel])
+            st = np.nonzero(gj >= _STRETCH_MIN)[0]
+            s2, k2 = sel[st], slot[sel[st], j]
+            axes[s2, k2, :, 0] = W[st, :, 1] * step
+            axes[s2, k2, :, 1] = W[st, :, 0] * (gj[st, None] * step)
+            gs[s2, k2] = gj[st]
+    uv = uv0[:, None, :] + base[None]
+    a_sq = np.empty((B, M), np.float32)
     for r in np.unique(ref):
         sel = np.nonzero(ref == r)[0]
         lv = min(level, len(views[r].pyramid) - 1)
-        a[sel] = sample(views[r].pyramid[lv], uv[sel], lv)
-    an, std = _normalise(a)
-    return RefGrid(C=cams.C[ref], uv0=uv0, corners=corners, an=an, std=std, offsets=offs)
+        a_sq[sel] = sample(views[r].pyramid[lv], uv[sel], lv)
+    an, std = _normalise(a_sq)
+    an_slot = None
+    stretched = (slot_view >= 0) & (gs > 1)
+    if stretched.any():
+        an_slot = np.repeat(an[:, None, :], K, axis=1)
+        ii = base / step  # integer grid coordinates (M, 2)
+        taps = np.where(stretched, np.maximum(np.ceil(gs * stretch_filter - 1e-6), 1), 1).astype(np.int64)
+        for r in np.unique(ref):
+            lv = min(level, len(views[r].pyramid) - 1)
+            for T in np.unique(taps[(ref == r)[:, None] & stretched]):
+                b, k = np.nonzero((taps == T) & (ref == r)[:, None] & stretched)
+                tau = ((np.arange(T) + 0.5) / T - 0.5) * stretch_filter  # taps over stretch_filter steps along a2
+                ax = axes[b, k]  # (n, 2, 2)
+                pos = (uv0[b, None, None, :] + np.einsum("nij,mj->nmi", ax, ii)[:, :, None, :]
+                       + tau[None, None, :, None] * ax[:, None, None, :, 1])  # (n, M, T, 2)
+                smp = sample(views[r].pyramid[lv], pos.reshape(len(b), M * T, 2), lv).reshape(len(b), M, T).mean(2)
+                an_slot[b, k], sd = _normalise(smp)
+                np.maximum.at(std, b, sd)  # texture: a stretched grid may hold texture the square one misses
+    ray = rays(cams, ref, uv0[:, None, :])[:, 0]
+    return RefGrid(C=cams.C[ref], uv0=uv0, ray=ray, axes=axes, an=an, an_slot=an_slot, std=std, stretch=gs.astype(np.float32),
+                   slot=slot, slot_view=slot_view)
 
 
 def ncc_grid(
     views: list[View], cams: Cameras, g: RefGrid, ref: NDArray[np.int64], centre: NDArray[np.float64],
     normal: NDArray[np.float64], which: NDArray[np.bool_], *, mu: int,
 ) -> NDArray[np.float32]:
-    """NCC of B patches (grid ``g``) with every view in ``which`` (B, V); NaN where not evaluated.
+    """NCC of B patches (grids ``g``) with every view in ``which`` (B, V) that has a slot in ``g``; NaN where not evaluated.
 
-    The grid points are X_k = C_R + s_k d_k, s_k = n . (c - C_R) / (n . d_k): the grid stays a
-    regular pixel grid in the reference view whatever the normal (Furukawa & Ponce 2010, Sec. 2.3);
-    they are mapped to the other views by the plane's homography.
+    The grid points are X_k = C_R + s_k d_k, s_k = n . (c - C_R) / (n . d_k): each grid stays the same pixel
+    grid in the reference view whatever the normal (Furukawa & Ponce 2010, Sec. 2.3); they are mapped to
+    the other views by the plane's homography.
     """
     bn, slot_view = warp_samples(views, cams, g, ref, centre, normal, which, mu=mu)
-    nc = np.einsum("bkm,bm->bk", bn, g.an) / np.float32(mu * mu)
+    if g.an_slot is None:
+        nc = np.einsum("bkm,bm->bk", bn, g.an) / np.float32(mu * mu)
+    else:
+        nc = np.einsum("bkm,bkm->bk", bn, g.an_slot) / np.float32(mu * mu)
     out = np.full(which.shape, np.nan, np.float32)
     b, k = np.nonzero(slot_view >= 0)
     out[b, slot_view[b, k]] = nc[b, k]
@@ -196,37 +300,46 @@ def warp_samples(
     views: list[View], cams: Cameras, g: RefGrid, ref: NDArray[np.int64], centre: NDArray[np.float64],
     normal: NDArray[np.float64], which: NDArray[np.bool_], *, mu: int,
 ) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
-    """Normalised (zero mean, unit std) samples of B patches in the views of ``which`` but the reference.
+    """Normalised (zero mean, unit std) samples of B patches in the views of ``which`` that have a slot in ``g``.
 
-    Returns (B, K, mu^2) samples in the compact layout of :func:`view_slots` (NaN where not evaluated
-    or out of the image) and slot_view (B, K), the view of each slot (-1: none); K = max |which| per patch.
+    Returns (B, K, mu^2) samples in the slot layout of ``g`` (NaN where not evaluated or out of the image)
+    and slot_view (B, K), the view of each slot (-1: none).
 
     Each view is sampled at the pyramid level whose pixel matches the footprint of one grid step there.
     """
     B, V = which.shape
-    # Plane-induced homography from reference pixels to view j (Hartley & Zisserman 2004, Sec. 13.1):
-    # X = C_R + s A u~ with A = R_R^T K_R^-1 and s = q / (n . A u~), q = n . (c - C_R), so
-    # x_j ~ H u~ with H = K_j (R_j C_R + t_j) (n^T A) / q + K_j R_j A.
     q = np.einsum("bi,bi->b", normal, centre - g.C)
-    ok = (np.abs(np.einsum("bi,bki->bk", normal, g.corners)) > 0.05).all(1) & (np.abs(q) > 1e-12)
-    qs = np.where(ok, q, 1.0)
-    sgn = np.sign(qs * np.einsum("bi,bi->b", normal, g.corners[:, 0])).astype(np.float32)
-    slot, slot_view = view_slots(which, ref)
-    out = np.full((B, slot_view.shape[1], mu * mu), np.nan, np.float32)
+    okq = np.abs(q) > 1e-12
+    qs = np.where(okq, q, 1.0)
+    sgn = np.sign(qs * np.einsum("bi,bi->b", normal, g.ray)).astype(np.float32)
+    out = np.full((B, g.slot_view.shape[1], mu * mu), np.nan, np.float32)
     c0 = (mu // 2) * mu + mu // 2
-    ox, oy = g.offsets[:, 0].astype(np.float32), g.offsets[:, 1].astype(np.float32)
+    ii = grid_offsets(mu, 0)
+    ix, iy = ii[:, 0].astype(np.float32), ii[:, 1].astype(np.float32)
+    corner = ii[[0, mu - 1, mu * mu - mu, mu * mu - 1]]  # (4, 2)
     for j in range(V):
-        sel = np.nonzero(which[:, j] & (ref != j) & ok)[0]
+        sel = np.nonzero(which[:, j] & (g.slot[:, j] >= 0) & okq)[0]
         if len(sel) == 0:
             continue
+        k = g.slot[sel, j]
+        ax = g.axes[sel, k]  # (n, 2, 2)
         rs = ref[sel]
-        nA = np.einsum("bi,bik->bk", normal[sel], cams.A[rs])
-        H = cams.e[j, rs][:, :, None] * (nA / qs[sel, None])[:, None, :] + cams.KRA[j, rs]
+        # The patch plane must not be seen edge-on through the grid's corners (|n . d| > 0.05).
+        crn = g.uv0[sel, None, :] + corner[None, :, 0, None] * ax[:, None, :, 0] + corner[None, :, 1, None] * ax[:, None, :, 1]
+        A = cams.A[rs]
+        d = A[:, None, :, 0] * crn[..., 0, None] + A[:, None, :, 1] * crn[..., 1, None] + A[:, None, :, 2]  # (n, 4, 3)
+        nd = (normal[sel][:, None, :] * d).sum(2) / np.linalg.norm(d, axis=2)
+        edge_ok = (np.abs(nd) > 0.05).all(1)
+        sel, k, ax, rs = sel[edge_ok], k[edge_ok], ax[edge_ok], rs[edge_ok]
+        if len(sel) == 0:
+            continue
+        H = _homography(cams, j, rs, normal[sel], qs[sel])
         a0 = H[:, :, 0] * g.uv0[sel, 0, None] + H[:, :, 1] * g.uv0[sel, 1, None] + H[:, :, 2]
-        a0, H = a0.astype(np.float32), H.astype(np.float32)
-        xh = a0[:, 0, None] + H[:, 0, 0, None] * ox + H[:, 0, 1, None] * oy
-        yh = a0[:, 1, None] + H[:, 1, 0, None] * ox + H[:, 1, 1, None] * oy
-        zh = a0[:, 2, None] + H[:, 2, 0, None] * ox + H[:, 2, 1, None] * oy
+        Hg = H[:, :, 0, None] * ax[:, None, 0, :] + H[:, :, 1, None] * ax[:, None, 1, :]  # (n, 3, 2): H's columns for the grid axes
+        a0, Hg = a0.astype(np.float32), Hg.astype(np.float32)
+        xh = a0[:, 0, None] + Hg[:, 0, 0, None] * ix + Hg[:, 0, 1, None] * iy
+        yh = a0[:, 1, None] + Hg[:, 1, 0, None] * ix + Hg[:, 1, 1, None] * iy
+        zh = a0[:, 2, None] + Hg[:, 2, 0, None] * ix + Hg[:, 2, 1, None] * iy
         # zh = z_j / s with s the depth along the reference ray: z_j > 0 where zh has the sign of s.
         z = zh * sgn[sel, None]
         zs = np.where(np.abs(zh) < 1e-9, np.float32(1e-9), zh)
@@ -245,8 +358,8 @@ def warp_samples(
             sc = np.float32(1.0 / 2.0**L)
             mx, my = u[s2] * sc - np.float32(0.5), v[s2] * sc - np.float32(0.5)
             bn, _ = _normalise(_remap(views[j].pyramid[L], mx, my))
-            out[sel[s2], slot[sel[s2], j]] = bn
-    return out, slot_view
+            out[sel[s2], k[s2]] = bn
+    return out, g.slot_view
 
 
 def _remap(img: NDArray[np.float32], mx: NDArray[np.float32], my: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -260,7 +373,8 @@ def _remap(img: NDArray[np.float32], mx: NDArray[np.float32], my: NDArray[np.flo
 
 def ncc_matrix(
     views: list[View], cams: Cameras, ref: NDArray[np.int64], centre: NDArray[np.float64], normal: NDArray[np.float64],
-    which: NDArray[np.bool_], *, mu: int, level: int,
+    which: NDArray[np.bool_], *, mu: int, level: int, max_stretch: float | NDArray[np.float64] = 1.0, stretch_px: float = 1.0,
+    stretch_filter: float = 1.0,
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """NCC of B patches between their reference view and every view in ``which``.
 
@@ -272,11 +386,13 @@ def ncc_matrix(
         which: (B, V) views to evaluate (the reference is skipped).
         mu: grid side (PMVS wsize).
         level: reference pyramid level.
+        max_stretch, stretch_filter: foreshortening-aware grids (:func:`ref_grid`); max_stretch 1: square grids only.
     Returns:
         ncc (B, V) float32, NaN where not evaluated or out of the image, and the std of the
         reference samples (B,) in grey levels (texture measure).
     """
-    g = ref_grid(views, cams, ref, centre, mu=mu, level=level)
+    g = ref_grid(views, cams, ref, centre, normal, which, mu=mu, level=level, max_stretch=max_stretch, stretch_px=stretch_px,
+                 stretch_filter=stretch_filter)
     return ncc_grid(views, cams, g, ref, centre, normal, which, mu=mu), g.std
 
 
@@ -298,7 +414,8 @@ def tangent_axes(n: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[n
 def optimise(
     views: list[View], cams: Cameras, ref: NDArray[np.int64], centre: NDArray[np.float64], normal: NDArray[np.float64],
     S: NDArray[np.bool_], *, mu: int, level: int, iterations: int, depth_step_px: float, normal_step_deg: float,
-    depth_only: int = 0, lm_iterations: int = 0,
+    depth_only: int = 0, lm_iterations: int = 0, max_stretch: float | NDArray[np.float64] = 1.0, stretch_px: float = 1.0,
+    stretch_filter: float = 1.0,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Maximise the mean NCC over S of B patches by depth along the reference ray and two normal angles.
 
@@ -336,7 +453,8 @@ def optimise(
     offs_d = np.array([0.0, -1.0, 1.0])
     grid_n = np.array([(a, b) for a in (0.0, -1.0, 1.0) for b in (0.0, -1.0, 1.0)])
 
-    g = ref_grid(views, cams, ref, centre, mu=mu, level=level)
+    g = ref_grid(views, cams, ref, centre, normal, S, mu=mu, level=level, max_stretch=max_stretch, stretch_px=stretch_px,
+                 stretch_filter=stretch_filter)
 
     def evaluate(cent: NDArray[np.float64], nor: NDArray[np.float64]) -> NDArray[np.float64]:
         c_ = cent.shape[1]
@@ -384,7 +502,7 @@ def _residuals(views: list[View], cams: Cameras, g: RefGrid, ref: NDArray[np.int
     Their squared sum over a view is 2 (1 - NCC).
     """
     bn, _ = warp_samples(views, cams, g, ref, centre, normal, S, mu=mu)
-    return (bn - g.an[:, None, :]) / np.float32(mu)
+    return (bn - g.ref_samples()) / np.float32(mu)
 
 
 def _levenberg(

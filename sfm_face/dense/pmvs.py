@@ -75,6 +75,7 @@ class Grid:
         self.cs = cfg.cell_size * (2.0**cfg.level)  # cell side in full-resolution pixels
         self.shape = [(int(np.ceil(v.height / self.cs)), int(np.ceil(v.width / self.cs))) for v in views]
         self.count = [np.zeros(s, np.int32) for s in self.shape]
+        self.tried = [np.zeros(s, np.int32) for s in self.shape]  # expansion candidates proposed in each cell (PMVS2 m_counts)
         self.depth = [np.full(s, np.inf) for s in self.shape]
         self.mask = []
         for v in views:
@@ -156,13 +157,53 @@ def visible(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[np.flo
     return out
 
 
+def _stretch_cap(vis: NDArray[np.bool_], cfg: DenseConfig) -> NDArray[np.float64]:
+    """Per patch, the cap of its grids' stretch (photo.ref_grid): ``max_stretch`` where V(p) holds at most
+    ``stretch_max_images`` images (reference included), else 1 (square grids)."""
+    return np.where(vis.sum(1) <= cfg.stretch_max_images, cfg.max_stretch, 1.0)
+
+
+def _sharp_along_depth(views: list[View], cams: Cameras, ref: NDArray[np.int64], centre: NDArray[np.float64],
+                       normal: NDArray[np.float64], Vs: NDArray[np.bool_], best: NDArray[np.float64], vis: NDArray[np.bool_],
+                       cfg: DenseConfig) -> NDArray[np.bool_]:
+    """Whether the NCC of B two-image patches with their one other view (in ``Vs``, NCC ``best``) drops by at least
+    ``two_view_sharp_drop`` when the patch moves along its reference ray by ``two_view_sharp_px`` pixels (at `level`)
+    of displacement in that view, either way.
+
+    A geometric check instead of a high NCC alone: on low texture, or texture running along the epipolar line, a
+    wrong depth matches about as well as the right one and the peak is flat (measured on Spot: the 2-image tail
+    0.19% of the diagonal with this test at NCC > 0.7 and a drop of 0.2, 0.35% with NCC > 0.88 alone).
+    """
+    B = len(ref)
+    other = np.argmax(Vs, axis=1)  # the one view of Vs
+    d0 = centre - cams.C[ref]
+    t = np.linalg.norm(d0, axis=1)
+    d0 /= t[:, None]
+    dj = centre - cams.C[other]
+    dj /= np.linalg.norm(dj, axis=1, keepdims=True)
+    sin = np.sqrt(np.maximum(1 - np.einsum("bi,bi->b", d0, dj) ** 2, 1e-4))
+    step = cfg.two_view_sharp_px * t * (2.0**cfg.level) / cams.K[ref, 0, 0] / sin
+    which = np.zeros_like(Vs)
+    which[np.arange(B), other] = True
+    off = np.full(B, -1.0)
+    for sg in (-1.0, 1.0):
+        ncc, _ = ncc_matrix(views, cams, ref, centre + sg * step[:, None] * d0, normal, which, mu=cfg.patch_size, level=cfg.level,
+                            max_stretch=_stretch_cap(vis, cfg), stretch_px=cfg.stretch_px, stretch_filter=cfg.stretch_filter)
+        off = np.maximum(off, np.nan_to_num(ncc[np.arange(B), other], nan=-1.0))
+    need = np.full(B, cfg.two_view_sharp_drop)
+    if cfg.two_view_sharp_rel > 0:  # a near-perfect match may peak broadly (smooth texture): 1 - NCC rises by this factor
+        need = np.minimum(need, cfg.two_view_sharp_rel * (1 - best))
+    return best - off > need
+
+
 def refine(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[np.float64], normal: NDArray[np.float64],
            ref: NDArray[np.int64], cfg: DenseConfig, *, tau: float, two_view: bool, depth_test: bool, stats: Stats) -> Patches:
     """Test, optimise and accept candidate patches (Furukawa & Ponce 2010, Sec. 4.1-4.2), in batches.
 
     A candidate keeps the views of V(p) with NCC > ncc_before, is optimised over them, and is
     accepted when at least ``min_images`` views (reference included) have NCC > tau after
-    optimisation; with ``two_view`` also when one other view reaches ``two_view_ncc``.
+    optimisation; with ``two_view`` also when one other view has NCC > tau and > ``two_view_ncc`` and
+    that NCC peaks sharply along the reference ray (:func:`_sharp_along_depth`).
     """
     V = len(views)
     out = Patches.empty(V)
@@ -171,7 +212,8 @@ def refine(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[np.floa
         c, n, r = centre[a : a + cfg.batch], normal[a : a + cfg.batch], ref[a : a + cfg.batch]
         vis = visible(views, cams, grid, c, n, cfg, depth_test=depth_test)
         inref = vis[np.arange(len(r)), r]
-        ncc0, std = ncc_matrix(views, cams, r, c, n, vis, mu=cfg.patch_size, level=cfg.level)
+        ncc0, std = ncc_matrix(views, cams, r, c, n, vis, mu=cfg.patch_size, level=cfg.level,
+                             max_stretch=_stretch_cap(vis, cfg), stretch_px=cfg.stretch_px, stretch_filter=cfg.stretch_filter)
         S = vis & (np.nan_to_num(ncc0, nan=-1.0) > cfg.ncc_before)
         S[np.arange(len(r)), r] = False
         if cfg.max_optimise_views > 0 and S.sum(1).max(initial=0) > cfg.max_optimise_views:
@@ -187,19 +229,27 @@ def refine(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[np.floa
         t0 = time.perf_counter()
         c2, n2 = optimise(views, cams, r[idx], c[idx], n[idx], S[idx], mu=cfg.patch_size, level=cfg.level,
                           iterations=cfg.optimise_iterations, depth_step_px=cfg.depth_step_px, normal_step_deg=cfg.normal_step_deg,
-                          depth_only=cfg.depth_only_iterations, lm_iterations=cfg.lm_iterations)
+                          depth_only=cfg.depth_only_iterations, lm_iterations=cfg.lm_iterations,
+                          max_stretch=_stretch_cap(vis[idx], cfg), stretch_px=cfg.stretch_px, stretch_filter=cfg.stretch_filter)
         stats.optimise_seconds += time.perf_counter() - t0
         stats.optimised += len(idx)
         r2 = r[idx]
         vis2 = visible(views, cams, grid, c2, n2, cfg, depth_test=depth_test)
-        ncc1, _ = ncc_matrix(views, cams, r2, c2, n2, vis2, mu=cfg.patch_size, level=cfg.level)
+        ncc1, _ = ncc_matrix(views, cams, r2, c2, n2, vis2, mu=cfg.patch_size, level=cfg.level,
+                             max_stretch=_stretch_cap(vis2, cfg), stretch_px=cfg.stretch_px, stretch_filter=cfg.stretch_filter)
         v1 = np.nan_to_num(ncc1, nan=-1.0)
         Vs = vis2 & (v1 > tau)
         Vs[np.arange(len(r2)), r2] = False
         k = Vs.sum(1)
         ok = vis2[np.arange(len(r2)), r2] & (k + 1 >= cfg.min_images)
         if two_view:
-            ok |= vis2[np.arange(len(r2)), r2] & (k == 1) & ((v1 * Vs).max(1) > cfg.two_view_ncc)
+            best = (v1 * Vs).max(1)
+            two = np.nonzero(vis2[np.arange(len(r2)), r2] & (k == 1) & (best > cfg.two_view_ncc))[0]
+            if cfg.two_view_sharp_drop > 0 and len(two):
+                sharp = _sharp_along_depth(views, cams, r2[two], c2[two], n2[two], Vs[two], best[two], vis2[two], cfg)
+                stats.counts["two_view_not_sharp"] = stats.counts.get("two_view_not_sharp", 0) + int((~sharp).sum())
+                two = two[sharp]
+            ok[two] = True
         sc = mean_score(ncc1, Vs)
         Vs[np.arange(len(r2)), r2] = True
         good = np.nonzero(ok)[0]
@@ -282,7 +332,7 @@ def seed_candidates(views: list[View], cams: Cameras, rec_points: NDArray[np.flo
             sc = np.empty(len(X))
             for a in range(0, len(X), 20000):
                 ncc, _ = ncc_matrix(views, cams, ref[a : a + 20000], X[a : a + 20000], n0[a : a + 20000], which[a : a + 20000],
-                                    mu=cfg.patch_size, level=cfg.level)
+                                    mu=cfg.patch_size, level=cfg.level)  # square grids: ranking only (stretching here doubled seed matching on the temple)
                 sc[a : a + 20000] = np.nan_to_num(ncc[:, j], nan=-1.0)
             # Best candidate per feature of i.
             o = np.lexsort((-sc, ii_a))
@@ -325,9 +375,14 @@ def expand_candidates(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig) -
     """Candidates in the empty cells next to each patch's cell in every view of V*(p) (Sec. 4.1).
 
     The candidate's centre is where the ray through the empty cell's centre meets p's plane,
-    its normal is p's, its reference view the view of the cell.
+    its normal is p's. Its reference view is the view of the cell, unless that view sees the plane beyond
+    ``reference_max_angle_deg``: then the view of V*(p) that sees it most frontally (a grazing reference
+    lays the square grid where that view has the least detail; measured on Spot: completeness 80.3% ->
+    83.2% with the most frontal view always, but on templeSparseRing that costs 60% more candidates).
+    A cell receives candidates at most ``max_cell_trials`` times per round (a candidate that moves off the
+    cell during optimisation would otherwise be proposed in every wave: 400 waves on Spot).
     """
-    out_c, out_n, out_r = [], [], []
+    out_c, out_n, out_r, out_p = [], [], [], []
     cos_max = np.cos(np.radians(cfg.max_view_angle_deg))
     for j in range(len(grid.count)):
         sel = np.nonzero(P.vstar[:, j])[0]
@@ -352,6 +407,10 @@ def expand_candidates(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig) -
             continue
         _, first = np.unique(y_ * w + x_, return_index=True)
         p_, x_, y_ = p_[first], x_[first], y_[first]
+        if cfg.max_cell_trials > 0:
+            fresh = grid.tried[j][y_, x_] < cfg.max_cell_trials
+            p_, x_, y_ = p_[fresh], x_[fresh], y_[fresh]
+            grid.tried[j][y_, x_] += 1
         uv = np.stack([(x_ + 0.5) * grid.cs, (y_ + 0.5) * grid.cs, np.ones(len(x_))], axis=1)
         d = (uv @ cams.Kinv[j].T) @ cams.R[j]
         d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -362,9 +421,25 @@ def expand_candidates(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig) -
         out_c.append(cams.C[j] + s[ok2, None] * d[ok2])
         out_n.append(n[ok2])
         out_r.append(np.full(int(ok2.sum()), j, np.int64))
+        out_p.append(p_[ok2])
     if not out_c:
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
-    return np.concatenate(out_c), np.concatenate(out_n), np.concatenate(out_r)
+    c, n, r = np.concatenate(out_c), np.concatenate(out_n), np.concatenate(out_r)
+    if cfg.reference_max_angle_deg < 90:
+        # A candidate whose cell's view sees its plane beyond reference_max_angle_deg takes, of the parent's V*(p)
+        # (views known to see this part of the surface), the view that sees the plane most frontally.
+        parent = np.concatenate(out_p)
+        score = np.full((len(c), len(grid.count)), -np.inf)
+        for j in range(len(grid.count)):
+            to_cam = cams.C[j] - c
+            cosang = np.einsum("bi,bi->b", n, to_cam) / np.linalg.norm(to_cam, axis=1)
+            _, _, _, inside = grid.cells(cams, j, c)
+            score[:, j] = np.where(inside & P.vstar[parent, j], cosang, -np.inf)
+        own = np.arange(len(c)), r
+        score[own] = np.maximum(score[own], -1.0)  # the cell's view always qualifies
+        grazing = score[own] < np.cos(np.radians(cfg.reference_max_angle_deg))
+        r = np.where(grazing, np.argmax(score, axis=1), r).astype(np.int64)
+    return c, n, r
 
 
 def filter_patches(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, *, two_view: bool) -> tuple[Patches, dict[str, int]]:
@@ -445,6 +520,9 @@ def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray
     grid = Grid(views, cfg)
     V = len(views)
     two_view = cfg.two_view if cfg.two_view is not None else V <= 4
+    if two_view:
+        # Stretched grids (2-image patches) make grazing views useful; with >= 3 images they only cost time.
+        cfg = dataclasses.replace(cfg, max_view_angle_deg=max(cfg.max_view_angle_deg, cfg.two_view_max_view_angle_deg))
     t0 = time.perf_counter()
     c, n, r = seed_candidates(views, cams, points, cfg, grid)
     stats.counts["seed_feature_candidates"] = len(r)
@@ -465,6 +543,8 @@ def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray
         tau = cfg.ncc_after - cfg.ncc_relax_per_round * rnd
         frontier = P
         waves, added = 0, 0
+        for t in grid.tried:
+            t[:] = 0  # each round may try every cell again (its NCC threshold is lower)
         opt0 = stats.optimised
         while len(frontier) and waves < cfg.max_waves and len(P) < cfg.max_patches:
             c, n, r = expand_candidates(cams, grid, frontier, cfg)
