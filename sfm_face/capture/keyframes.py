@@ -137,7 +137,7 @@ def candidate_instants(
     return inst, idx, res
 
 
-def interpolate_frame(a: NDArray[np.uint8], b: NDArray[np.uint8], alpha: float) -> NDArray[np.uint8]:
+def interpolate_frame(a: NDArray[np.uint8], b: NDArray[np.uint8], alpha: float, *, flow_max_size: int = 960) -> NDArray[np.uint8]:
     """The image between frames ``a`` (alpha 0) and ``b`` (alpha 1), by optical flow.
 
     DIS optical flow (Kroeger et al. 2016) both ways, intermediate flows as in Super SloMo
@@ -149,6 +149,7 @@ def interpolate_frame(a: NDArray[np.uint8], b: NDArray[np.uint8], alpha: float) 
         a: (H, W, 3) or (H, W) uint8 frame at alpha 0.
         b: Same shape, at alpha 1.
         alpha: Fraction of the interval, in [0, 1].
+        flow_max_size: Longest side of the images the flow is computed on.
 
     Returns:
         The synthesized frame, like ``a``.
@@ -157,12 +158,20 @@ def interpolate_frame(a: NDArray[np.uint8], b: NDArray[np.uint8], alpha: float) 
         return a
     ga = a if a.ndim == 2 else cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
     gb = b if b.ndim == 2 else cv2.cvtColor(b, cv2.COLOR_BGR2GRAY)
+    h, w = ga.shape
+    # The flow is smooth: computed on at most `flow_max_size` px and upsampled (1080p: 4x faster).
+    scale = min(1.0, flow_max_size / max(h, w))
+    if scale < 1.0:
+        size = (max(1, round(w * scale)), max(1, round(h * scale)))
+        ga, gb = cv2.resize(ga, size, interpolation=cv2.INTER_AREA), cv2.resize(gb, size, interpolation=cv2.INTER_AREA)
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     f01 = dis.calc(ga, gb, None)
     f10 = dis.calc(gb, ga, None)
+    if scale < 1.0:
+        f01 = cv2.resize(f01, (w, h), interpolation=cv2.INTER_LINEAR) / scale
+        f10 = cv2.resize(f10, (w, h), interpolation=cv2.INTER_LINEAR) / scale
     ft0 = -(1.0 - alpha) * alpha * f01 + alpha * alpha * f10
     ft1 = (1.0 - alpha) ** 2 * f01 - alpha * (1.0 - alpha) * f10
-    h, w = ga.shape
     gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     wa = cv2.remap(a, gx + ft0[..., 0], gy + ft0[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     wb = cv2.remap(b, gx + ft1[..., 0], gy + ft1[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)

@@ -218,7 +218,8 @@ def run(workspace: Workspace, config: MapperConfig, *, overwrite: bool = False, 
                     models = retry
         if not models:
             raise ReconstructionError(f"mapping failed: {explain_failure(workspace, config)}")
-        rig_figs = apply_rig(workspace.database_path, models[0], config) if config.rig else None
+        rig_log = workspace.logs_dir / "pycolmap_rig.log"
+        rig_figs = apply_rig(workspace.database_path, models[0], config, log_path=rig_log) if config.rig else None
         for k, rec in enumerate(models):
             out = tmp / str(k)
             out.mkdir()

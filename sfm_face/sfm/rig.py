@@ -20,8 +20,12 @@ the same. :func:`rig_figures` measures the largest rotation between frame poses 
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
+import sys
 from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -149,13 +153,36 @@ def share_focal_lengths(rec: pycolmap.Reconstruction) -> dict[str, float]:
     return out
 
 
-def apply_rig(database_path: Path, rec: pycolmap.Reconstruction, config: MapperConfig) -> dict[str, Any]:
+@contextlib.contextmanager
+def _stderr_to(path: Path | None) -> Iterator[None]:
+    """Send file descriptor 2 to ``path`` (appended) for the block: pycolmap's bundle adjustment
+    logs to stderr whatever glog's flags say; its lines belong in WS/logs, not on the console."""
+    if path is None:
+        yield
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(path, "ab") as f:
+            os.dup2(f.fileno(), 2)
+            yield
+    finally:
+        sys.stderr.flush()
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def apply_rig(
+    database_path: Path, rec: pycolmap.Reconstruction, config: MapperConfig, *, log_path: Path | None = None
+) -> dict[str, Any]:
     """Turn a model of rig-layout images into a rig model (in place) and bundle-adjust it.
 
     Args:
         database_path: The COLMAP database (its rigs and frames are rewritten to match).
         rec: The model from incremental mapping; modified in place.
         config: Mapping options (``ba_refine_*``, ``rig_min_motion_deg``).
+        log_path: File that receives pycolmap's log of the adjustment (None: stderr).
 
     Returns:
         :func:`rig_figures` of the adjusted model, with ``warning`` when the subject did not move.
@@ -182,7 +209,8 @@ def apply_rig(database_path: Path, rec: pycolmap.Reconstruction, config: MapperC
     opts.refine_sensor_from_rig = True
     opts.refine_rig_from_world = True
     opts.print_summary = False
-    pycolmap.bundle_adjustment(rec, opts)
+    with _stderr_to(log_path):
+        pycolmap.bundle_adjustment(rec, opts)
     figs = rig_figures(rec)
     figs["shared_focal_px"] = shared
     if figs["subject_motion_deg"] < config.rig_min_motion_deg:
