@@ -166,6 +166,7 @@ def run_cmd(
     mode: Annotated[str, typer.Option(help="Videos: auto (rig when the phones stood still), static (the phones at one instant), rig (every instant as one pose of the phone rig around the moving subject; docs/rig.md), all.")] = "auto",
     mask_mode: Annotated[str, typer.Option(help="Videos: subject masks: auto (motion in rig mode, none in static mode), none, motion, file.")] = "auto",
     mask_folder: Annotated[Path | None, typer.Option(help="--mask-mode file: folder holding phoneK/frame_NNNN.png.png.")] = None,
+    rig_instants: Annotated[int | None, typer.Option(help="Rig mode: at most this many keyframe instants, evenly spread, are reconstructed (default 12; 0: all).")] = None,
 ) -> None:
     """The whole pipeline: videos (sync, keyframes) or photos -> sparse -> dense -> mesh -> textured mesh."""
     from sfm_face import pipeline
@@ -197,6 +198,7 @@ def run_cmd(
             mesh=_override(base.mesh, octree_depth=octree_depth),
             video_mode=vmode,
             masks=mcfg,
+            rig_max_instants=base.rig_max_instants if rig_instants is None else rig_instants,
         )
 
     cfg = _guard(build)

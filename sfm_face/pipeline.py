@@ -78,6 +78,8 @@ class PipelineConfig:
     texture: TextureConfig = field(default_factory=TextureConfig)  # texture atlas
     until: Stage = Stage.TEXTURE  # last stage to run
     video_mode: VideoMode = VideoMode.AUTO  # videos: which keyframes the sparse stage uses, and how
+    rig_max_instants: int = 12  # rig mode: at most this many keyframe instants, evenly spread, are reconstructed
+    # (8-10 hold the rig as well as more, and the dense stage's time grows with the images; docs/rig.md); 0 = all
 
 
 def classify_inputs(inputs: list[Path]) -> tuple[str, list[Path]]:
@@ -198,6 +200,18 @@ RIG_MASK_MARGIN_PX = 0
 AUTO_SUSPECT_SHARE = 0.1
 
 
+def rig_instant_images(workspace: Workspace, max_instants: int) -> list[str] | None:
+    """Images of at most ``max_instants`` keyframe instants spread evenly in time; None: all of them."""
+    data = workspace.read_json(workspace.root / "keyframes.json") or {}
+    kfs = sorted(data.get("keyframes", []), key=lambda k: float(k.get("instant_s", 0.0)))
+    if max_instants <= 0 or len(kfs) <= max_instants:
+        return None
+    idx = np.unique(np.round(np.linspace(0, len(kfs) - 1, max_instants)).astype(int))
+    names = [f"{phone}/{kfs[i]['name']}" for i in idx for phone in sorted(kfs[i]["phones"])]
+    logger.info("rig mode: %d of %d keyframe instants, evenly spread", len(idx), len(kfs))
+    return names
+
+
 def run_after_sparse(workspace: Workspace, config: PipelineConfig, *, overwrite: bool = False, progress: Progress | None = None) -> dict[str, Path]:
     """Dense, mesh and texture on a workspace whose sparse model exists (as far as ``until``)."""
     from sfm_face import dense
@@ -243,10 +257,15 @@ def run(
         sparse_cfg = config.sparse
         if mode is VideoMode.STATIC:
             workspace.write_image_list(best_instant_images(workspace))
+        elif mode is VideoMode.RIG:
+            picked = rig_instant_images(workspace, config.rig_max_instants)
+            if picked is None:
+                workspace.clear_image_list()
+            else:
+                workspace.write_image_list(picked)
+            sparse_cfg = dataclasses.replace(sparse_cfg, mapper=dataclasses.replace(sparse_cfg.mapper, rig=True))
         else:
             workspace.clear_image_list()
-            if mode is VideoMode.RIG:
-                sparse_cfg = dataclasses.replace(sparse_cfg, mapper=dataclasses.replace(sparse_cfg.mapper, rig=True))
         workspace.update_report("pipeline", {"mode": str(mode), "why": why, "mask_mode": str(masks_cfg.mode)})
         logger.info("videos: mode %s (%s), masks %s", mode, why, masks_cfg.mode)
         out["sparse"] = sparse.run(images, workspace, sparse_cfg, overwrite=overwrite, progress=progress)
