@@ -168,15 +168,9 @@ def choose_mode(workspace: Workspace, config: PipelineConfig, *, progress: Progr
 
 
 def mask_coverages(workspace: Workspace) -> list[float]:
-    """Share of each mask in ``WS/masks`` that is subject (> 0)."""
-    import cv2
-
-    out = []
-    for p in sorted(workspace.masks_dir.rglob("*.png")) if workspace.masks_dir.is_dir() else []:
-        m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-        if m is not None:
-            out.append(float(np.count_nonzero(m)) / m.size)
-    return out
+    """Share of the frame each mask of the last `masks` run covers (from report.json)."""
+    phones = workspace.read_report().get("stages", {}).get("masks", {}).get("phones", {})
+    return [float(c) for p in phones.values() for c in p.get("coverage", [])]
 
 
 #: A motion mask covering less than this share of the frame is empty: nothing moved there.

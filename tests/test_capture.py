@@ -25,13 +25,12 @@ from sfm_face.workspace import Workspace
 from tests.conftest import shared_dataset
 
 
-@pytest.fixture(scope="session")
-def synthetic_videos(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def _head_videos(root: Path, **overrides: object) -> Path:
+    """3 phones, 320x180, 2 s at 30 fps VFR, offsets up to 0.5 s, of the procedural head."""
     from sfm_face.synthetic.camera import PhoneRigConfig
     from sfm_face.synthetic.sample import make_sample_head
     from sfm_face.synthetic.video import VideoConfig, render_videos
 
-    root = tmp_path_factory.mktemp("capture_synth")
     mesh = make_sample_head(root / "head")
     cfg = VideoConfig(
         rig=PhoneRigConfig(num_phones=3, width=320, height=180),
@@ -39,31 +38,20 @@ def synthetic_videos(tmp_path_factory: pytest.TempPathFactory) -> Path:
         fps=30.0,
         max_offset_s=0.5,
         variable_frame_rate=True,
-        seed=1,
+        **overrides,  # type: ignore[arg-type]
     )
     return render_videos(mesh, root / "render", cfg)
+
+
+@pytest.fixture(scope="session")
+def synthetic_videos(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _head_videos(tmp_path_factory.mktemp("capture_synth"), seed=1)
 
 
 @pytest.fixture(scope="session")
 def flash_videos(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Like `synthetic_videos` but without audio and with a light switched on and off."""
-    from sfm_face.synthetic.camera import PhoneRigConfig
-    from sfm_face.synthetic.sample import make_sample_head
-    from sfm_face.synthetic.video import VideoConfig, render_videos
-
-    root = tmp_path_factory.mktemp("capture_flash")
-    mesh = make_sample_head(root / "head")
-    cfg = VideoConfig(
-        rig=PhoneRigConfig(num_phones=3, width=320, height=180),
-        duration_s=2.0,
-        fps=30.0,
-        max_offset_s=0.5,
-        variable_frame_rate=True,
-        audio=False,
-        flash=True,
-        seed=4,
-    )
-    return render_videos(mesh, root / "render", cfg)
+    return _head_videos(tmp_path_factory.mktemp("capture_flash"), audio=False, flash=True, seed=4)
 
 
 def _gt_offsets(render: Path) -> dict[str, float]:

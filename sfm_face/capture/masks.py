@@ -335,6 +335,7 @@ def run(workspace: Workspace, config: MaskConfig | None = None, *, overwrite: bo
                     raise InputError(f"{dst}: cannot write the mask; check the disk")
             figures["phones"][nm] = {
                 "mean_coverage": float(np.mean(cover)) if cover else 0.0,
+                "coverage": cover,
                 "seconds": time.perf_counter() - ts,
             }
             task.advance()

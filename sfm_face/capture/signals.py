@@ -312,13 +312,14 @@ def light_events(
     thr = max(min_step, noise_factor * spread)
     a = np.abs(s)
     e = exposure_frames * float(np.median(np.diff(t)))  # the shutter does not follow VFR jitter
+    saturated = 0.98 * float(x.max())
     events: list[LightEvent] = []
     for k in range(1, n - 1):
         if a[k] < thr or a[k] < a[k - 1] or a[k] <= a[k + 1]:
             continue
         before, cur, after = x[k - 1], x[k], x[k + 1]
         d = after - before
-        ok = (np.maximum(before, after) < 0.98 * x.max()) & (np.sign(d) == np.sign(s[k]))
+        ok = (np.maximum(before, after) < saturated) & (np.sign(d) == np.sign(s[k]))
         ok &= np.abs(lx[k + 1] - lx[k - 1]) > 0.5 * a[k]
         if ok.sum() < 4:
             continue

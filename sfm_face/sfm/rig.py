@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
 import sys
 from collections import defaultdict
 from collections.abc import Iterator
@@ -34,6 +35,7 @@ import pycolmap
 
 from sfm_face.config import MapperConfig
 from sfm_face.errors import ConfigError
+from sfm_face.evaluate.poses import rotation_angle_deg
 
 logger = logging.getLogger(__name__)
 
@@ -57,13 +59,11 @@ def rig_sensors(names: list[str]) -> list[str]:
 
 
 def _natural(s: str) -> tuple[Any, ...]:
-    import re
-
     return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s))
 
 
 def _rotation_deg(r: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+    return float(rotation_angle_deg(r))
 
 
 def rig_figures(rec: pycolmap.Reconstruction) -> dict[str, Any]:
