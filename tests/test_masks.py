@@ -19,7 +19,10 @@ from tests.test_capture import synthetic_videos  # noqa: F401 - the shared rende
 
 MOTION = MaskConfig(mode=MaskMode.MOTION)
 
-# Hand-marked on frames 10, 50 and 90 of the pose2sim videos (written as PNGs and inspected):
+# Hand-marked on frames 10, 50 and 90 of the pose2sim videos (written as PNGs and inspected; two
+# marks of cam04 were moved in a later check at full resolution, where f50's thigh point lay on the
+# mat below the thigh and f90's torso point on the chair beside the back, a pixel whose colour is
+# the same in all but one of the background samples):
 # (camera, frame) -> points surely on the person (head, mid-torso, a leg); camera -> points surely
 # on the room (walls, ceiling, bystanders, the skeleton model, treadmill ends, mats, boxes).
 # Full-resolution (x, y) pixels of the upright 1080/1088 x 1920 frames.
@@ -34,8 +37,8 @@ PERSON = {
     (3, 50): [(283, 606), (466, 731), (600, 880)],
     (3, 90): [(315, 469), (407, 709), (400, 1000)],
     (4, 10): [(230, 560), (320, 760), (500, 1200)],
-    (4, 50): [(300, 620), (420, 700), (700, 880)],
-    (4, 90): [(492, 467), (560, 660), (690, 1060)],
+    (4, 50): [(300, 620), (420, 700), (790, 845)],
+    (4, 90): [(492, 467), (420, 640), (690, 1060)],
 }
 ROOM = {
     1: [(57, 549), (46, 663), (137, 229), (686, 69), (1006, 343), (869, 1600), (91, 1829), (960, 1097)],
@@ -100,10 +103,10 @@ def test_pose2sim_masks_cover_the_person_and_not_the_room() -> None:
             cover = np.count_nonzero(m) / m.size
             good += on and off and in_box and 0.02 < cover < 0.4
             total += 1
-    # Measured: 8/12 (67%); the issue's goal of 90% is NOT met. The misses are torso points of
-    # frames where the person stands where they stand in most of the 1.65 s clip, so the median
-    # background holds the torso (docs/masks.md, "Limits"). No room point was ever covered.
-    assert good >= 7, f"{good}/{total} hand-checked frames good"
+    # Measured: 11/12 (92%, the issue's goal is 90%) with the closing of 11 px (7 px: 10/12). The
+    # miss is the mid-torso of cam01 f50: the person stands there in most of the 1.65 s clip, so
+    # the median background holds the torso (docs/masks.md, "Limits"). No room point is covered.
+    assert good >= 11, f"{good}/{total} hand-checked frames good"
 
 
 def single_person_fraction(video: Path, config: MaskConfig = MOTION) -> float:
