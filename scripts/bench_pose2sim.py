@@ -35,7 +35,7 @@ import pycolmap
 from sfm_face import sparse
 from sfm_face.capture.decode import iter_frames
 from sfm_face.capture.masks import background_model, subject_mask
-from sfm_face.config import MapperConfig, SparseConfig
+from sfm_face.config import FeatureConfig, MapperConfig, SparseConfig
 from sfm_face.evaluate.poses import CameraPose, poses_from_reconstruction, umeyama
 from sfm_face.sfm import mapping
 from sfm_face.stereo.calibration import calibrate_cameras, write_intrinsics_json
@@ -44,6 +44,8 @@ from sfm_face.workspace import Workspace
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data" / "pose2sim_demo_singleperson"
 CAMS = ("cam01", "cam02", "cam03", "cam04")
+#: ASIFT on at most 1152 px (tilt 5): the front pair's 49 degrees of viewpoint (docs/rig.md).
+ASIFT = FeatureConfig(affine_max_tilt=5, max_image_size=1152)
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:
@@ -168,13 +170,13 @@ def run_pycolmap_default(images: Path, ws: Path) -> pycolmap.Reconstruction | No
     return max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
 
 
-def run_ours(images: Path, ws: Path, mapper: MapperConfig, masks: Path | None) -> pycolmap.Reconstruction | None:
+def run_ours(images: Path, ws: Path, mapper: MapperConfig, masks: Path | None, features: FeatureConfig | None = None) -> pycolmap.Reconstruction | None:
     """Our sparse stage; None when no model is made."""
     if ws.exists():
         shutil.rmtree(ws)
     workspace = Workspace(ws)
     try:
-        model = sparse.run(images, workspace, SparseConfig(mapper=mapper), masks_folder=masks)
+        model = sparse.run(images, workspace, SparseConfig(features=features or FeatureConfig(), mapper=mapper), masks_folder=masks)
     except Exception as exc:  # noqa: BLE001 - a benchmark row, not a pipeline
         logging.warning("%s: %s", ws.name, exc)
         return None
@@ -220,6 +222,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_pose2sim"))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--skip-default", action="store_true", help="skip pycolmap's default pipeline")
+    ap.add_argument("--only", default="", help="run only the variants whose label contains this text (e.g. ASIFT)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     out = args.out
@@ -238,17 +241,21 @@ def main() -> None:
             t0 = time.perf_counter()
             rec = run_pycolmap_default(out / images, out / f"ws_default_{images}")
             rows.append((f"pycolmap default, {images}", evaluate(rec, gt), time.perf_counter() - t0))
-        variants: list[tuple[str, MapperConfig, Path | None]] = [
-            ("ours, board intrinsics", base, None),
-            ("ours, no intrinsics", MapperConfig(num_threads=args.threads), None),
-            ("ours, Qualisys intrinsics", dataclasses.replace(base, intrinsics=str(qual)), None),
+        variants: list[tuple[str, MapperConfig, Path | None, FeatureConfig | None]] = [
+            ("ours, board intrinsics", base, None, None),
+            ("ours, no intrinsics", MapperConfig(num_threads=args.threads), None, None),
+            ("ours, Qualisys intrinsics", dataclasses.replace(base, intrinsics=str(qual)), None, None),
+            ("ours, board intrinsics, ASIFT", base, None, ASIFT),
         ]
         if images == "first":
-            variants.append(("ours, board intrinsics, person masked", base, out / "masks_first"))
-        for label, cfg, masks in variants:
+            variants.append(("ours, board intrinsics, person masked", base, out / "masks_first", None))
+            variants.append(("ours, board intrinsics, person masked, ASIFT", base, out / "masks_first", ASIFT))
+        for label, cfg, masks, feats in variants:
+            if args.only and args.only not in label:
+                continue
             t0 = time.perf_counter()
             ws = out / f"ws_{images}_{label.split(', ', 1)[1].replace(' ', '_').replace(',', '')}"
-            rec = run_ours(out / images, ws, cfg, masks)
+            rec = run_ours(out / images, ws, cfg, masks, feats)
             rows.append((f"{label}, {images}", evaluate(rec, gt), time.perf_counter() - t0))
             if rec is not None and cfg.intrinsics:
                 drift = {Path(i.name).stem: float(i.camera.params[0]) for i in rec.images.values() if i.has_pose}

@@ -122,6 +122,7 @@ def sparse(
     max_image_size: Annotated[int | None, typer.Option(help="Longest image side used for detection (larger images are downscaled, keypoints scaled back); 0 = full size. Default 2000.")] = None,
     max_sift: Annotated[int | None, typer.Option(help="SIFT keypoints per image (default 8000).")] = None,
     max_orb: Annotated[int | None, typer.Option(help="ORB keypoints per image (default 3000; 0 disables ORB).")] = None,
+    affine_tilt: Annotated[int | None, typer.Option(help="ASIFT: SIFT also on affine-warped views up to this tilt (3-5), for cameras far apart; slower. Default 0 (off).")] = None,
     pair_mode: Annotated[PairMode | None, typer.Option(help="Pairs to match: auto (exhaustive up to 80 images, else retrieval), exhaustive, sequential, retrieval.")] = None,
     camera_mode: Annotated[CameraMode | None, typer.Option(help="Shared intrinsics: auto (one camera per phone model and size), single, per-image.")] = None,
     camera_params: Annotated[str | None, typer.Option(help="Force intrinsics in COLMAP order of the camera model, e.g. 'f,cx,cy,k' for SIMPLE_RADIAL.")] = None,
@@ -139,7 +140,8 @@ def sparse(
         data = _load_config_file(config_file)
         base = config_from_dict(SparseConfig, data, where=str(config_file or "config")) if data else SparseConfig()
         return SparseConfig(
-            features=_override(base.features, max_image_size=max_image_size, max_sift_features=max_sift, max_orb_features=max_orb, orb=(None if max_orb is None else max_orb > 0)),
+            features=_override(base.features, max_image_size=max_image_size, max_sift_features=max_sift, max_orb_features=max_orb, orb=(None if max_orb is None else max_orb > 0),
+                                affine_max_tilt=affine_tilt),
             matching=_override(base.matching, pair_mode=pair_mode, num_threads=threads),
             verify=base.verify,
             mapper=_override(base.mapper, camera_mode=camera_mode, camera_params=camera_params, init_min_num_inliers=init_min_inliers, init_min_tri_angle=init_min_tri_angle,

@@ -63,6 +63,10 @@ class MatchConfig:
     pair_mode: PairMode = PairMode.AUTO  # pair selection strategy
     max_exhaustive_images: int = 30  # AUTO switches from exhaustive to retrieval above this many images
     sequential_window: int = 5  # neighbours in file order matched by SEQUENTIAL / RETRIEVAL
+    affine_max_tilt: int = 0  # ASIFT (Morel & Yu 2009, cv2.AffineFeature): SIFT also on views of the image warped to this
+    # tilt; 0 = off. For cameras far apart (pose2sim's front pair, 49 deg apart: 75 true matches at tilt 5 instead of 28; docs/rig.md)
+    affine_max_features: int = 40000  # ASIFT keypoints kept per image (strongest first); each tilt adds views, ~6 s per 1 Mpx image at tilt 5
+    affine_merge_px: float = 2.0  # ASIFT keypoints within one cell of this many px are one (the strongest kept): repeats of one corner would vote as many inliers
     retrieval_top_k: int = 15  # most similar images per image added by RETRIEVAL
     ratio: float = 0.85  # Lowe's ratio test (Lowe 2004: 0.8); AC-RANSAC absorbs the extra outliers, weak wide-baseline pairs gain (templeSparseRing 13 -> 16 registered)
     mutual: bool = True  # keep only matches that are nearest neighbours in both directions
@@ -95,6 +99,9 @@ class MapperConfig:
 
     COLMAP's defaults (init_min_num_inliers 100, init_min_tri_angle 16, ignore_two_view_tracks)
     assume many images; for 3-16 photos they leave images unregistered. Our defaults were chosen
+    essential_iterations: int = 16384  # AC-RANSAC iterations of the essential matrix (known intrinsics, mapper.intrinsics), up to
+    # essential_max_pairs pairs; pose2sim front pair over 3 seeds: 0.8-1.1 deg at 16384, 1.0-5.1 deg at 4096; ~4 s on a pair with no model
+    essential_max_pairs: int = 28  # above this many pairs (8 images) E gets max_iterations like F: the cost grows with the pairs
     by measurement with `scripts/bench_sparse.py` (see docs/sparse.md).
     """
 

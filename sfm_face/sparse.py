@@ -96,5 +96,5 @@ def run(
     progress = progress or Progress()
     stage_images(images_folder, workspace, masks_folder=masks_folder)
     extract.run(workspace, config.features, overwrite=overwrite, progress=progress)
-    match.run(workspace, config.matching, config.verify, features=config.features, overwrite=overwrite, progress=progress)
+    match.run(workspace, config.matching, config.verify, features=config.features, intrinsics=config.mapper.intrinsics, overwrite=overwrite, progress=progress)
     return mapping.run(workspace, config.mapper, overwrite=overwrite, progress=progress)

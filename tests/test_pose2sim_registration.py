@@ -1,11 +1,12 @@
 """Pose2Sim demo (4 phones far apart around a room): our sparse stage with checkerboard intrinsics.
 
 Measured with scripts/bench_pose2sim.py (docs/rig.md, "Real videos: pose2sim registration"):
-on the first frames with the person masked out, only the front pair cam01+cam02 registers,
-with the calibrated focal lengths kept, and a relative rotation 14.7 deg off the Qualisys one
-(baseline direction 24.8 deg off): the views share too few true matches (15 of 185 putative).
-pycolmap's default pipeline registers none. This test checks that the calibrated intrinsics are applied (FULL_OPENCV, COLMAP pixel
-centres) and kept through mapping; the wrong front-pair geometry is recorded, not asserted.
+pycolmap's default pipeline registers none of the four first frames. With the board intrinsics,
+ASIFT features (``FeatureConfig.affine_max_tilt``) and essential-matrix verification, the front
+pair cam01+cam02 (49 degrees apart) registers on each camera's median frame (the person removed)
+with a relative rotation 0.70 deg and a baseline direction 0.27 deg off the Qualisys calibration;
+plain SIFT gave 14.7 deg (15 true matches of 185). The back cameras share no view with any other
+camera: of each other pair's putative matches at most 9 agree with the Qualisys geometry.
 """
 
 from __future__ import annotations
@@ -19,9 +20,8 @@ import pycolmap
 
 from sfm_face import sparse
 from sfm_face.capture.decode import iter_frames
-from sfm_face.capture.masks import background_model, subject_mask
-from sfm_face.config import MapperConfig, SparseConfig
-from sfm_face.evaluate.poses import poses_from_reconstruction
+from sfm_face.config import FeatureConfig, MapperConfig, SparseConfig
+from sfm_face.evaluate.poses import CameraPose, poses_from_reconstruction, umeyama
 from sfm_face.stereo.calibration import calibrate_cameras, write_intrinsics_json
 from sfm_face.workspace import Workspace
 from tests.conftest import shared_dataset
@@ -29,18 +29,19 @@ from tests.conftest import shared_dataset
 CAMS = ("cam01", "cam02", "cam03", "cam04")
 
 
-def test_calibrated_intrinsics_are_applied_and_kept(tmp_path: Path) -> None:
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+
+
+def test_front_pair_registers_with_the_qualisys_geometry(tmp_path: Path) -> None:
     data = shared_dataset("pose2sim_demo_singleperson")
-    images, masks = tmp_path / "images", tmp_path / "masks"
+    images = tmp_path / "images"
     images.mkdir()
-    masks.mkdir()
     sizes = {}
     for cam in CAMS:
-        frames = [f.image for k, f in enumerate(iter_frames(data / "videos" / f"{cam}.mp4")) if k % 4 == 0]
-        person = subject_mask(frames[0], background_model(frames))
-        cv2.imwrite(str(images / f"{cam}.png"), frames[0])
-        cv2.imwrite(str(masks / f"{cam}.png.png"), 255 - cv2.dilate(person, np.ones((31, 31), np.uint8)))
-        sizes[cam] = (frames[0].shape[1], frames[0].shape[0])
+        frames = np.stack([f.image for k, f in enumerate(iter_frames(data / "videos" / f"{cam}.mp4")) if k % 4 == 0])
+        cv2.imwrite(str(images / f"{cam}.png"), np.median(frames, axis=0).astype(np.uint8))  # the static room
+        sizes[cam] = (frames.shape[2], frames.shape[1])
     photos = sorted((data / "calibration" / "intrinsics").glob("int_cam0?_img/*.jpg"))
     raw = write_intrinsics_json(calibrate_cameras(photos, board=(4, 7), square=0.06), tmp_path / "raw.json", board=(4, 7), square=0.06)
     calib = json.loads(raw.read_text())
@@ -56,8 +57,11 @@ def test_calibrated_intrinsics_are_applied_and_kept(tmp_path: Path) -> None:
     intr.write_text(json.dumps(calib))
 
     ws = Workspace(tmp_path / "ws")
-    mapper = MapperConfig(intrinsics=str(intr), num_threads=2)  # intrinsics from a file are held fixed
-    model = sparse.run(images, ws, SparseConfig(mapper=mapper), masks_folder=masks)
+    cfg = SparseConfig(
+        features=FeatureConfig(affine_max_tilt=5, max_image_size=1152),  # ASIFT for 49 degrees of viewpoint
+        mapper=MapperConfig(intrinsics=str(intr), num_threads=2),  # intrinsics from a file are held fixed
+    )
+    model = sparse.run(images, ws, cfg)
     rec = pycolmap.Reconstruction(str(model))
     est = {Path(n).stem: p for n, p in poses_from_reconstruction(rec).items()}
     assert {"cam01", "cam02"} <= set(est), f"registered {sorted(est)}"
@@ -67,5 +71,20 @@ def test_calibrated_intrinsics_are_applied_and_kept(tmp_path: Path) -> None:
         assert img.camera.model.name == "FULL_OPENCV"
         assert abs(img.camera.params[0] / cal["K"][0][0] - 1) < 1e-3  # the calibrated focal length is kept
         assert abs(img.camera.params[2] - (cal["K"][0][2] + 0.5)) < 1e-6  # COLMAP pixel centres (+0.5)
-    # Not asserted: the front pair's geometry is wrong (relative rotation 14.7 deg off Qualisys,
-    # too few true matches across 49 degrees of viewpoint); docs/rig.md records it.
+
+    qual = json.loads((data / "calibration" / "cameras_opencv_derived.json").read_text())
+    gt = {k: CameraPose(R=np.array(v["R_world_to_cam"]), t=np.array(v["t_world_to_cam_m"]), K=np.array(v["K"])) for k, v in qual.items()}
+    a, b = est["cam01"], est["cam02"]
+    rel_err = _angle_deg((b.R @ a.R.T) @ (gt["cam02"].R @ gt["cam01"].R.T).T)
+    d_est = a.R @ (b.center - a.center)
+    d_gt = gt["cam01"].R @ (gt["cam02"].center - gt["cam01"].center)
+    dir_err = float(np.degrees(np.arccos(np.clip(d_est @ d_gt / np.linalg.norm(d_est) / np.linalg.norm(d_gt), -1, 1))))
+    # Measured: 0.70 deg and 0.27 deg (plain SIFT: 14.7 and 24.8).
+    assert rel_err < 2.0 and dir_err < 2.0, (rel_err, dir_err)
+    if len(est) >= 3:  # a back camera registered: it must then be right too
+        names = sorted(est)
+        src = np.array([est[n].center for n in names])
+        dst = np.array([gt[n].center for n in names])
+        s, R, t = umeyama(src, dst)
+        err = np.linalg.norm((s * (R @ src.T)).T + t - dst, axis=1)
+        assert err.max() < 0.1 * np.linalg.norm(dst[:, None] - dst[None], axis=2).max(), dict(zip(names, err, strict=True))

@@ -96,6 +96,23 @@ def _refine_corners(gray: np.ndarray, kps: list[cv2.KeyPoint], max_shift: float 
     return out
 
 
+def _distinct_strongest(kps: list[cv2.KeyPoint] | tuple[cv2.KeyPoint, ...], merge_px: float, limit: int) -> np.ndarray:
+    """Indices of the strongest keypoint per ``merge_px`` cell, strongest first, at most ``limit``.
+
+    ASIFT finds one corner again in several warped views, each time with a slightly different
+    descriptor: left in, one wrong match becomes a cluster of agreeing wrong matches, and the a
+    contrario test (which counts independent inliers) accepts wrong geometries (pose2sim: 58-128
+    "inliers" between cameras that share no view).
+    """
+    pts = np.array([k.pt for k in kps], np.float64).reshape(-1, 2)
+    order = np.argsort(-np.array([k.response for k in kps], np.float64), kind="stable")
+    if merge_px > 0:
+        cells = np.floor(pts[order] / merge_px).astype(np.int64)
+        _, first = np.unique(cells, axis=0, return_index=True)
+        order = order[np.sort(first)]
+    return order[:limit]
+
+
 def detect(gray: np.ndarray, config: FeatureConfig, mask: np.ndarray | None = None) -> ImageFeatures:
     """Detect SIFT and ORB features on a grayscale image.
 
@@ -123,7 +140,15 @@ def detect(gray: np.ndarray, config: FeatureConfig, mask: np.ndarray | None = No
     sift_desc = np.zeros((0, 128), np.uint8)
     if config.sift and config.max_sift_features > 0:
         sift = cv2.SIFT_create(nfeatures=config.max_sift_features, contrastThreshold=config.sift_contrast_threshold)
-        kp, desc = sift.detectAndCompute(work, work_mask)
+        if config.affine_max_tilt > 0:
+            # ASIFT: the same detector on affine-warped copies (tilts up to affine_max_tilt, several
+            # rotations each); keypoints come back in the image's own pixels.
+            kp, desc = cv2.AffineFeature_create(sift, maxTilt=config.affine_max_tilt).detectAndCompute(work, work_mask)
+            if desc is not None and len(kp):
+                keep = _distinct_strongest(kp, config.affine_merge_px, config.affine_max_features)
+                kp, desc = [kp[i] for i in keep], desc[keep]
+        else:
+            kp, desc = sift.detectAndCompute(work, work_mask)
         if desc is not None and len(kp):
             sift_kp = list(kp)
             sift_desc = np.clip(np.rint(desc), 0, 255).astype(np.uint8)

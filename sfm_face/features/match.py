@@ -248,8 +248,15 @@ def verify_pair(
     putative: np.ndarray,
     config: VerifyConfig,
     ratios: np.ndarray | None = None,
+    calib: tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
+    essential_iterations: int | None = None,
 ) -> tuple[np.ndarray, bool, int, np.ndarray, np.ndarray, float]:
     """AC-RANSAC verification of one pair's putative matches.
+
+    With ``calib`` ((K1, dist1), (K2, dist2), OpenCV pixels) the keypoints are undistorted and
+    verified with an essential matrix (5-point, ``essential_iterations`` iterations, default
+    ``config.essential_iterations``; pycolmap config CALIBRATED, F = K2^-T E K1^-1 of the
+    undistorted pixels); otherwise with F.
 
     When no meaningful F exists among all matches (too few inliers among many outliers for
     uniform sampling) and ``ratios`` are given, AC-RANSAC runs again on the distinctive matches
@@ -272,12 +279,26 @@ def verify_pair(
         polish=config.polish,
         seed=config.seed,
     )
-    f_res = acransac.estimate_fundamental(x1, x2, size1, size2, rconf)
+    if calib is not None:
+        (k1, d1), (k2, d2) = calib
+        x1 = cv2.undistortPoints(x1.reshape(-1, 1, 2), k1, d1, P=k1).reshape(-1, 2)
+        x2 = cv2.undistortPoints(x2.reshape(-1, 1, 2), k2, d2, P=k2).reshape(-1, 2)
+        rconf = dataclasses.replace(rconf, max_iterations=essential_iterations or config.essential_iterations)
+
+        def estimate(a: np.ndarray, b: np.ndarray) -> acransac.AcRansacResult | None:
+            res = acransac.estimate_essential(a, b, k1, k2, size1, size2, rconf)
+            return None if res is None else dataclasses.replace(res, model=acransac.essential_to_fundamental(res.model, k1, k2))
+    else:
+
+        def estimate(a: np.ndarray, b: np.ndarray) -> acransac.AcRansacResult | None:
+            return acransac.estimate_fundamental(a, b, size1, size2, rconf)
+
+    f_res = estimate(x1, x2)
     inlier_mask = f_res.inliers if f_res is not None else np.zeros(len(putative), bool)
     if (f_res is None or not f_res.meaningful) and ratios is not None:
         strong = ratios < config.strict_ratio
         if strong.sum() >= max(8, config.min_inliers):
-            sub = acransac.estimate_fundamental(x1[strong], x2[strong], size1, size2, rconf)
+            sub = estimate(x1[strong], x2[strong])
             if sub is not None and sub.meaningful:
                 inlier_mask = _epipolar_sq(sub.model, x1, x2) <= sub.threshold_px**2
                 if inlier_mask.sum() >= config.min_inliers:
@@ -290,7 +311,7 @@ def verify_pair(
     sel = inlier_mask
     h_res = acransac.estimate_homography(x1[sel], x2[sel], size1, size2, dataclasses.replace(rconf, max_iterations=128))
     H = zeros
-    cfg = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+    cfg = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED if calib is None else pycolmap.TwoViewGeometryConfiguration.CALIBRATED
     if h_res is not None and h_res.meaningful:
         H = h_res.model
         if h_res.num_inliers >= config.planar_ratio * f_res.num_inliers:
@@ -355,6 +376,7 @@ def run(
     verify: VerifyConfig,
     *,
     features: FeatureConfig,
+    intrinsics: str | None = None,
     overwrite: bool = False,
     progress: Progress | None = None,
 ) -> Path:
@@ -365,6 +387,8 @@ def run(
         config: matching options.
         verify: AC-RANSAC options.
         features: the feature config (RootSIFT choice; part of the cache key).
+        intrinsics: calibrated intrinsics file (``MapperConfig.intrinsics``): pairs are then
+            verified with an essential matrix on undistorted keypoints.
 
     Returns:
         Path of ``matches.npz``.
@@ -374,7 +398,11 @@ def run(
     features_manifest = workspace.read_json(workspace.manifest_path(FEATURES_STAGE))
     if not features_manifest:
         raise InputError(f"{workspace.root}: no features yet; run the features stage first (`sfm-face sparse`)")
-    digest = config_hash(config, verify, features_manifest.get("config_hash"), names)
+    intr_stamp = None
+    if intrinsics:
+        p = Path(intrinsics).expanduser()
+        intr_stamp = [str(p.resolve()), p.stat().st_mtime_ns if p.exists() else None]
+    digest = config_hash(config, verify, features_manifest.get("config_hash"), names, intr_stamp)
     if not overwrite and workspace.stage_is_current(STAGE, digest, [workspace.matches_path]):
         logger.info("matching: up to date, skipped")
         return workspace.matches_path
@@ -382,6 +410,12 @@ def run(
     t0 = time.perf_counter()
     feats = [load_features(workspace, n) for n in names]
     pairs = select_pairs(names, feats, config)
+    calib = None
+    if intrinsics:
+        from sfm_face.sfm.database import image_intrinsics  # the mapping stage's matching rule
+
+        calib = image_intrinsics(names, {n: f.image_size for n, f in zip(names, feats, strict=True)}, intrinsics)
+    e_iters = verify.essential_iterations if len(pairs) <= verify.essential_max_pairs else verify.max_iterations
 
     # FLANN draws its random trees and hash functions from OpenCV's per-thread generator: build
     # every index here, in this thread, each after seeding it, so that runs are repeatable.
@@ -401,8 +435,10 @@ def run(
         keep = dedupe_fused(putative, fi.keypoints, fj.keypoints, n_sift)
         putative, ratios = putative[keep], ratios[keep]
         to_verify = putative if len(putative) >= config.min_matches else putative[:0]
+        pair_calib = None if calib is None else (calib[names[i]], calib[names[j]])
         inl, ok, cfg, F, H, thr = verify_pair(
-            fi.keypoints, fj.keypoints, fi.image_size, fj.image_size, to_verify, verify, ratios=ratios[: len(to_verify)]
+            fi.keypoints, fj.keypoints, fi.image_size, fj.image_size, to_verify, verify, ratios=ratios[: len(to_verify)], calib=pair_calib,
+            essential_iterations=e_iters,
         )
         return PairResult(putative=putative, num_sift=int(keep[:n_sift].sum()), inliers=inl, verified=ok, config=cfg, F=F, H=H, threshold_px=thr)
 

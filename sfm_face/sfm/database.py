@@ -170,6 +170,32 @@ def known_camera(cal: KnownIntrinsics, width: int, height: int, *, where: str = 
     return camera
 
 
+def image_intrinsics(names: list[str], sizes: dict[str, tuple[int, int]], path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per image, its calibrated (3, 3) K (OpenCV pixels, scaled to the image size) and (8,) distortion.
+
+    The same matching and scaling rules as :func:`known_camera`; used to verify pairs with an
+    essential matrix when the intrinsics are known.
+    """
+    cals = read_intrinsics(path)
+    which = match_intrinsics(names, cals, where=str(path))
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for name in names:
+        cal = cals[which[name]]
+        w, h = sizes[name]
+        cw, ch = cal.image_size
+        sx, sy = w / cw, h / ch
+        if abs(sx / sy - 1) > 1e-3:
+            raise InputError(
+                f"{name}: size {w}x{h} is not the size of calibration {cal.name!r} ({cw}x{ch}) nor that size scaled; "
+                "calibrate at the image size, or write K for the crop into the file (docs/rig.md)"
+            )
+        K = cal.K
+        # Scaled about the corner in COLMAP's convention (x + 0.5), as in known_camera.
+        k = np.array([[sx * K[0, 0], 0.0, sx * (K[0, 2] + 0.5) - 0.5], [0.0, sy * K[1, 1], sy * (K[1, 2] + 0.5) - 0.5], [0.0, 0.0, 1.0]])
+        out[name] = (k, cal.dist.copy())
+    return out
+
+
 def known_camera_groups(workspace: Workspace, names: list[str], config: MapperConfig) -> tuple[list[list[str]], list[pycolmap.Camera]]:
     """Images grouped by (rig folder, calibration, size), and the calibrated camera of each group."""
     if config.camera_params:
