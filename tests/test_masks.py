@@ -19,7 +19,7 @@ from tests.test_capture import synthetic_videos  # noqa: F401 - the shared rende
 
 MOTION = MaskConfig(mode=MaskMode.MOTION)
 
-# Hand-marked on frames 10, 50 and 90 of the pose2sim videos (written as PNGs and inspected; two
+# Hand-marked on frames 10, 30, 50, 70 and 90 of the pose2sim videos (written as PNGs and inspected; two
 # marks of cam04 were moved in a later check at full resolution, where f50's thigh point lay on the
 # mat below the thigh and f90's torso point on the chair beside the back, a pixel whose colour is
 # the same in all but one of the background samples):
@@ -39,6 +39,15 @@ PERSON = {
     (4, 10): [(230, 560), (320, 760), (500, 1200)],
     (4, 50): [(300, 620), (420, 700), (790, 845)],
     (4, 90): [(492, 467), (420, 640), (690, 1060)],
+    # Frames 30 and 70, marked later and checked the same way (crosshair crops at full resolution).
+    (1, 30): [(707, 471), (522, 622), (422, 844)],
+    (1, 70): [(798, 544), (609, 689), (476, 867)],
+    (2, 30): [(667, 478), (578, 644), (478, 800)],
+    (2, 70): [(631, 500), (509, 678), (450, 870)],
+    (3, 30): [(356, 544), (500, 711), (556, 889)],
+    (3, 70): [(244, 544), (422, 711), (500, 867)],
+    (4, 30): [(200, 600), (333, 756), (533, 878)],
+    (4, 70): [(289, 556), (378, 689), (556, 867)],
 }
 ROOM = {
     1: [(57, 549), (46, 663), (137, 229), (686, 69), (1006, 343), (869, 1600), (91, 1829), (960, 1097)],
@@ -93,7 +102,7 @@ def test_pose2sim_masks_cover_the_person_and_not_the_room() -> None:
     data = shared_dataset("pose2sim_demo_singleperson")
     good, total = 0, 0
     for cam in (1, 2, 3, 4):
-        got = masks.motion_masks(data / "videos" / f"cam0{cam}.mp4", [10, 50, 90], MOTION)
+        got = masks.motion_masks(data / "videos" / f"cam0{cam}.mp4", [10, 30, 50, 70, 90], MOTION)
         for j, m in got.items():
             person = PERSON[(cam, j)]
             on = all(m[y, x] > 0 for x, y in person)
@@ -103,10 +112,11 @@ def test_pose2sim_masks_cover_the_person_and_not_the_room() -> None:
             cover = np.count_nonzero(m) / m.size
             good += on and off and in_box and 0.02 < cover < 0.4
             total += 1
-    # Measured: 11/12 (92%, the issue's goal is 90%) with the closing of 11 px (7 px: 10/12). The
-    # miss is the mid-torso of cam01 f50: the person stands there in most of the 1.65 s clip, so
-    # the median background holds the torso (docs/masks.md, "Limits"). No room point is covered.
-    assert good >= 11, f"{good}/{total} hand-checked frames good"
+    # Measured: 19/20 (95%, the issue's goal is 90%) with the closing of 17 px (11 px: 16/20, 7 px:
+    # 15/20: the black shorts against the dark treadmill are lost). The miss is the mid-torso of
+    # cam01 f50: the person stands there in most of the 1.65 s clip, so the median background holds
+    # the torso (docs/masks.md, "Limits"). No room point is covered.
+    assert good >= 18, f"{good}/{total} hand-checked frames good"
 
 
 def single_person_fraction(video: Path, config: MaskConfig = MOTION) -> float:

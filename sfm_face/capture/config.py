@@ -80,7 +80,7 @@ class MaskConfig:
     threshold_k: float = 6.0  # a pixel is subject where max-channel |frame - background| > k x robust noise (best of 4/6/8 on synthetic)
     min_threshold: float = 6.0  # floor of that threshold, grey levels (compressed video: the noise estimate can be ~0); 4/6/8/10/12 measured on synthetic, 6 best
     open_px: int = 3  # morphological opening, analysis px: removes speckle
-    close_px: int = 11  # morphological closing, analysis px: joins limbs split by background-coloured parts
+    close_px: int = 17  # morphological closing, analysis px: joins limbs split by background-coloured parts
     min_area_fraction: float = 0.002  # connected components smaller than this fraction of the frame are dropped
     keep_ratio: float = 0.2  # components smaller than this x the largest are dropped (reflections, a bystander's hand)
     fill_holes: bool = True  # fill holes not connected to the border (parts of the subject that look like the background)
