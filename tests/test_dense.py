@@ -212,6 +212,185 @@ def test_two_view_peak_test_passes_the_true_plane_and_rejects_untextured_stripes
                                   Vs | (ref[:, None] == np.arange(3)), absolute).any()
 
 
+def test_quadric_through_is_exact_on_a_paraboloid_and_close_on_a_sphere() -> None:
+    """`_quadric_through`: rays through holes 0.2-0.3 across in a paraboloid z = 4 - 0.3 x^2 + 0.2 x y - 0.1 y^2 + 0.05 x
+    meet the fitted height field within 5e-5 of the surface, with its normal (not exactly: the fit's frame is tilted by
+    the neighbours' principal axes, where the paraboloid is no longer a quadratic height field); on a unit sphere the
+    points of a hole about 0.1 across lie within 1e-4 of it."""
+    from sfm_face.dense.pmvs import _quadric_through
+
+    rng = np.random.default_rng(0)
+    ang = rng.uniform(0, 2 * np.pi, (5, 24))
+    rad = rng.uniform(0.05, 0.15, (5, 24))  # neighbours on a ring around each hole
+    hole = rng.uniform(-0.3, 0.3, (5, 2))
+    x, y = hole[:, 0, None] + rad * np.cos(ang), hole[:, 1, None] + rad * np.sin(ang)
+
+    def height(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return 4 - 0.3 * x**2 + 0.2 * x * y - 0.1 * y**2 + 0.05 * x
+
+    Q = np.stack([x, y, height(x, y)], axis=2)
+    C = np.zeros((5, 3))
+    target = np.stack([hole[:, 0], hole[:, 1], height(hole[:, 0], hole[:, 1])], axis=1)
+    d = target / np.linalg.norm(target, axis=1, keepdims=True)
+    X, n, rms, ok = _quadric_through(C, d, Q, np.ones((5, 24)))
+    assert ok.all() and (rms < 1e-4).all()
+    np.testing.assert_allclose(X, target, atol=5e-5)
+    grad = np.stack([-0.6 * hole[:, 0] + 0.2 * hole[:, 1] + 0.05, 0.2 * hole[:, 0] - 0.2 * hole[:, 1], -np.ones(5)], axis=1)
+    want = grad / np.linalg.norm(grad, axis=1, keepdims=True)  # facing the camera at the origin (z < 4)
+    np.testing.assert_allclose(n, want, atol=1e-3)  # 0.06 degrees
+    # A unit sphere centred at (0, 0, 4), seen from the origin; a third of the neighbours left out (weight 0).
+    u = rng.normal(size=(5, 24, 3)) * [0.06, 0.06, 0.0] + [0.0, 0.0, -1.0]
+    Q = u / np.linalg.norm(u, axis=2, keepdims=True) + [0.0, 0.0, 4.0]
+    w = np.ones((5, 24))
+    w[:, ::3] = 0
+    d = np.array([0.0, 0.0, 1.0]) + rng.normal(size=(5, 3)) * [0.01, 0.01, 0.0]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    X, n, rms, ok = _quadric_through(C, d, Q, w)
+    assert ok.all()
+    np.testing.assert_allclose(np.linalg.norm(X - [0.0, 0.0, 4.0], axis=1), 1.0, atol=1e-4)
+    np.testing.assert_allclose(n, X - [0.0, 0.0, 4.0], atol=1e-3)
+
+
+def test_tangent_ray_meets_a_sphere_at_its_contour_generator() -> None:
+    """`_quadric_through` with ``tangent_gap``: rays from the origin that graze a unit sphere centred at (0, 0, 4) give
+    the tangent points (perpendicular to the ray, on the sphere, within 2e-4 with neighbours up to 0.3 away); a ray
+    passing 0.05 outside the sphere is refused with a gap limit of 0.01."""
+    from sfm_face.dense.pmvs import _quadric_through
+
+    rng = np.random.default_rng(1)
+    centre = np.array([0.0, 0.0, 4.0])
+    phi = rng.uniform(0, 2 * np.pi, 6)
+    alpha = np.arcsin(1 / 4)  # half-angle of the sphere's visual cone
+    d = np.stack([np.sin(alpha) * np.cos(phi), np.sin(alpha) * np.sin(phi), np.full(6, np.cos(alpha))], axis=1)
+    touch = d * np.sqrt(15)  # tangent points: |C - X| = sqrt(4^2 - 1)
+    # Neighbours: sphere points within 0.3 of the tangent point, on the side the camera sees (the contour is their edge).
+    u = touch[:, None, :] - centre + rng.normal(size=(6, 24, 3)) * 0.15
+    Q = centre + u / np.linalg.norm(u, axis=2, keepdims=True)
+    C = np.zeros((6, 3))
+    X, n, rms, ok = _quadric_through(C, d, Q, np.ones((6, 24)), tangent_gap=np.full(6, 0.01))
+    assert ok.all()
+    np.testing.assert_allclose(np.linalg.norm(X - centre, axis=1), 1.0, atol=2e-4)
+    np.testing.assert_allclose(X, touch, atol=0.05)  # along the ray the tangent point is only weakly fixed (second order)
+    # The same rays moved 0.05 outwards along the sphere's normal at the tangent points (perpendicular to the rays).
+    _, _, _, ok_off = _quadric_through(C + (touch - centre) * 0.05, d, Q, np.ones((6, 24)), tangent_gap=np.full(6, 0.01))
+    assert not ok_off.any()
+
+
+def test_silhouette_edges_find_the_outline_inside_a_grown_mask() -> None:
+    """`silhouette_edges`: a bright disc of radius 40 px on a textured dark background, its mask grown by 3 px; the
+    refined outline lies within 0.5 px of the disc's edge, with normals pointing to its centre."""
+    from sfm_face.dense.pmvs import silhouette_edges
+
+    h, w, r0 = 120, 160, 40.0
+    yy, xx = np.mgrid[0:h, 0:w] + 0.5  # pixel centres, COLMAP convention
+    rad = np.hypot(xx - 80, yy - 60)
+    rng = np.random.default_rng(2)
+    grey = np.where(rad < r0, 200.0, 40.0) + rng.normal(0, 3, (h, w))
+    sub = np.clip(grey, 0, 255).astype(np.uint8)
+    mask = cv2.dilate((rad < r0).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    view = View(name="disc.png", K=np.eye(3), R=np.eye(3), t=np.zeros(3), pyramid=[sub.astype(np.float32)],
+                rgb=np.repeat(sub[..., None], 3, axis=2), mask=mask)
+    e, nrm = silhouette_edges(view, DenseConfig())
+    assert len(e) > 200
+    re = np.hypot(e[:, 0] - 80, e[:, 1] - 60)
+    assert np.median(np.abs(re - r0)) < 0.3 and np.quantile(np.abs(re - r0), 0.95) < 0.5, np.quantile(np.abs(re - r0), [0.5, 0.95])
+    to_centre = (np.array([80.0, 60.0]) - e) / re[:, None]
+    assert (np.einsum("bi,bi->b", nrm, to_centre) > 0.95).all()
+
+
+def sphere_view(C: np.ndarray, name: str, centre: np.ndarray, radius: float) -> View:
+    """A pinhole view from C of a textured sphere (ray-sphere intersection per pixel) against a dark background, with
+    its mask grown by 3 px as the benchmark's are."""
+    K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]])
+    R, t = look_at(C, centre)
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    d = np.stack([(u - K[0, 2]) / F, (v - K[1, 2]) / F, np.ones_like(u)], -1) @ R
+    d /= np.linalg.norm(d, axis=2, keepdims=True)
+    b = d @ (C - centre)
+    disc = b**2 - (np.sum((C - centre) ** 2) - radius**2)
+    hit = disc > 0
+    s = -b - np.sqrt(np.maximum(disc, 0))
+    X = C + s[..., None] * d - centre
+    img = np.where(hit, 150 + 0.6 * texture(X[..., 0], X[..., 1] + 0.5 * X[..., 2], 0.5), 20.0).astype(np.float32)
+    rgb = np.repeat(np.clip(img, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+    mask = cv2.dilate(hit.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    return View(name=name, K=K, R=R, t=t, pyramid=[img, cv2.pyrDown(img)], rgb=rgb, mask=mask)
+
+
+def test_contour_patches_lie_on_the_contour_generator_of_a_sphere() -> None:
+    """`contour_patches`: a unit sphere seen by three cameras 60 degrees apart, its visible surface given as patches
+    except where the side views see it beyond 75 degrees; the silhouettes give patches on the sphere (median 0.3 px,
+    at most 0.7 px off it at the cameras' distance: one ray per pixel quantises the outline to half a pixel), with the
+    cone's normal (median 2.5, at most 8.3 degrees off the sphere's: the outline's tangent on a 40-px disc)
+    perpendicular to the silhouette view's ray, confidence 0."""
+    from sfm_face.dense.pmvs import Grid, Patches, contour_patches
+
+    centre, radius = np.array([0.0, 0.0, 4.0]), 1.0
+    Cs = [centre + 4 * np.array([np.sin(a), 0.0, -np.cos(a)]) for a in np.radians([-60.0, 0.0, 60.0])]
+    views = [sphere_view(C, f"s{k}.png", centre, radius) for k, C in enumerate(Cs)]
+    cams = Cameras.of(views)
+    cfg = DenseConfig(level=0, max_view_angle_deg=88.0)
+    rng = np.random.default_rng(3)
+    nrm = rng.normal(size=(40000, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    X = centre + radius * nrm
+    cosv = np.stack([np.einsum("bi,bi->b", nrm, (C - X) / np.linalg.norm(C - X, axis=1, keepdims=True)) for C in Cs], axis=1)
+    keep = (cosv > np.cos(np.radians(75))).any(1) & (cosv[:, [0, 2]] < np.cos(np.radians(75))).all(1) | (cosv[:, 1] > 0.5)
+    vstar = cosv[keep] > 0.2
+    P = Patches(centre=X[keep], normal=nrm[keep], ref=np.argmax(cosv[keep], axis=1), vstar=vstar, score=np.ones(int(keep.sum())))
+    grid = Grid(views, cfg)
+    grid.rebuild(cams, P)
+    out = contour_patches(views, cams, grid, P, cfg)
+    assert len(out) > 50
+    off = np.abs(np.linalg.norm(out.centre - centre, axis=1) - radius) / (4 / F)  # in pixels at the cameras' distance
+    assert np.median(off) < 0.3 and off.max() < 0.7, np.quantile(off, [0.5, 1])
+    true_n = (out.centre - centre) / np.linalg.norm(out.centre - centre, axis=1, keepdims=True)
+    ang = np.degrees(np.arccos(np.clip(np.einsum("bi,bi->b", out.normal, true_n), -1, 1)))
+    assert np.median(ang) < 3 and ang.max() < 10, np.quantile(ang, [0.5, 0.9, 1])  # the outline's tangent from a quantised mask
+    sil = np.argmax(out.vstar & (np.arange(3)[None] != out.ref[:, None]), axis=1)  # the silhouette's view
+    ray = out.centre - cams.C[sil]
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    assert (np.abs(np.einsum("bi,bi->b", out.normal, ray)) < 1e-6).all()
+    assert (out.score == 0).all() and (out.vstar.sum(1) == 2).all()
+
+
+def test_holes_of_a_plane_are_filled_on_the_plane() -> None:
+    """`fill_candidates` + `accept_filled`: patches on the true plane with a round hole in view 1; every cell of the
+    hole gets a candidate on the plane (exact: a plane is a paraboloid in any frame) with its normal, and they are
+    accepted; beyond the patches' straight edges only the first row of cells qualifies (a half-disc of neighbours,
+    resultant 2/pi < `fill_surround`), beyond their corners none."""
+    from sfm_face.dense.pmvs import Grid, Patches, Stats, accept_filled, fill_candidates
+
+    views = plane_views()
+    cams = Cameras.of(views)
+    cfg = DenseConfig(level=0, cell_size=2, fill_radius_cells=6, fill_min_neighbours=12)
+    grid = Grid(views, cfg)
+    u, v = np.meshgrid(np.arange(50, 110, 2.0) + 1, np.arange(30, 90, 2.0) + 1)
+    uv = np.stack([u.ravel(), v.ravel()], axis=1)
+    hole_centre = np.array([80.0, 60.0])
+    keep = np.linalg.norm(uv - hole_centre, axis=1) > 6
+    X = np.stack([_plane_point_seen_from(cams, 1, p, PLANE_NORMAL) for p in uv[keep]])
+    P = Patches(centre=X, normal=np.repeat(PLANE_NORMAL[None], len(X), axis=0), ref=np.ones(len(X), np.int64),
+                vstar=np.ones((len(X), 3), bool), score=np.ones(len(X)))
+    grid.rebuild(cams, P)
+    c, n, r = fill_candidates(cams, grid, P, cfg)
+    mine = r == 1
+    from sfm_face.dense.photo import project
+
+    uvc, _ = project(cams, 1, c[mine])
+    in_hole = np.linalg.norm(uvc - hole_centre, axis=1) < 7
+    assert in_hole.sum() >= 24  # about 28 cells of 2 x 2 pixels
+    out = uvc[~in_hole]
+    lo, hi = uv.min(0) - 1, uv.max(0) + 1  # the patches' block, cell edges
+    dist_out = np.maximum(np.maximum(lo - out, out - hi), 0)
+    assert ((dist_out > 0).sum(1) == 1).all() and (dist_out.max(1) < 2).all()  # one row along the edges, no corners
+    np.testing.assert_allclose((c - PLANE_POINT) @ PLANE_NORMAL, 0, atol=1e-9)
+    np.testing.assert_allclose(n, np.repeat(PLANE_NORMAL[None], len(n), axis=0), atol=1e-6)
+    A = accept_filled(views, cams, grid, c[mine], n[mine], r[mine], cfg, stats=Stats())
+    assert len(A) >= 0.9 * mine.sum() and (A.score > 0.95).all()
+    assert A.vstar.all()  # both other views match
+
+
 def test_ply_round_trip(tmp_path: Path) -> None:
     rng = np.random.default_rng(1)
     pts, nor = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
@@ -269,14 +448,15 @@ def test_head_capture_accuracy(head_capture: Path) -> None:
     assert sc.completeness > COMPL_TOL, sc.as_dict()
     n = np.stack([pts["nx"], pts["ny"], pts["nz"]], 1)
     np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1, atol=1e-4)
-    assert (pts["num_images"] >= 2).all() and (pts["confidence"] > 0.5).all()
+    # Confidence 0: contour-generator patches (a silhouette, no NCC, supports them); 2 images: reference + silhouette view.
+    assert (pts["num_images"] >= 2).all() and ((pts["confidence"] > 0.5) | (pts["confidence"] == 0)).all()
     # Resumable: a second run with the same config is skipped.
     mtime = out.stat().st_mtime_ns
     assert run(ws, cfg) == out and out.stat().st_mtime_ns == mtime
 
 
-ACC_TOL = 0.0105  # measured 0.80% of the diagonal (head, 480x270, level 1; 0.77% before the grazing-view changes, 0.86% before the LM normal refinement); margin 1.3x
-COMPL_TOL = 0.30  # measured 36.0% at 0.6% of the diagonal (36.9% before the grazing-view changes, 33% before the LM)
+ACC_TOL = 0.0105  # measured 0.86% of the diagonal (head, 480x270, level 1; 0.80% before hole filling and contour patches, 0.77% before the grazing-view changes); margin 1.2x
+COMPL_TOL = 0.30  # measured 38.7% at 0.6% of the diagonal (36.0% before hole filling and contour patches, 36.9% before the grazing-view changes, 33% before the LM)
 
 
 def _text_model(folder: Path, names: list[str]) -> None:

@@ -5,6 +5,11 @@ boolean matrix, score = mean NCC over V* minus the reference). Every step works 
 patches of a wave at once: candidate generation, the photo-consistency tests and the
 optimisation of :mod:`sfm_face.dense.photo` are vectorised; Python loops run over views,
 pyramid levels, waves and rounds only.
+
+With few views (2-image patches accepted) two priors fill in where two images leave the depth
+open: holes of the surface get points on a paraboloid fitted to the patches around them, kept
+where the images do not contradict it (:func:`fill_candidates`, :func:`accept_filled`), and the
+silhouettes give points on their contour generators (:func:`contour_patches`).
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from sfm_face.dense.config import DenseConfig
-from sfm_face.dense.photo import Cameras, mean_score, ncc_matrix, optimise, project
+from sfm_face.dense.photo import Cameras, mean_score, ncc_matrix, optimise, project, tangent_axes
 from sfm_face.dense.views import View
 
 logger = logging.getLogger(__name__)
@@ -36,7 +41,7 @@ class Patches:
     normal: NDArray[np.float64]  # (N, 3) unit, towards the reference camera
     ref: NDArray[np.int64]  # (N,) reference view R(p)
     vstar: NDArray[np.bool_]  # (N, V) photo-consistent views V*(p), reference included
-    score: NDArray[np.float64]  # (N,) mean NCC over V*(p) without the reference
+    score: NDArray[np.float64]  # (N,) mean NCC over V*(p) without the reference; 0 for contour-generator patches (no NCC)
 
     @staticmethod
     def empty(num_views: int) -> Patches:
@@ -522,7 +527,11 @@ def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray
     two_view = cfg.two_view if cfg.two_view is not None else V <= 4
     if two_view:
         # Stretched grids (2-image patches) make grazing views useful; with >= 3 images they only cost time.
-        cfg = dataclasses.replace(cfg, max_view_angle_deg=max(cfg.max_view_angle_deg, cfg.two_view_max_view_angle_deg))
+        # Low texture only matters with few views: there the 2-image peak test guards the depth (templeSparseRing:
+        # min_texture 0.5 adds 30% candidates on its dark background).
+        cfg = dataclasses.replace(cfg, max_view_angle_deg=max(cfg.max_view_angle_deg, cfg.two_view_max_view_angle_deg),
+                                  min_texture=min(cfg.min_texture, cfg.two_view_min_texture))
+    fill = cfg.fill if cfg.fill is not None else two_view
     t0 = time.perf_counter()
     c, n, r = seed_candidates(views, cams, points, cfg, grid)
     stats.counts["seed_feature_candidates"] = len(r)
@@ -557,6 +566,8 @@ def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray
             frontier = new
             added += len(new)
             waves += 1
+        if fill and rnd + 1 >= cfg.fill_from_round:
+            P = _fill(views, cams, grid, P, cfg, stats=stats)
         te = time.perf_counter()
         P, info = filter_patches(cams, grid, P, cfg, two_view=two_view)
         grid.rebuild(cams, P)
@@ -566,7 +577,36 @@ def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray
         logger.info("dense round %d: %d waves, +%d patches, %d after filters, %.2f s", rnd + 1, waves, added, len(P), tf - tr)
         if progress_task is not None:
             progress_task.advance(1)  # type: ignore[attr-defined]
+    if fill and cfg.fill_final:
+        tr = time.perf_counter()
+        P = _fill(views, cams, grid, P, cfg, stats=stats, contour=cfg.contour)
+        P, info = filter_patches(cams, grid, P, cfg, two_view=two_view)
+        grid.rebuild(cams, P)
+        stats.seconds["fill_final"] = time.perf_counter() - tr
+        stats.counts["fill_final_patches"] = len(P)
     return P, stats
+
+
+def _fill(views: list[View], cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, *, stats: Stats, contour: bool = False) -> Patches:
+    """``fill_passes`` passes of hole filling (:func:`fill_candidates`, :func:`accept_filled`), after contour-generator
+    patches (:func:`contour_patches`) when ``contour``; returns P with the new patches."""
+    tr = time.perf_counter()
+    if contour:
+        new = keep_best_per_cell(cams, grid, contour_patches(views, cams, grid, P, cfg, stats))
+        stats.counts["contour_added"] = stats.counts.get("contour_added", 0) + len(new)
+        grid.add(cams, new)
+        P = P.concat(new)
+    for _ in range(cfg.fill_passes):
+        c, n, r = fill_candidates(cams, grid, P, cfg)
+        new = keep_best_per_cell(cams, grid, accept_filled(views, cams, grid, c, n, r, cfg, stats=stats))
+        stats.counts["fill_candidates"] = stats.counts.get("fill_candidates", 0) + len(r)
+        stats.counts["fill_added"] = stats.counts.get("fill_added", 0) + len(new)
+        if len(new) == 0:
+            break
+        grid.add(cams, new)
+        P = P.concat(new)
+    stats.seconds["fill"] = stats.seconds.get("fill", 0.0) + time.perf_counter() - tr
+    return P
 
 
 def _features(view: View, cfg: DenseConfig) -> NDArray[np.float64]:
@@ -658,3 +698,302 @@ def _triangulate(P1: NDArray[np.float64], P2: NDArray[np.float64], x1: NDArray[n
     det = np.einsum("ni,ni->n", c0, adj[:, 0])
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.einsum("nij,nj->ni", adj, rhs) / det[:, None]  # NaN / inf when degenerate: dropped by the depth test
+
+
+def _quadric_through(C: NDArray[np.float64], d: NDArray[np.float64], Q: NDArray[np.float64], w: NDArray[np.float64],
+                     ridge: float = 1e-6, *, tangent_gap: NDArray[np.float64] | None = None,
+                     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+    """Where B rays C + s d meet the quadric height fields fitted to B neighbourhoods of K points each.
+
+    Each neighbourhood Q (B, K, 3) with weights w (B, K) (0: absent) gets a local frame: centroid m, normal n0 the
+    least-principal axis (turned towards C), tangents e1, e2; the heights h = (q - m).n0 are fitted in weighted
+    least squares by h = c0 + c1 a + c2 b + c3 a^2 + c4 a b + c5 b^2 over the tangent coordinates (a, b)
+    (the osculating paraboloid of a smooth surface). The ray gives h(s) - q(a(s), b(s)) = 0, a quadratic in s;
+    the root nearest the ray's crossing of the tangent plane is taken. With ``tangent_gap`` (B,) the ray is one
+    that grazes the surface (a silhouette's ray, tangent to it at the contour generator): the point taken is where
+    the ray comes closest to the height field along n0, the vertex of that quadratic (where its two roots meet), and
+    that closest approach |h(s) - q| must stay below ``tangent_gap``.
+
+    Returns:
+        points (B, 3), unit normals (B, 3) (the height field's gradient, towards C), the rms residual of the
+        fit (B,) in world units and ok (B,): a real root in front of C and a well-posed fit.
+    """
+    nk = np.maximum(w.sum(1), 1e-12)
+    m = np.einsum("bk,bki->bi", w, Q) / nk[:, None]
+    D = Q - m[:, None, :]
+    cov = np.einsum("bk,bki,bkj->bij", w, D, D) / nk[:, None, None]
+    _, vec = np.linalg.eigh(cov)
+    n0 = vec[:, :, 0]
+    n0 = np.where((np.einsum("bi,bi->b", n0, C - m) < 0)[:, None], -n0, n0)
+    e1, e2 = tangent_axes(n0)
+    a, b, h = np.einsum("bki,bi->bk", D, e1), np.einsum("bki,bi->bk", D, e2), np.einsum("bki,bi->bk", D, n0)
+    sc = np.sqrt(np.maximum(np.einsum("bk,bk->b", w, a * a + b * b) / nk, 1e-24))  # conditioning: unit-rms tangent coordinates
+    a, b = a / sc[:, None], b / sc[:, None]
+    A = np.stack([np.ones_like(a), a, b, a * a, a * b, b * b], axis=2)
+    M = np.einsum("bk,bki,bkj->bij", w, A, A) + ridge * np.eye(6)[None]
+    coef = np.linalg.solve(M, np.einsum("bk,bki,bk->bi", w, A, h)[..., None])[..., 0]
+    res = np.einsum("bki,bi->bk", A, coef) - h
+    rms = np.sqrt(np.einsum("bk,bk->b", w, res * res) / nk)
+    # Ray in the local frame: a(s) = a0 + s a1 (scaled), b(s) = b0 + s b1, h(s) = h0 + s h1.
+    r0 = C - m
+    a0, a1 = np.einsum("bi,bi->b", r0, e1) / sc, np.einsum("bi,bi->b", d, e1) / sc
+    b0, b1 = np.einsum("bi,bi->b", r0, e2) / sc, np.einsum("bi,bi->b", d, e2) / sc
+    h0, h1 = np.einsum("bi,bi->b", r0, n0), np.einsum("bi,bi->b", d, n0)
+    c0, c1, c2, c3, c4, c5 = coef.T
+    # f(s) = h(s) - q(a(s), b(s)) = al s^2 + be s + ga
+    al = -(c3 * a1 * a1 + c4 * a1 * b1 + c5 * b1 * b1)
+    be = h1 - (c1 * a1 + c2 * b1 + 2 * c3 * a0 * a1 + c4 * (a0 * b1 + a1 * b0) + 2 * c5 * b0 * b1)
+    ga = h0 - (c0 + c1 * a0 + c2 * b0 + c3 * a0 * a0 + c4 * a0 * b0 + c5 * b0 * b0)
+    sp = -h0 / np.where(np.abs(h1) < 1e-12, -1e-12, h1)  # crossing of the tangent plane
+    disc = be * be - 4 * al * ga
+    sq = np.sqrt(np.maximum(disc, 0))
+    lin = np.abs(al) < 1e-12 * np.maximum(np.abs(be), 1e-30)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s1 = np.where(lin, -ga / be, (-be + sq) / (2 * al))
+        s2 = np.where(lin, -ga / be, (-be - sq) / (2 * al))
+    s = np.where(np.abs(s1 - sp) < np.abs(s2 - sp), s1, s2)
+    ok = np.isfinite(s) & (s > 0) & (lin | (disc >= 0))
+    if tangent_gap is not None:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = -be / (2 * al)
+        gap = np.abs((al * s + be) * s + ga)
+        ok = ~lin & np.isfinite(s) & (s > 0) & (gap < tangent_gap)
+    s = np.where(ok, s, 0.0)
+    X = C + s[:, None] * d
+    ax, bx = a0 + s * a1, b0 + s * b1
+    qa, qb = c1 + 2 * c3 * ax + c4 * bx, c2 + c4 * ax + 2 * c5 * bx
+    n = n0 - (qa / sc)[:, None] * e1 - (qb / sc)[:, None] * e2
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    return X, n, rms, ok
+
+
+def fill_candidates(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+    """Candidates for the empty cells of every view that lie inside a hole of the accepted surface.
+
+    A smoothness prior where photo-consistency leaves the depth open (low texture or a grazing view seen by
+    two images: the NCC is high over a range of depths and the peak test rejects it, or no depth matches well).
+    The local fit is that of moving least squares surfaces (Alexa et al., "Computing and rendering point set
+    surfaces", TVCG 2003: a reference plane, then a polynomial height field over it). An empty cell (in the mask) of view j
+    is a candidate when at least ``fill_min_neighbours`` of the ``fill_neighbours`` patches nearest to it in
+    j (patches with j in V*, front-most in their cells) project within ``fill_radius_cells`` cells and they
+    surround it (the mean of the unit directions from the cell to them is shorter than ``fill_surround``:
+    interpolation rather than extrapolation; a straight edge gives 2/pi = 0.64, so 0.75 also grows the surface's
+    edges by a cell per pass where the images agree). The candidate is where the ray through the
+    cell centre meets the paraboloid fitted to those neighbours (:func:`_quadric_through`), with its normal;
+    the fit's rms residual must stay below ``fill_rms_cells`` cell footprints (one smooth surface, not a leg
+    in front of the body). Returns centres (B, 3), normals (B, 3), reference views (B,) = j.
+    """
+    out_c, out_n, out_r = [], [], []
+    K = cfg.fill_neighbours
+    rad = cfg.fill_radius_cells * grid.cs
+    for j in range(len(grid.count)):
+        sel = np.nonzero(P.vstar[:, j])[0]
+        if len(sel) < cfg.fill_min_neighbours:
+            continue
+        cx, cy, z, ok = grid.cells(cams, j, P.centre[sel])
+        front = z <= grid.depth[j][cy, cx] + _margin(cams, j, P.centre[sel], P.normal[sel], z, cfg)
+        sel = sel[ok & front]
+        if len(sel) < cfg.fill_min_neighbours:
+            continue
+        uvp, _ = project(cams, j, P.centre[sel])
+        empty = grid.count[j] == 0
+        if grid.mask[j] is not None:
+            empty &= grid.mask[j]
+        ey, ex = np.nonzero(empty)
+        uv = np.stack([(ex + 0.5) * grid.cs, (ey + 0.5) * grid.cs], axis=1)
+        dist, idx = cKDTree(uvp).query(uv, k=K, distance_upper_bound=rad)
+        valid = np.isfinite(dist)
+        enough = valid.sum(1) >= cfg.fill_min_neighbours
+        uv, dist, idx, valid = uv[enough], dist[enough], idx[enough], valid[enough]
+        if len(uv) == 0:
+            continue
+        idx = np.where(valid, idx, 0)
+        dirs = uvp[idx] - uv[:, None, :]
+        dirs /= np.maximum(np.linalg.norm(dirs, axis=2, keepdims=True), 1e-9)
+        resultant = np.linalg.norm((dirs * valid[..., None]).sum(1), axis=1) / valid.sum(1)
+        inside = resultant < cfg.fill_surround
+        uv, idx, valid = uv[inside], idx[inside], valid[inside]
+        if len(uv) == 0:
+            continue
+        d = np.hstack([uv, np.ones((len(uv), 1))]) @ cams.A[j].T
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        Cj = np.broadcast_to(cams.C[j], d.shape)
+        X, n, rms, okq = _quadric_through(Cj, d, P.centre[sel][idx], valid.astype(np.float64))
+        _, zx = project(cams, j, X)
+        foot = footprint(cams, j, np.maximum(zx, 1e-9), cfg)
+        good = okq & (rms < cfg.fill_rms_cells * foot) & (np.einsum("bi,bi->b", n, cams.C[j] - X) > 0)
+        out_c.append(X[good])
+        out_n.append(n[good])
+        out_r.append(np.full(int(good.sum()), j, np.int64))
+    if not out_c:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
+    return np.concatenate(out_c), np.concatenate(out_n), np.concatenate(out_r)
+
+
+def _inside_hull(cams: Cameras, grid: Grid, X: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Whether points (B, 3) project inside the mask of every view (with a mask) whose image holds them: the visual hull.
+
+    Measured on Spot: 2-5% of the hole candidates fail it, with a p90 error of 2-3.5% of the diagonal (0.6-1.2% for the others).
+    """
+    ok = np.ones(len(X), bool)
+    for j in range(len(grid.count)):
+        if grid.mask[j] is not None:
+            cx, cy, _, inimg = grid.cells(cams, j, X)
+            ok &= ~inimg | grid.mask[j][cy, cx]
+    return ok
+
+
+def accept_filled(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[np.float64], normal: NDArray[np.float64],
+                  ref: NDArray[np.int64], cfg: DenseConfig, *, stats: Stats | None = None) -> Patches:
+    """Hole candidates (:func:`fill_candidates`) kept where the images do not contradict the interpolated surface.
+
+    Not optimised (photo-consistency does not fix their depth there; the neighbours do): a candidate is kept when
+    its reference is in V(p), it lies inside the visual hull (:func:`_inside_hull`), its reference samples are
+    textured (``fill_min_texture``) and at least one other view of V(p) matches with NCC > ``fill_ncc``; V* holds
+    those views. ``stats`` (optional) counts the rejections.
+    """
+    V = len(views)
+    out = Patches.empty(V)
+    counts = stats.counts if stats is not None else {}
+    for a in range(0, len(ref), cfg.batch):
+        c, n, r = centre[a : a + cfg.batch], normal[a : a + cfg.batch], ref[a : a + cfg.batch]
+        ar = np.arange(len(r))
+        vis = visible(views, cams, grid, c, n, cfg, depth_test=True)
+        ncc, std = ncc_matrix(views, cams, r, c, n, vis, mu=cfg.patch_size, level=cfg.level, max_stretch=_stretch_cap(vis, cfg),
+                              stretch_px=cfg.stretch_px, stretch_filter=cfg.stretch_filter)
+        v = np.nan_to_num(ncc, nan=-1.0)
+        Vs = vis & (v > cfg.fill_ncc)
+        Vs[ar, r] = False
+        hull = _inside_hull(cams, grid, c)
+        textured = std > cfg.fill_min_texture
+        ok = vis[ar, r] & hull & textured & (Vs.sum(1) >= 1)
+        for key, bad in (("fill_not_visible", ~vis[ar, r]), ("fill_outside_hull", vis[ar, r] & ~hull),
+                         ("fill_untextured", vis[ar, r] & hull & ~textured), ("fill_no_match", vis[ar, r] & hull & textured & ~ok)):
+            counts[key] = counts.get(key, 0) + int(bad.sum())
+        sc = mean_score(ncc, Vs)
+        Vs[ar, r] = True
+        good = np.nonzero(ok)[0]
+        out = out.concat(Patches(centre=c[good], normal=n[good], ref=r[good], vstar=Vs[good], score=sc[good]))
+    return out
+
+
+def silhouette_edges(view: View, cfg: DenseConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The subject's occluding contour in a view, refined from its mask onto the image edge.
+
+    Masks are grown beyond the subject (a segmentation's safety margin; the benchmark's by 3 px), so their
+    boundary is not the silhouette. From each boundary pixel of the mask the colour profile is sampled inwards
+    along the mask's normal (the gradient of its smoothed distance transform) up to ``contour_search_px`` in
+    quarter-pixel steps; the silhouette is the strongest colour step (subject against background). Offsets that
+    differ by more than ``contour_consistency_px`` from the median of the 9 nearest boundary pixels' are dropped
+    (a texture edge of the subject, not the outline; measured on Spot: median error 0.3 px, 80-90% within 1 px).
+
+    Returns:
+        points (M, 2) COLMAP pixel coordinates on the silhouette and (M, 2) unit normals pointing into the subject.
+    """
+    if view.mask is None:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    m = view.mask.astype(np.uint8)
+    dm = cv2.distanceTransform(m, cv2.DIST_L2, 5)
+    gy, gx = np.gradient(cv2.GaussianBlur(dm, (0, 0), 1.5))
+    h, w = m.shape
+    by, bx = np.nonzero((m > 0) & (dm <= 1.0))
+    inner = (bx > 2) & (bx < w - 3) & (by > 2) & (by < h - 3)  # the image border is not a silhouette
+    by, bx = by[inner], bx[inner]
+    nrm = np.stack([gx[by, bx], gy[by, bx]], axis=1)
+    norm = np.linalg.norm(nrm, axis=1)
+    keep = norm > 1e-3
+    by, bx, nrm = by[keep], bx[keep], nrm[keep] / norm[keep, None]
+    if len(bx) < 9:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    col = cv2.GaussianBlur(view.rgb.astype(np.float32), (0, 0), 0.7)
+    offs = np.arange(0.0, cfg.contour_search_px + 1e-9, 0.25)
+    px = (bx[:, None] + offs[None] * nrm[:, :1]).astype(np.float32)  # array-index coordinates
+    py = (by[:, None] + offs[None] * nrm[:, 1:]).astype(np.float32)
+    prof = np.stack([cv2.remap(col[..., k], px, py, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) for k in range(3)], axis=2)
+    step = np.linalg.norm(np.diff(prof, axis=1), axis=2)
+    k = np.argmax(step, axis=1)
+    o = 0.5 * (offs[k] + offs[k + 1])
+    _, nb = cKDTree(np.stack([bx, by], axis=1)).query(np.stack([bx, by], axis=1), k=9)
+    ok = np.abs(o - np.median(o[nb], axis=1)) <= cfg.contour_consistency_px
+    e = np.stack([bx + 0.5, by + 0.5], axis=1) + o[:, None] * nrm
+    return e[ok], nrm[ok]
+
+
+def contour_patches(views: list[View], cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, stats: Stats | None = None) -> Patches:
+    """Patches on the contour generators of the views' silhouettes (a silhouette prior where a view sees the surface edge-on).
+
+    Where a view j sees the surface at a grazing angle the NCC with it fails (a 7 x 7 patch straddles the outline,
+    the texture is compressed below a pixel), yet its silhouette tells exactly where the surface is tangent to j's
+    rays: a ray through a point of the outline (:func:`silhouette_edges`) touches the surface, whose normal there is
+    the normal of the visual cone's tangent plane (the plane through the ray and the outline's tangent). The depth
+    along that ray comes from the accepted patches projecting within ``fill_radius_cells`` of the outline point in
+    j: the paraboloid fitted to them (:func:`_quadric_through`, ``tangent_gap``) must come within
+    ``contour_gap_cells`` footprints of the ray, its normal within ``contour_normal_deg`` of the cone's, and the
+    point lie among the neighbours along the ray. A tangent ray fixes the point to first order: a depth error e
+    along the ray moves the point only e^2 / 2 rho off a surface of curvature radius rho.
+
+    The patch's reference is the view that sees it most frontally (visible, in front of the patches there, inside
+    every silhouette); V* = {reference, j}; its score (PLY confidence) is 0: no NCC supports it.
+    """
+    V = len(views)
+    out = Patches.empty(V)
+    cos_n = np.cos(np.radians(cfg.contour_normal_deg))
+    counts = stats.counts if stats is not None else {}
+
+    def count(key: str, n: int) -> None:
+        counts[key] = counts.get(key, 0) + n
+    for j in range(V):
+        e, nrm = silhouette_edges(views[j], cfg)
+        count("contour_silhouette_points", len(e))
+        if len(e) == 0 or len(P) < cfg.fill_min_neighbours:
+            continue
+        uvp, zp = project(cams, j, P.centre)
+        front = (zp > 0) & (uvp[:, 0] >= 0) & (uvp[:, 0] < cams.size[j, 0]) & (uvp[:, 1] >= 0) & (uvp[:, 1] < cams.size[j, 1])
+        sel = np.nonzero(front)[0]
+        if len(sel) < cfg.fill_min_neighbours:
+            continue
+        dist, idx = cKDTree(uvp[sel]).query(e, k=cfg.fill_neighbours, distance_upper_bound=cfg.fill_radius_cells * grid.cs)
+        valid = np.isfinite(dist)
+        enough = valid.sum(1) >= cfg.fill_min_neighbours
+        e, nrm, idx, valid = e[enough], nrm[enough], idx[enough], valid[enough]
+        count("contour_with_neighbours", len(e))
+        if len(e) == 0:
+            continue
+        Q = P.centre[sel][np.where(valid, idx, 0)]
+        A = cams.A[j]
+        d = np.hstack([e, np.ones((len(e), 1))]) @ A.T
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        tang = np.stack([-nrm[:, 1], nrm[:, 0]], axis=1)
+        d2 = np.hstack([e + tang, np.ones((len(e), 1))]) @ A.T
+        n = np.cross(d, d2)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        outside = np.hstack([e - nrm, np.ones((len(e), 1))]) @ A.T
+        n = np.where((np.einsum("bi,bi->b", n, outside) < 0)[:, None], -n, n)  # the cone's normal points out of the silhouette
+        Cj = np.broadcast_to(cams.C[j], d.shape)
+        sq = np.einsum("bki,bi->bk", Q - Cj[:, None, :], d)  # neighbours' depths along the ray
+        zq = np.where(valid, sq, np.nan)
+        foot = footprint(cams, j, np.nanmedian(zq, axis=1), cfg)
+        X, nfit, rms, ok = _quadric_through(Cj, d, Q, valid.astype(np.float64), tangent_gap=cfg.contour_gap_cells * foot)
+        s = np.einsum("bi,bi->b", X - Cj, d)
+        among = (s >= np.nanmin(zq, axis=1) - foot) & (s <= np.nanmax(zq, axis=1) + foot)
+        agree = np.abs(np.einsum("bi,bi->b", n, nfit)) > cos_n
+        good = ok & among & agree & (rms < cfg.fill_rms_cells * foot)
+        count("contour_no_tangent", int((~ok).sum()))
+        count("contour_not_among", int((ok & ~among).sum()))
+        count("contour_normal_disagrees", int((ok & among & ~agree).sum()))
+        count("contour_fitted", int(good.sum()))
+        X, n = X[good], n[good]
+        if len(X) == 0:
+            continue
+        vis = visible(views, cams, grid, X, n, cfg, depth_test=True)
+        vis[:, j] = False
+        hull = _inside_hull(cams, grid, X)
+        cosv = np.stack([np.einsum("bi,bi->b", n, cams.C[k] - X) / np.linalg.norm(cams.C[k] - X, axis=1) for k in range(V)], axis=1)
+        ref = np.argmax(np.where(vis, cosv, -np.inf), axis=1)
+        keep = vis.any(1) & hull
+        count("contour_visible", int(keep.sum()))
+        vstar = np.zeros((int(keep.sum()), V), bool)
+        vstar[np.arange(len(vstar)), ref[keep]] = True
+        vstar[:, j] = True
+        out = out.concat(Patches(centre=X[keep], normal=n[keep], ref=ref[keep].astype(np.int64), vstar=vstar, score=np.zeros(len(vstar))))
+    return out

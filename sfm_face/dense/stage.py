@@ -21,7 +21,7 @@ from sfm_face.workspace import Workspace
 logger = logging.getLogger(__name__)
 
 STAGE = "dense"
-FORMAT = 1  # bumped when points.ply changes meaning
+FORMAT = 2  # bumped when points.ply changes meaning (2: confidence 0 marks contour-generator patches)
 
 
 def points_path(workspace: Workspace) -> Path:
@@ -64,7 +64,8 @@ def run(workspace: Workspace, config: DenseConfig, *, overwrite: bool = False, p
 
     Images are undistorted to pinhole first; patches are seeded from Harris/DoG features matched
     along epipolar lines and from the sparse points, then grown in ``config.rounds`` rounds of
-    expansion and filtering (see docs/dense.md). Resumable: skipped when the recorded config
+    expansion and filtering; with 2-image patches, holes are filled from the surrounding surface and
+    the silhouettes add contour-generator patches (see docs/dense.md). Resumable: skipped when the recorded config
     hash, model fingerprint and format match and the PLY exists.
 
     Returns:
