@@ -31,6 +31,15 @@ class CameraMode(enum.StrEnum):
     PER_FOLDER = "per-folder"  # one camera per top-level folder (phone1/, phone2/, ...): one per phone, as a rig needs
 
 
+class RobustLoss(enum.StrEnum):
+    """Loss of the reprojection residuals in a bundle adjustment (Ceres' loss functions)."""
+
+    TRIVIAL = "trivial"  # least squares
+    SOFT_L1 = "soft-l1"  # 2 (sqrt(1 + (r/s)^2) - 1): quadratic below the scale s, linear above
+    HUBER = "huber"  # quadratic below the scale, linear above (a kink at the scale)
+    CAUCHY = "cauchy"  # log(1 + (r/s)^2): large residuals barely count
+
+
 class PairMode(enum.StrEnum):
     """Which image pairs are matched."""
 
@@ -54,6 +63,10 @@ class FeatureConfig:
     sift_contrast_threshold: float = 0.02  # OpenCV default 0.04 loses faint skin/plaster texture; 0.02 measured on temple/kermit
     max_image_size: int = 2000  # longest side used for detection (larger images are downscaled, keypoints scaled back); 0 = never
     root_sift: bool = True  # RootSIFT (Arandjelovic & Zisserman 2012): L1-normalise then sqrt; better matching at no cost
+    affine_max_tilt: int = 0  # ASIFT (Morel & Yu 2009, cv2.AffineFeature): SIFT also on views of the image warped to this
+    # tilt; 0 = off. For cameras far apart (pose2sim's front pair, 49 deg apart: 75 true matches at tilt 5 instead of 28; docs/rig.md)
+    affine_max_features: int = 40000  # ASIFT keypoints kept per image (strongest first); each tilt adds views, ~6 s per 1 Mpx image at tilt 5
+    affine_merge_px: float = 2.0  # ASIFT keypoints within one cell of this many px are one (the strongest kept): repeats of one corner would vote as many inliers
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -63,10 +76,6 @@ class MatchConfig:
     pair_mode: PairMode = PairMode.AUTO  # pair selection strategy
     max_exhaustive_images: int = 30  # AUTO switches from exhaustive to retrieval above this many images
     sequential_window: int = 5  # neighbours in file order matched by SEQUENTIAL / RETRIEVAL
-    affine_max_tilt: int = 0  # ASIFT (Morel & Yu 2009, cv2.AffineFeature): SIFT also on views of the image warped to this
-    # tilt; 0 = off. For cameras far apart (pose2sim's front pair, 49 deg apart: 75 true matches at tilt 5 instead of 28; docs/rig.md)
-    affine_max_features: int = 40000  # ASIFT keypoints kept per image (strongest first); each tilt adds views, ~6 s per 1 Mpx image at tilt 5
-    affine_merge_px: float = 2.0  # ASIFT keypoints within one cell of this many px are one (the strongest kept): repeats of one corner would vote as many inliers
     retrieval_top_k: int = 15  # most similar images per image added by RETRIEVAL
     ratio: float = 0.85  # Lowe's ratio test (Lowe 2004: 0.8); AC-RANSAC absorbs the extra outliers, weak wide-baseline pairs gain (templeSparseRing 13 -> 16 registered)
     mutual: bool = True  # keep only matches that are nearest neighbours in both directions
@@ -90,6 +99,9 @@ class VerifyConfig:
     polish: bool = False  # robust Sampson polish of F after the linear refit: 3x slower, same registrations (docs/sparse.md)
     strict_ratio: float = 0.7  # when F fails on all matches, retry on those with Lowe ratio below this (castle: 10 -> 11/11)
     planar_ratio: float = 0.85  # H inliers / F inliers above this marks the pair PLANAR (COLMAP uses 0.8 on ratios)
+    essential_iterations: int = 16384  # AC-RANSAC iterations of the essential matrix (known intrinsics, mapper.intrinsics), up to
+    # essential_max_pairs pairs; pose2sim front pair over 3 seeds: 0.8-1.1 deg at 16384, 1.0-5.1 deg at 4096; ~4 s on a pair with no model
+    essential_max_pairs: int = 28  # above this many pairs (8 images) E gets max_iterations like F: the cost grows with the pairs
     seed: int = 0  # random seed of the sampling
 
 
@@ -99,9 +111,6 @@ class MapperConfig:
 
     COLMAP's defaults (init_min_num_inliers 100, init_min_tri_angle 16, ignore_two_view_tracks)
     assume many images; for 3-16 photos they leave images unregistered. Our defaults were chosen
-    essential_iterations: int = 16384  # AC-RANSAC iterations of the essential matrix (known intrinsics, mapper.intrinsics), up to
-    # essential_max_pairs pairs; pose2sim front pair over 3 seeds: 0.8-1.1 deg at 16384, 1.0-5.1 deg at 4096; ~4 s on a pair with no model
-    essential_max_pairs: int = 28  # above this many pairs (8 images) E gets max_iterations like F: the cost grows with the pairs
     by measurement with `scripts/bench_sparse.py` (see docs/sparse.md).
     """
 
@@ -137,6 +146,11 @@ class MapperConfig:
     # off with it, 0.2-2% without)
     rig_shared_focal: bool = True  # rig mode: phones filming at one image size share the median of their focal
     # lengths, kept fixed in the rig adjustment (Spot: baselines 0.2-0.3% off instead of 1-2%; sfm/rig.py)
+    rig_loss: RobustLoss = RobustLoss.SOFT_L1  # rig mode: loss of the rig bundle adjustment; features at the mask
+    # edges and on the resampled images' artefacts pull least squares off (Spot 640x360: images' rotation error 0.070
+    # -> 0.043 deg median, phones 0.04-0.18 -> 0.04-0.11 deg; docs/rig.md)
+    rig_loss_scale_px: float = 0.5  # rig mode: residual (pixels) above which `rig_loss` grows linearly or slower
+    # (measured on Spot: 0.25-0.5 best, 2 loses half the gain; the mean reprojection error is ~0.33 px)
     rig_min_motion_deg: float = 3.0  # rig mode: below this rotation of the subject between instants, warn that rig
     # mode adds no new views
     intrinsics: str = ""  # known intrinsics: path of the JSON written by `sfm-face calibrate`; each image gets the camera

@@ -80,6 +80,12 @@ class PipelineConfig:
     video_mode: VideoMode = VideoMode.AUTO  # videos: which keyframes the sparse stage uses, and how
     rig_max_instants: int = 12  # rig mode: at most this many keyframe instants, evenly spread, are reconstructed
     # (8-10 hold the rig as well as more, and the dense stage's time grows with the images; docs/rig.md); 0 = all
+    rig_dense_min_images: int = 5  # rig mode: images a dense patch needs (DenseConfig.min_images, PMVS2's 3 otherwise):
+    # the patches of 3-4 images are the least accurate (Spot 640x360: 90% distance 2.7%); 0 = config.dense's
+    rig_dense_ncc_after: float = 0.85  # rig mode: NCC an image needs to support a patch after optimisation, in the first
+    # round (DenseConfig.ncc_after, PMVS2's 0.7 otherwise; lowered by ncc_relax_per_round each round); 0 = config.dense's
+    rig_dense_max_optimise_views: int = 8  # rig mode: a patch is optimised over at most this many of its best views
+    # besides the reference (DenseConfig.max_optimise_views, 4 otherwise; all views: slower and no better); -1 = config.dense's
 
 
 def classify_inputs(inputs: list[Path]) -> tuple[str, list[Path]]:
@@ -206,6 +212,28 @@ def rig_instant_images(workspace: Workspace, max_instants: int) -> list[str] | N
     return names
 
 
+def rig_dense_config(config: PipelineConfig, max_image_side: int) -> DenseConfig:
+    """The dense options of rig mode: ``config.dense`` with the rig overrides (docs/rig.md).
+
+    Rig mode multiplies the images (tens of views of every part of the subject), so:
+    pyramid level 0 for images up to ``RIG_LEVEL0_MAX_SIDE`` when the level is automatic (that
+    goes by total pixels and would halve small images: Spot 640x360, 40 images: accuracy 0.84% at
+    level 1, 0.57% at 0); a patch must be photo-consistent (NCC above ``rig_dense_ncc_after``) in
+    ``rig_dense_min_images`` images and is optimised over its ``rig_dense_max_optimise_views`` best
+    views (Spot 640x360, 8 instants: accuracy 0.42% -> 0.32%, completeness 93.9% -> 91.3%).
+    """
+    dense = config.dense
+    if dense.level is None and max_image_side <= RIG_LEVEL0_MAX_SIDE:
+        dense = dataclasses.replace(dense, level=0)
+    if config.rig_dense_min_images > 0:
+        dense = dataclasses.replace(dense, min_images=config.rig_dense_min_images)
+    if config.rig_dense_ncc_after > 0:
+        dense = dataclasses.replace(dense, ncc_after=config.rig_dense_ncc_after)
+    if config.rig_dense_max_optimise_views >= 0:
+        dense = dataclasses.replace(dense, max_optimise_views=config.rig_dense_max_optimise_views)
+    return dense
+
+
 def run_after_sparse(workspace: Workspace, config: PipelineConfig, *, overwrite: bool = False, progress: Progress | None = None) -> dict[str, Path]:
     """Dense, mesh and texture on a workspace whose sparse model exists (as far as ``until``)."""
     from sfm_face import dense
@@ -264,10 +292,8 @@ def run(
         logger.info("videos: mode %s (%s), masks %s", mode, why, masks_cfg.mode)
         out["sparse"] = sparse.run(images, workspace, sparse_cfg, overwrite=overwrite, progress=progress)
         after = config
-        if mode is VideoMode.RIG and config.dense.level is None and _max_image_side(workspace) <= RIG_LEVEL0_MAX_SIDE:
-            # Rig mode multiplies the images; the automatic level goes by total pixels and would
-            # halve small images (Spot 640x360, 40 images: accuracy 0.84% at level 1, 0.57% at 0).
-            after = dataclasses.replace(config, dense=dataclasses.replace(config.dense, level=0))
+        if mode is VideoMode.RIG:
+            after = dataclasses.replace(config, dense=rig_dense_config(config, _max_image_side(workspace)))
         out.update(run_after_sparse(workspace, after, overwrite=overwrite, progress=progress))
         return out
     out["sparse"] = sparse.run(files[0], workspace, config.sparse, overwrite=overwrite, progress=progress)

@@ -80,7 +80,7 @@ def test_rig_relative_poses_match_the_static_phones(rig_run: tuple[Workspace, di
     _, figs = rig_run
     rel = figs["relative_poses"]
     assert sorted(rel) == ["phone2", "phone3", "phone4"]
-    # Measured: 0.04-0.20 deg, 0.13-0.17% of the baseline (640x360, 8 instants; docs/rig.md).
+    # Measured: 0.04-0.19 deg, 0.03-0.21% of the baseline over runs (640x360, 8 instants; docs/rig.md).
     assert max(v["rotation_deg"] for v in rel.values()) < 0.5, rel
     assert max(v["translation_share"] for v in rel.values()) < 0.01, rel
 
@@ -100,8 +100,11 @@ def test_rig_mode_beats_the_single_instant(rig_run: tuple[Workspace, dict], spot
     single = _scores(ws, spot_turning, instants=[best], icp=True)
     c_rig, c_one = rig["surface"]["completeness"], single["surface"]["completeness"]
     assert c_rig >= c_one + 0.15, (c_rig, c_one)
-    # Measured at 640x360: 0.57% (the pixel is 0.3% of the diagonal here); see docs/rig.md.
-    assert rig["surface"]["accuracy_rel"] < 0.008, rig["surface"]
+    # Measured at 640x360: 0.32-0.38% at 90-92% completeness, the sparse stage varying between runs
+    # (0.44-0.48% before the robust rig adjustment and the rig dense settings; the pixel is 0.25% of
+    # the diagonal here); see docs/rig.md.
+    assert rig["surface"]["accuracy_rel"] < 0.0045, rig["surface"]
+    assert c_rig > 0.85, rig["surface"]
 
 
 def test_still_head_says_rig_mode_adds_nothing(tmp_path: Path) -> None:
@@ -113,3 +116,24 @@ def test_still_head_says_rig_mode_adds_nothing(tmp_path: Path) -> None:
     assert stages["pipeline"]["mode"] == "static"
     assert "did not move" in stages["pipeline"]["why"] and "rig mode adds nothing" in stages["pipeline"]["why"]
     assert stages["mapping"]["registered_images"] == 4
+
+
+def test_rig_dense_config_applies_the_rig_overrides() -> None:
+    from sfm_face.dense.config import DenseConfig
+
+    cfg = pipeline.rig_dense_config(pipeline.PipelineConfig(), 640)
+    assert (cfg.level, cfg.min_images, cfg.ncc_after, cfg.max_optimise_views) == (0, 5, 0.85, 8)
+    big = pipeline.rig_dense_config(pipeline.PipelineConfig(), 4000)
+    assert big.level is None  # large images keep the automatic level
+    given = DenseConfig(level=1, min_images=3, ncc_after=0.7, max_optimise_views=4)
+    off = pipeline.PipelineConfig(dense=given, rig_dense_min_images=0, rig_dense_ncc_after=0.0, rig_dense_max_optimise_views=-1)
+    assert pipeline.rig_dense_config(off, 640) == given
+
+
+def test_robust_rig_loss_needs_a_positive_scale(tmp_path: Path) -> None:
+    from sfm_face.config import MapperConfig
+    from sfm_face.errors import ConfigError
+    from sfm_face.sfm.rig import apply_rig
+
+    with pytest.raises(ConfigError, match="rig_loss_scale_px"):
+        apply_rig(tmp_path / "database.db", pycolmap.Reconstruction(), MapperConfig(rig=True, rig_loss_scale_px=0.0))

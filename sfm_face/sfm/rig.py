@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import pycolmap
 
-from sfm_face.config import MapperConfig
+from sfm_face.config import MapperConfig, RobustLoss
 from sfm_face.errors import ConfigError
 from sfm_face.evaluate.poses import rotation_angle_deg
 
@@ -153,6 +153,14 @@ def share_focal_lengths(rec: pycolmap.Reconstruction) -> dict[str, float]:
     return out
 
 
+_LOSS = {
+    RobustLoss.TRIVIAL: pycolmap.LossFunctionType.TRIVIAL,
+    RobustLoss.SOFT_L1: pycolmap.LossFunctionType.SOFT_L1,
+    RobustLoss.HUBER: pycolmap.LossFunctionType.HUBER,
+    RobustLoss.CAUCHY: pycolmap.LossFunctionType.CAUCHY,
+}
+
+
 @contextlib.contextmanager
 def _stderr_to(path: Path | None) -> Iterator[None]:
     """Send file descriptor 2 to ``path`` (appended) for the block: pycolmap's bundle adjustment
@@ -181,15 +189,20 @@ def apply_rig(
     Args:
         database_path: The COLMAP database (its rigs and frames are rewritten to match).
         rec: The model from incremental mapping; modified in place.
-        config: Mapping options (``ba_refine_*``, ``rig_min_motion_deg``).
+        config: Mapping options (``ba_refine_*``, ``rig_*``).
         log_path: File that receives pycolmap's log of the adjustment (None: stderr).
 
     Returns:
         :func:`rig_figures` of the adjusted model, with ``warning`` when the subject did not move.
 
     Raises:
-        ConfigError: images not in the rig layout.
+        ConfigError: images not in the rig layout; a robust loss with a scale <= 0.
     """
+    if config.rig_loss is not RobustLoss.TRIVIAL and not config.rig_loss_scale_px > 0:
+        raise ConfigError(
+            f"mapper.rig_loss_scale_px={config.rig_loss_scale_px}: the robust loss needs a scale > 0 px; "
+            "use 0.5 (docs/rig.md) or mapper.rig_loss=trivial"
+        )
     names = [im.name for im in rec.images.values()]
     phones = rig_sensors(names)
     cfg = pycolmap.RigConfig(
@@ -209,10 +222,16 @@ def apply_rig(
     opts.refine_sensor_from_rig = True
     opts.refine_rig_from_world = True
     opts.print_summary = False
+    if config.rig_loss is not RobustLoss.TRIVIAL:
+        # A few features straddle the mask edge (background that is still relative to the phones) or
+        # an artefact of the resampled images; least squares lets them bend the rig (docs/rig.md).
+        opts.ceres.loss_function_type = _LOSS[config.rig_loss]
+        opts.ceres.loss_function_scale = config.rig_loss_scale_px
     with _stderr_to(log_path):
         pycolmap.bundle_adjustment(rec, opts)
     figs = rig_figures(rec)
     figs["shared_focal_px"] = shared
+    figs["loss"] = {"function": str(config.rig_loss), "scale_px": config.rig_loss_scale_px}
     if figs["subject_motion_deg"] < config.rig_min_motion_deg:
         figs["warning"] = (
             f"the subject turned at most {figs['subject_motion_deg']:.2f} deg relative to the phones between the instants "
