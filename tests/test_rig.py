@@ -38,8 +38,8 @@ def _render(out: Path, *, turn: float, nod: float, size: tuple[int, int], durati
 
 @pytest.fixture(scope="module")
 def spot_turning(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """4 phones at 640x360, 3 s at 15 fps, the head turning 40 degrees and nodding."""
-    return _render(tmp_path_factory.mktemp("rig") / "capture", turn=40.0, nod=8.0, size=(640, 360), duration=3.0)
+    """4 phones at 960x540 (the Spot benchmark's size), 3 s at 15 fps, the head turning 40 degrees and nodding."""
+    return _render(tmp_path_factory.mktemp("rig") / "capture", turn=40.0, nod=8.0, size=(960, 540), duration=3.0)
 
 
 def _videos(capture: Path) -> list[str]:
@@ -80,7 +80,7 @@ def test_rig_relative_poses_match_the_static_phones(rig_run: tuple[Workspace, di
     _, figs = rig_run
     rel = figs["relative_poses"]
     assert sorted(rel) == ["phone2", "phone3", "phone4"]
-    # Measured: 0.04-0.19 deg, 0.03-0.21% of the baseline over runs (640x360, 8 instants; docs/rig.md).
+    # Measured: 0.03-0.16 deg, 0.04-0.16% of the baseline over runs (960x540, 8 instants; docs/rig.md).
     assert max(v["rotation_deg"] for v in rel.values()) < 0.5, rel
     assert max(v["translation_share"] for v in rel.values()) < 0.01, rel
 
@@ -100,10 +100,12 @@ def test_rig_mode_beats_the_single_instant(rig_run: tuple[Workspace, dict], spot
     single = _scores(ws, spot_turning, instants=[best], icp=True)
     c_rig, c_one = rig["surface"]["completeness"], single["surface"]["completeness"]
     assert c_rig >= c_one + 0.15, (c_rig, c_one)
-    # Measured at 640x360: 0.32-0.38% at 90-92% completeness, the sparse stage varying between runs
-    # (0.44-0.48% before the robust rig adjustment and the rig dense settings; the pixel is 0.25% of
-    # the diagonal here); see docs/rig.md.
-    assert rig["surface"]["accuracy_rel"] < 0.0045, rig["surface"]
+    # Measured at 960x540 (scripts/bench_rig.py --size 960x540, three runs): 0.208-0.260% at 93-94%
+    # completeness, against the issue's 0.3%; the single best instant 68-71% (0.27-0.37%). The
+    # incremental mapping is not repeatable from run to run (shared focal length 0.8% long in one
+    # run), so the test allows 0.33%. At 640x360: 0.32-0.38% (the pixel is 0.25% of the diagonal
+    # there, 0.17% here); docs/rig.md.
+    assert rig["surface"]["accuracy_rel"] < 0.0033, rig["surface"]
     assert c_rig > 0.85, rig["surface"]
 
 
