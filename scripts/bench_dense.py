@@ -48,7 +48,9 @@ def render_capture(mesh: Path, ws: Workspace, size: str, phones: int, *, gt_pose
         rec.write(str(ws.sparse_model_dir(0)))
         if not ws.images_dir.exists():
             ws.images_dir.symlink_to(cap / "images")
-    else:
+    elif not (ws.sparse_model_dir(0) / "images.bin").exists():
+        # Once only: on a rerun the --gt-masks of the first run would restrict the features to the
+        # subject and give another (worse) sparse model (Spot: 0.43 deg instead of 0.02 deg).
         sparse.run(cap / "images", ws, SparseConfig())
     return cap
 
