@@ -36,7 +36,12 @@ from sfm_face import sparse
 from sfm_face.capture.decode import iter_frames
 from sfm_face.capture.masks import background_model, subject_mask
 from sfm_face.config import FeatureConfig, MapperConfig, SparseConfig
-from sfm_face.evaluate.poses import CameraPose, poses_from_reconstruction, umeyama
+from sfm_face.evaluate.poses import (
+    CameraPose,
+    poses_from_reconstruction,
+    rotation_angle_deg,
+    umeyama,
+)
 from sfm_face.sfm import mapping
 from sfm_face.stereo.calibration import calibrate_cameras, write_intrinsics_json
 from sfm_face.workspace import Workspace
@@ -46,11 +51,6 @@ DATA = REPO.parent / "shared" / "data" / "pose2sim_demo_singleperson"
 CAMS = ("cam01", "cam02", "cam03", "cam04")
 #: ASIFT on at most 1152 px (tilt 5): the front pair's 49 degrees of viewpoint (docs/rig.md).
 ASIFT = FeatureConfig(affine_max_tilt=5, max_image_size=1152)
-
-
-def rotation_angle_deg(R: np.ndarray) -> float:
-    """Angle of a rotation matrix, degrees."""
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
 
 def read_gt(data: Path) -> dict[str, CameraPose]:
@@ -144,7 +144,7 @@ def evaluate(rec: pycolmap.Reconstruction | None, gt: dict[str, CameraPose]) -> 
         dst = np.array([gt[n].center for n in names])
         s, R, t = umeyama(src, dst)
         err = np.linalg.norm((s * (R @ src.T)).T + t - dst, axis=1)
-        rot = [rotation_angle_deg(est[n].R @ R.T @ gt[n].R.T) for n in names]
+        rot = [float(rotation_angle_deg(est[n].R @ R.T @ gt[n].R.T)) for n in names]
         row.update(centre_err_m=dict(zip(names, err.tolist(), strict=True)), rot_err_deg=dict(zip(names, rot, strict=True)))
     elif len(names) == 2:
         a, b = names
@@ -152,7 +152,7 @@ def evaluate(rec: pycolmap.Reconstruction | None, gt: dict[str, CameraPose]) -> 
         d_est = est[a].R @ (est[b].center - est[a].center)
         d_gt = gt[a].R @ (gt[b].center - gt[a].center)
         cosang = d_est @ d_gt / np.linalg.norm(d_est) / np.linalg.norm(d_gt)
-        row.update(rel_rot_err_deg=rotation_angle_deg(rel_est @ rel_gt.T), baseline_dir_err_deg=float(np.degrees(np.arccos(np.clip(cosang, -1, 1)))))
+        row.update(rel_rot_err_deg=float(rotation_angle_deg(rel_est @ rel_gt.T)), baseline_dir_err_deg=float(np.degrees(np.arccos(np.clip(cosang, -1, 1)))))
     if rec is not None:
         row["focal_px"] = {Path(img.name).stem: float(img.camera.params[0]) for img in rec.images.values() if img.has_pose}
     return row

@@ -21,16 +21,17 @@ import pycolmap
 from sfm_face import sparse
 from sfm_face.capture.decode import iter_frames
 from sfm_face.config import FeatureConfig, MapperConfig, SparseConfig
-from sfm_face.evaluate.poses import CameraPose, poses_from_reconstruction, umeyama
+from sfm_face.evaluate.poses import (
+    CameraPose,
+    poses_from_reconstruction,
+    rotation_angle_deg,
+    umeyama,
+)
 from sfm_face.stereo.calibration import calibrate_cameras, write_intrinsics_json
 from sfm_face.workspace import Workspace
 from tests.conftest import shared_dataset
 
 CAMS = ("cam01", "cam02", "cam03", "cam04")
-
-
-def _angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
 
 def test_front_pair_registers_with_the_qualisys_geometry(tmp_path: Path) -> None:
@@ -75,7 +76,7 @@ def test_front_pair_registers_with_the_qualisys_geometry(tmp_path: Path) -> None
     qual = json.loads((data / "calibration" / "cameras_opencv_derived.json").read_text())
     gt = {k: CameraPose(R=np.array(v["R_world_to_cam"]), t=np.array(v["t_world_to_cam_m"]), K=np.array(v["K"])) for k, v in qual.items()}
     a, b = est["cam01"], est["cam02"]
-    rel_err = _angle_deg((b.R @ a.R.T) @ (gt["cam02"].R @ gt["cam01"].R.T).T)
+    rel_err = float(rotation_angle_deg((b.R @ a.R.T) @ (gt["cam02"].R @ gt["cam01"].R.T).T))
     d_est = a.R @ (b.center - a.center)
     d_gt = gt["cam01"].R @ (gt["cam02"].center - gt["cam01"].center)
     dir_err = float(np.degrees(np.arccos(np.clip(d_est @ d_gt / np.linalg.norm(d_est) / np.linalg.norm(d_gt), -1, 1))))

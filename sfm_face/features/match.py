@@ -38,7 +38,7 @@ from sfm_face.config import FeatureConfig, MatchConfig, PairMode, VerifyConfig, 
 from sfm_face.errors import InputError
 from sfm_face.features import acransac
 from sfm_face.features.extract import STAGE as FEATURES_STAGE
-from sfm_face.features.extract import ImageFeatures, load_features
+from sfm_face.features.extract import ImageFeatures, _stamp, load_features
 from sfm_face.progress import Progress
 from sfm_face.workspace import Workspace
 
@@ -398,10 +398,8 @@ def run(
     features_manifest = workspace.read_json(workspace.manifest_path(FEATURES_STAGE))
     if not features_manifest:
         raise InputError(f"{workspace.root}: no features yet; run the features stage first (`sfm-face sparse`)")
-    intr_stamp = None
-    if intrinsics:
-        p = Path(intrinsics).expanduser()
-        intr_stamp = [str(p.resolve()), p.stat().st_mtime_ns if p.exists() else None]
+    intr_path = Path(intrinsics).expanduser() if intrinsics else None
+    intr_stamp = [str(intr_path.resolve()), _stamp(intr_path)] if intr_path is not None and intr_path.exists() else intrinsics
     digest = config_hash(config, verify, features_manifest.get("config_hash"), names, intr_stamp)
     if not overwrite and workspace.stage_is_current(STAGE, digest, [workspace.matches_path]):
         logger.info("matching: up to date, skipped")

@@ -147,11 +147,13 @@ def match_intrinsics(names: list[str], cameras: dict[str, KnownIntrinsics], *, w
     return out
 
 
-def known_camera(cal: KnownIntrinsics, width: int, height: int, *, where: str = "image") -> pycolmap.Camera:
-    """A COLMAP camera from a calibration, at the image size (same size, or the same aspect ratio scaled).
+def scaled_calibration(cal: KnownIntrinsics, width: int, height: int, *, where: str = "image") -> np.ndarray:
+    """(3, 3) OpenCV K of a calibration at an image size (the same size, or the same aspect ratio scaled).
 
-    The principal point moves by +0.5 px into COLMAP's pixel convention (docs/conventions.md);
-    a scaled image scales K about the image corner in that convention.
+    A scaled image scales K about the image corner in COLMAP's pixel convention (x + 0.5).
+
+    Raises:
+        InputError: another aspect ratio.
     """
     cw, ch = cal.image_size
     sx, sy = width / cw, height / ch
@@ -161,7 +163,16 @@ def known_camera(cal: KnownIntrinsics, width: int, height: int, *, where: str = 
             "calibrate at the image size, or write K for the crop into the file (docs/rig.md)"
         )
     K = cal.K
-    params = [sx * K[0, 0], sy * K[1, 1], sx * (K[0, 2] + 0.5), sy * (K[1, 2] + 0.5)]
+    return np.array([[sx * K[0, 0], 0.0, sx * (K[0, 2] + 0.5) - 0.5], [0.0, sy * K[1, 1], sy * (K[1, 2] + 0.5) - 0.5], [0.0, 0.0, 1.0]])
+
+
+def known_camera(cal: KnownIntrinsics, width: int, height: int, *, where: str = "image") -> pycolmap.Camera:
+    """A COLMAP camera from a calibration, at the image size (see :func:`scaled_calibration`).
+
+    The principal point moves by +0.5 px into COLMAP's pixel convention (docs/conventions.md).
+    """
+    K = scaled_calibration(cal, width, height, where=where)
+    params = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]
     d = cal.dist
     model = "OPENCV" if not np.any(d[4:]) else "FULL_OPENCV"
     params += list(d[:4]) if model == "OPENCV" else list(d)
@@ -173,27 +184,15 @@ def known_camera(cal: KnownIntrinsics, width: int, height: int, *, where: str = 
 def image_intrinsics(names: list[str], sizes: dict[str, tuple[int, int]], path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Per image, its calibrated (3, 3) K (OpenCV pixels, scaled to the image size) and (8,) distortion.
 
-    The same matching and scaling rules as :func:`known_camera`; used to verify pairs with an
-    essential matrix when the intrinsics are known.
+    The matching rule of :func:`match_intrinsics` and the scaling of :func:`scaled_calibration`,
+    as for the database's cameras; used to verify pairs with an essential matrix.
     """
     cals = read_intrinsics(path)
     which = match_intrinsics(names, cals, where=str(path))
-    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    for name in names:
-        cal = cals[which[name]]
-        w, h = sizes[name]
-        cw, ch = cal.image_size
-        sx, sy = w / cw, h / ch
-        if abs(sx / sy - 1) > 1e-3:
-            raise InputError(
-                f"{name}: size {w}x{h} is not the size of calibration {cal.name!r} ({cw}x{ch}) nor that size scaled; "
-                "calibrate at the image size, or write K for the crop into the file (docs/rig.md)"
-            )
-        K = cal.K
-        # Scaled about the corner in COLMAP's convention (x + 0.5), as in known_camera.
-        k = np.array([[sx * K[0, 0], 0.0, sx * (K[0, 2] + 0.5) - 0.5], [0.0, sy * K[1, 1], sy * (K[1, 2] + 0.5) - 0.5], [0.0, 0.0, 1.0]])
-        out[name] = (k, cal.dist.copy())
-    return out
+    return {
+        name: (scaled_calibration(cals[which[name]], *sizes[name], where=name), cals[which[name]].dist.copy())
+        for name in names
+    }
 
 
 def known_camera_groups(workspace: Workspace, names: list[str], config: MapperConfig) -> tuple[list[list[str]], list[pycolmap.Camera]]:
