@@ -102,7 +102,7 @@ def score(ws: Workspace, cap: Path, ply: Path) -> dict[str, float]:
     for m in (2, 3, 4):
         if (k == m).any():
             out[f"accuracy_rel_{m}_images"] = float(np.quantile(d[k == m], 0.9))
-    silhouette = pts["confidence"][inside] == 0  # contour-generator patches (no NCC)
+    silhouette = pts["confidence"][inside] == 0  # contour-generator patches and grazing hole fills (no NCC)
     if silhouette.any():
         out["accuracy_rel_contour"] = float(np.quantile(d[silhouette], 0.9))
         out["contour_points"] = int(silhouette.sum())
@@ -194,7 +194,7 @@ def main() -> None:
           f"mean NCC {fig['mean_confidence']:.3f}, share NCC > 0.7: {fig['share_confidence_above_0.7']:.3f}")
     if "fill_candidates" in fig:
         print(f"  holes filled: {fig['fill_added']} of {fig['fill_candidates']} candidates in {fig['seconds_fill']:.2f} s "
-              f"and {fig.get('contour_added', 0)} contour-generator patches "
+              f"({fig.get('fill_waived', 0)} only grazing views see) and {fig.get('contour_added', 0)} contour-generator patches "
               f"(not visible {fig['fill_not_visible']}, outside the visual hull {fig['fill_outside_hull']}, untextured {fig['fill_untextured']}, no match {fig['fill_no_match']})")
     print(f"  peak memory {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2:.2f} GiB")
     out = {"seconds_total": total, "dense": fig}
@@ -205,7 +205,7 @@ def main() -> None:
               f"over {sc['num_gt_points']} GT points seen by >= 2 phones; spurious {sc['spurious_share'] * 100:.1f}%")
         per = ", ".join(f"{m} images {sc[f'accuracy_rel_{m}_images'] * 100:.3f}%" for m in (2, 3, 4) if f"accuracy_rel_{m}_images" in sc)
         if "accuracy_rel_contour" in sc:
-            per += f", contour generators ({sc['contour_points']}) {sc['accuracy_rel_contour'] * 100:.3f}%"
+            per += f", score-0 points: contour generators and grazing fills ({sc['contour_points']}) {sc['accuracy_rel_contour'] * 100:.3f}%"
         print(f"  accuracy(90%) per support: {per}; normal error median {sc['normal_error_median_deg']:.1f} deg, "
               f"90% {sc['normal_error_p90_deg']:.1f} deg; camera rotation error median {sc['rotation_error_median_deg']:.3f} deg")
     if args.png:

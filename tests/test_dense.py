@@ -391,6 +391,40 @@ def test_holes_of_a_plane_are_filled_on_the_plane() -> None:
     assert A.vstar.all()  # both other views match
 
 
+def test_grazing_hole_candidates_are_kept_inside_the_outline_only() -> None:
+    """`accept_filled` with `fill_grazing_deg`: sphere points that the reference sees frontally and the only other
+    view sees at 78-86 degrees (its NCC cannot judge them) are kept without a match (score 0); without the waiver
+    almost none are. Moved 0.06 outwards (2.2 px outside the grazing view's silhouette, inside its mask grown by 3 px)
+    they are refused by the refined-outline test (`fill_grazing_outline_px`), and kept without it."""
+    from sfm_face.dense.pmvs import Grid, Stats, accept_filled
+
+    centre, radius = np.array([0.0, 0.0, 4.0]), 1.0
+    Cs = [centre + 4 * np.array([np.sin(a), 0.0, -np.cos(a)]) for a in np.radians([-60.0, 0.0, 60.0])]
+    views = [sphere_view(C, f"s{k}.png", centre, radius) for k, C in enumerate(Cs)]
+    cams = Cameras.of(views)
+    rng = np.random.default_rng(4)
+    nrm = rng.normal(size=(100_000, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    X = centre + radius * nrm
+    ang = np.degrees(np.arccos(np.clip(np.stack([np.einsum("bi,bi->b", nrm, (C - X) / np.linalg.norm(C - X, axis=1, keepdims=True))
+                                                 for C in Cs], axis=1), -1, 1)))
+    sel = (ang[:, 0] > 78) & (ang[:, 0] < 86) & (ang[:, 1] < 65) & (ang[:, 2] > 90)
+    X, nrm = X[sel], nrm[sel]
+    assert len(X) > 50
+    ref = np.ones(len(X), np.int64)
+
+    def kept(offset: float, **over: float) -> tuple[int, int]:
+        cfg = DenseConfig(level=0, max_view_angle_deg=88.0, **over)  # type: ignore[arg-type]
+        A = accept_filled(views, cams, Grid(views, cfg), X + offset * nrm, nrm, ref, cfg, stats=Stats())
+        return len(A), int((A.score == 0).sum())
+
+    n, waived = kept(0.0)
+    assert n >= 0.95 * len(X) and waived >= 0.8 * len(X), (n, waived, len(X))
+    assert kept(0.0, fill_grazing_deg=90.0)[0] <= 0.2 * len(X)
+    assert kept(0.06)[0] == 0
+    assert kept(0.06, fill_grazing_outline_px=-1.0)[0] >= 0.95 * len(X)
+
+
 def test_ply_round_trip(tmp_path: Path) -> None:
     rng = np.random.default_rng(1)
     pts, nor = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))

@@ -67,6 +67,8 @@ class DenseConfig:
     fill_rms_cells: float = 0.5  # rms residual of the paraboloid fit, in cell footprints, above which the neighbourhood is not one smooth surface (measured on Spot: 1.0 0.3% less complete, p90 error 0.273% vs 0.260%; 0.35 0.5% less complete)
     fill_min_texture: float = 0.5  # `min_texture` of hole candidates (their depth does not come from the texture)
     fill_ncc: float = 0.5  # NCC a hole candidate needs in at least one other view, below alpha1: the depth comes from the neighbours, the images must only not contradict it (measured on Spot: 0.6 0.6-0.9% less complete; 0.45 no gain)
+    fill_grazing_deg: float = 75.0  # a hole candidate no other view matches is kept when the only others that see it see it beyond this angle from its normal (their NCC cannot judge it; score 0) and none contradicts it (pmvs.accept_filled; measured on Spot with our sparse model: completeness 89.4% -> 90.7%, accuracy 0.242% -> 0.253%; 80: 90.4%, 65: 90.8-91.1%); 90: off
+    fill_grazing_outline_px: float = 1.0  # ... and lies inside every view's refined silhouette (pmvs.silhouette_edges) within this many pixels (measured on Spot: without it accuracy 0.285%; 2 px 0.262%, 0.5 px as 1 px); < 0: no such test
     contour: bool = True  # with the final fill: patches on the contour generators of the silhouettes (pmvs.contour_patches; needs masks)
     contour_search_px: float = 6.0  # the silhouette is searched this far inside a mask's boundary (masks grown by a few pixels)
     contour_consistency_px: float = 0.75  # ... silhouette points off the median of their 9 neighbours' offsets by more are dropped

@@ -8,8 +8,9 @@ pyramid levels, waves and rounds only.
 
 With few views (2-image patches accepted) two priors fill in where two images leave the depth
 open: holes of the surface get points on a paraboloid fitted to the patches around them, kept
-where the images do not contradict it (:func:`fill_candidates`, :func:`accept_filled`), and the
-silhouettes give points on their contour generators (:func:`contour_patches`).
+where the images do not contradict it (:func:`fill_candidates`, :func:`accept_filled`; where the
+only other views see it edge-on, inside the refined silhouettes), and the silhouettes give points
+on their contour generators (:func:`contour_patches`).
 """
 
 from __future__ import annotations
@@ -83,6 +84,7 @@ class Grid:
         self.tried = [np.zeros(s, np.int32) for s in self.shape]  # expansion candidates proposed in each cell (PMVS2 m_counts)
         self.depth = [np.full(s, np.inf) for s in self.shape]
         self.mask = []
+        self._outlines: dict[int, tuple[cKDTree | None, NDArray[np.float64], NDArray[np.float64]]] = {}
         for v in views:
             if v.mask is None:
                 self.mask.append(None)
@@ -90,6 +92,13 @@ class Grid:
                 h, w = self.shape[len(self.mask)]
                 m = cv2.resize(v.mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_AREA) > 0
                 self.mask.append(m)
+
+    def outline(self, views: list[View], j: int, cfg: DenseConfig) -> tuple[cKDTree | None, NDArray[np.float64], NDArray[np.float64]]:
+        """View j's refined silhouette (:func:`silhouette_edges`, computed once): KD-tree, points (M, 2), inward normals (M, 2)."""
+        if j not in self._outlines:
+            e, nrm = silhouette_edges(views[j], cfg)
+            self._outlines[j] = (cKDTree(e) if len(e) else None, e, nrm)
+        return self._outlines[j]
 
     def cells(self, cams: Cameras, j: int, X: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]]:
         uv, z = project(cams, j, X)
@@ -830,6 +839,23 @@ def fill_candidates(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig) -> 
     return np.concatenate(out_c), np.concatenate(out_n), np.concatenate(out_r)
 
 
+def _inside_outlines(views: list[View], cams: Cameras, grid: Grid, X: NDArray[np.float64], cfg: DenseConfig) -> NDArray[np.bool_]:
+    """Whether points (B, 3) lie inside every view's refined silhouette (:func:`silhouette_edges`) within
+    ``fill_grazing_outline_px``: a sub-pixel visual-hull test (the masks are grown, their cells 2 px wide)."""
+    ok = np.ones(len(X), bool)
+    for j in range(len(views)):
+        tree, e, nrm = grid.outline(views, j, cfg)
+        if tree is None:
+            continue
+        uv, z = project(cams, j, X)
+        dist, i = tree.query(uv, k=1, distance_upper_bound=cfg.contour_search_px)
+        near = np.isfinite(dist) & (z > 0)
+        i = np.where(near, i, 0)
+        sd = np.einsum("bi,bi->b", uv - e[i], nrm[i])  # > 0 inside the subject
+        ok &= ~near | (sd >= -cfg.fill_grazing_outline_px)
+    return ok
+
+
 def _inside_hull(cams: Cameras, grid: Grid, X: NDArray[np.float64]) -> NDArray[np.bool_]:
     """Whether points (B, 3) project inside the mask of every view (with a mask) whose image holds them: the visual hull.
 
@@ -851,6 +877,14 @@ def accept_filled(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[
     its reference is in V(p), it lies inside the visual hull (:func:`_inside_hull`), its reference samples are
     textured (``fill_min_texture``) and at least one other view of V(p) matches with NCC > ``fill_ncc``; V* holds
     those views. ``stats`` (optional) counts the rejections.
+
+    Grazing views (``fill_grazing_deg``): where the only other views that see the candidate (in the image and the
+    mask, in front, not occluded) see it beyond ``fill_grazing_deg`` from its normal, no NCC can judge it (the band
+    of a few pixels inside a grazing view's silhouette, between the last photo-consistent patch and the contour
+    generator). Such a candidate is kept without a match when no other view contradicts it and it lies inside
+    every view's refined silhouette within ``fill_grazing_outline_px`` (:func:`_inside_outlines`; the masks are
+    grown and their cells 2 px wide, and 87% of the waived points more than 0.6% off the surface on Spot
+    lay outside the surface). V* = reference + the grazing views; score 0 (PLY confidence 0, like contour patches).
     """
     V = len(views)
     out = Patches.empty(V)
@@ -866,11 +900,24 @@ def accept_filled(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[
         Vs[ar, r] = False
         hull = _inside_hull(cams, grid, c)
         textured = std > cfg.fill_min_texture
-        ok = vis[ar, r] & hull & textured & (Vs.sum(1) >= 1)
+        matched = Vs.sum(1) >= 1
+        waived = np.zeros(len(r), bool)
+        if cfg.fill_grazing_deg < 90.0:
+            seen = visible(views, cams, grid, c, n, dataclasses.replace(cfg, max_view_angle_deg=89.99), depth_test=True)
+            seen[ar, r] = False
+            cosv = np.stack([np.einsum("bi,bi->b", n, cams.C[k] - c) / np.linalg.norm(cams.C[k] - c, axis=1) for k in range(V)], axis=1)
+            grazing = seen & (cosv < np.cos(np.radians(cfg.fill_grazing_deg)))
+            contradicted = seen & ~grazing & ~(v > cfg.fill_ncc)
+            waived = ~matched & grazing.any(1) & ~contradicted.any(1)
+            if cfg.fill_grazing_outline_px >= 0 and waived.any():
+                waived &= _inside_outlines(views, cams, grid, c, cfg)
+            Vs |= grazing & waived[:, None]
+        ok = vis[ar, r] & hull & textured & (matched | waived)
+        counts["fill_waived"] = counts.get("fill_waived", 0) + int((ok & waived).sum())
         for key, bad in (("fill_not_visible", ~vis[ar, r]), ("fill_outside_hull", vis[ar, r] & ~hull),
                          ("fill_untextured", vis[ar, r] & hull & ~textured), ("fill_no_match", vis[ar, r] & hull & textured & ~ok)):
             counts[key] = counts.get(key, 0) + int(bad.sum())
-        sc = mean_score(ncc, Vs)
+        sc = np.where(waived, 0.0, mean_score(ncc, Vs))
         Vs[ar, r] = True
         good = np.nonzero(ok)[0]
         out = out.concat(Patches(centre=c[good], normal=n[good], ref=r[good], vstar=Vs[good], score=sc[good]))
