@@ -163,6 +163,7 @@ def run_cmd(
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo every stage even if its outputs are current.")] = False,
     until: Annotated[str, typer.Option(help="Last stage to run: sparse, dense, mesh or texture.")] = "texture",
     offsets: Annotated[str | None, typer.Option(help="Videos: time offsets in seconds, comma-separated, instead of measuring them.")] = None,
+    cameras: Annotated[Path | None, typer.Option(help="Videos: calibration of the static phones (COLMAP model folder or cameras JSON): frame-exact sync by silhouette coherence (see `sfm-face sync --cameras`).")] = None,
     num_keyframes: Annotated[int | None, typer.Option("--num-keyframes", "-n", help="Videos: number of synchronized instants to reconstruct from.")] = None,
     octree_depth: Annotated[int | None, typer.Option(help="Poisson octree depth (default 10).")] = None,
     mode: Annotated[str, typer.Option(help="Videos: auto (rig when the phones stood still), static (the phones at one instant), rig (every instant as one pose of the phone rig around the moving subject; docs/rig.md), all.")] = "auto",
@@ -192,6 +193,8 @@ def run_cmd(
         sync_cfg = base.sync
         if offsets is not None:
             sync_cfg = dataclasses.replace(sync_cfg, method=SyncMethod.MANUAL, offsets_s=_parse_offsets(offsets))
+        if cameras is not None:
+            sync_cfg = dataclasses.replace(sync_cfg, cameras=str(cameras))
         return dataclasses.replace(
             base,
             until=stage,
@@ -362,6 +365,7 @@ def sync_cmd(
     offsets: Annotated[str | None, typer.Option(help="Give the offsets by hand: comma-separated seconds, world = offset + local time, e.g. 0,0.42,-1.3.")] = None,
     max_offset: Annotated[float, typer.Option(help="Largest |offset| searched in seconds; 0: any leaving --min-overlap of common time.")] = 0.0,
     min_overlap: Annotated[float, typer.Option(help="Seconds of common time the clips must share (default 0.5).")] = 0.5,
+    cameras: Annotated[Path | None, typer.Option(help="Calibration of the static phones (a COLMAP sparse model folder or a cameras JSON file, docs/capture_sync.md): motion offsets are refined to the frame by silhouette coherence.")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo even if sync.json is current.")] = False,
 ) -> None:
     """Time offsets of hand-started phone videos from their audio (GCC-PHAT), a light switch or motion: WS/sync.json."""
@@ -377,7 +381,8 @@ def sync_cmd(
             m = SyncMethod(method)
         except ValueError:
             raise ConfigError(f"--method {method!r}: use auto, audio or visual") from None
-        return SyncConfig(method=m, offsets_s=_parse_offsets(offsets), max_offset_s=max_offset, min_overlap_s=min_overlap)
+        return SyncConfig(method=m, offsets_s=_parse_offsets(offsets), max_offset_s=max_offset, min_overlap_s=min_overlap,
+                          cameras=str(cameras) if cameras is not None else "")
 
     cfg = _guard(build)
     with RichProgress(console) as progress:

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
-from fractions import Fraction
 from pathlib import Path
+from types import ModuleType
 
-import av
 import cv2
 import numpy as np
 import pytest
@@ -193,27 +193,17 @@ def test_keyframes_rig_layout(synthetic_videos: Path, tmp_path: Path) -> None:
     assert fig["keyframes"] == 5
 
 
+def _bench_sync() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("bench_sync_pose2sim", Path(__file__).resolve().parents[1] / "scripts" / "bench_sync_pose2sim.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def _trim_copy(src: Path, dst: Path, skip: int) -> None:
-    """Re-encode ``src`` without its first ``skip`` frames, PTS restarting at 0 (60 fps)."""
-    tb = Fraction(1, 15360)
-    with av.open(str(src)) as ci, av.open(str(dst), "w") as co:
-        vi = ci.streams.video[0]
-        vo = co.add_stream("libx264", rate=60)
-        vo.width, vo.height = vi.codec_context.width, vi.codec_context.height
-        vo.pix_fmt = "yuv420p"
-        vo.options = {"crf": "23", "preset": "ultrafast"}
-        vo.time_base = tb
-        vo.codec_context.time_base = tb
-        for j, f in enumerate(ci.decode(vi)):
-            if j < skip:
-                continue
-            g = f.reformat(format="yuv420p")
-            g.pts = (j - skip) * 256
-            g.time_base = tb
-            for p in vo.encode(g):
-                co.mux(p)
-        for p in vo.encode():
-            co.mux(p)
+    """Re-encode ``src`` without its first ``skip`` frames, PTS restarting at 0 (60 fps): scripts/bench_sync_pose2sim.py."""
+    _bench_sync().trim_copy(src, dst, skip)
 
 
 def test_pose2sim_decode_mixed_codecs() -> None:
@@ -245,6 +235,31 @@ def test_pose2sim_trims_motion_sync(tmp_path: Path) -> None:
     assert np.abs(err).max() < 7.0, got
     assert np.median(np.abs(err[1:])) < 3.0, got
     assert data["low_confidence"] and all("--offsets" in w for w in data["warnings"])
+
+
+def test_pose2sim_trims_silhouette_sync_exact(tmp_path: Path) -> None:
+    """Known trims of the real 60 fps videos, recovered exactly by silhouette coherence with the rig's calibration.
+
+    The Qualisys cameras (scripts/bench_sync_pose2sim.py writes them as a cameras JSON for the videos'
+    pixels) refine the motion offsets: measured 6.79, 3.14, 12.16 frames for trims 7, 3, 12, and every
+    camera within 0.22 frame on 5 trim sets (docs/capture_sync.md).
+    """
+    data_dir = shared_dataset("pose2sim_demo_singleperson")
+    bench = _bench_sync()
+    cams = bench.qualisys_cameras_json(data_dir, tmp_path / "cameras.json")
+    trims = [0, 7, 3, 12]
+    copies = []
+    for v, s in zip(sorted((data_dir / "videos").glob("cam0*.mp4")), trims, strict=True):
+        copies.append(tmp_path / v.name)
+        bench.trim_copy(v, copies[-1], s)
+    data = sync.measure_offsets(copies, SyncConfig(method=SyncMethod.VISUAL, cameras=str(cams)))
+    got = np.asarray([p["offset_s"] * 60 for p in data["phones"].values()])
+    true = np.asarray([t - trims[0] for t in trims], dtype=np.float64)
+    assert (np.round(got) == true).all(), got
+    assert np.abs(got - true).max() < 0.4, got
+    phones = list(data["phones"].values())
+    assert all(p["method"] == "silhouette" and p["confidence"] >= 1.0 for p in phones[1:]), phones
+    assert not data["low_confidence"] and data["silhouette"]["lattice_frames"] == [0, 7, 3, 12]
 
 
 def test_interpolate_frame_between_shifted_images() -> None:

@@ -133,3 +133,58 @@ def test_cli_sync_and_keyframes(clips: dict[str, Path], tmp_path: Path) -> None:
     r2 = CliRunner().invoke(app, ["keyframes", str(clips["a"]), str(clips["b"]), "-o", str(ws), "-n", "3"])
     assert r2.exit_code == 0, r2.output
     assert len(list((ws / "images" / "phone2").glob("frame_*.png"))) == 3
+
+
+def _cameras(path: Path, sizes: list[tuple[int, int]]) -> Path:
+    """Two phones 1 m apart looking along +z at a point 3 m away (cameras JSON, docs/capture_sync.md)."""
+    import json
+
+    cams = {}
+    for k, (w, h) in enumerate(sizes):
+        K = [[60.0, 0, w / 2], [0, 60.0, h / 2], [0, 0, 1]]
+        cams[f"phone{k + 1}"] = {"K": K, "dist": [0, 0, 0, 0], "R": np.eye(3).tolist(), "t": [-float(k), 0.0, 0.0], "image_size": [w, h]}
+    path.write_text(json.dumps({"cameras": cams}))
+    return path
+
+
+@pytest.mark.parametrize(
+    ("content", "words"),
+    [
+        (None, "no such cameras file"),
+        ("not json", "not a cameras JSON"),
+        ("one", "no camera for b.mp4"),
+        ('{"cameras": {"phone1": {}, "phone2": {}}}', "camera 'phone1' needs K as 3x3 numbers"),
+        ("sizes", "is calibrated at 32x24 but b.mp4 is 64x48"),
+    ],
+)
+def test_cli_sync_bad_cameras_file(clips: dict[str, Path], tmp_path: Path, content: str | None, words: str) -> None:
+    cams = tmp_path / "cameras.json"
+    if content == "sizes":
+        _cameras(cams, [(64, 48), (32, 24)])
+    elif content == "one":
+        _cameras(cams, [(64, 48)])
+    elif content is not None:
+        cams.write_text(content)
+    res = CliRunner().invoke(app, ["sync", str(clips["a"]), str(clips["b"]), "-o", str(tmp_path / "ws"), "--method", "visual", "--cameras", str(cams)])
+    assert res.exit_code == InputError.exit_code, res.output
+    assert words in res.output and "Traceback" not in res.output
+    assert str(cams) in res.output.replace("\n", "")
+
+
+def test_rig_cameras_from_a_colmap_model(clips: dict[str, Path], tmp_path: Path) -> None:
+    """`read_rig_cameras` on a COLMAP model in the keyframes' rig layout: each phone's first image, K moved to
+    OpenCV's pixel centres (-0.5), OPENCV distortion kept, cam_from_world as stored."""
+    from sfm_face.capture.decode import probe
+    from sfm_face.capture.silhouette_sync import read_rig_cameras
+
+    model = tmp_path / "sparse" / "0"
+    model.mkdir(parents=True)
+    (model / "cameras.txt").write_text("".join(f"{k} OPENCV 64 48 50 51 32 24 0.01 -0.02 0.001 0.002\n" for k in (1, 2)))
+    (model / "images.txt").write_text("".join(f"{k} 1 0 0 0 {1 - k} 0 0 {k} phone{k}/frame_0000.png\n\n" for k in (1, 2)))
+    (model / "points3D.txt").write_text("")
+    videos = [clips["a"], clips["b"]]
+    cams = read_rig_cameras(model, videos, [probe(v) for v in videos])
+    assert len(cams) == 2
+    np.testing.assert_allclose(cams[1].K, [[50, 0, 31.5], [0, 51, 23.5], [0, 0, 1]])
+    np.testing.assert_allclose(cams[1].dist, [0.01, -0.02, 0.001, 0.002, 0.0])
+    np.testing.assert_allclose(cams[1].centre, [1.0, 0.0, 0.0], atol=1e-12)

@@ -38,6 +38,17 @@ class SyncConfig:
     warn_confidence: float = 1.0  # a pair with confidence (PSR / audio_min_psr, or (z ratio - 1) / (visual_min_ratio - 1)) below this is logged
     audio_scale_s: float = 0.0005  # residual scale of audio pairs in the robust solve (0.5 ms: AAC frame jitter, measured)
     visual_scale_frames: float = 0.25  # residual scale of visual pairs, in frames of the slower video
+    cameras: str = ""  # calibration of the static phones (COLMAP model folder or cameras JSON, docs/capture_sync.md): the motion offsets are refined by silhouette coherence (frame-exact); "": off
+    silhouette_max_size: int = 480  # longest side of the frames the silhouettes are computed on (decoded at twice this, halved)
+    silhouette_close_px: int = 9  # MaskConfig.close_px of those silhouettes (analysis px; measured on pose2sim with threshold 5)
+    silhouette_threshold_k: float = 5.0  # MaskConfig.threshold_k of those silhouettes
+    silhouette_background_passes: int = 2  # the median background is re-estimated this many times without the masked pixels (ghosts of a still subject)
+    silhouette_voxels: int = 500_000  # voxels of the grid over the region where every view's silhouettes meet (before pruning; pose2sim: ~4 cm, ~80k kept)
+    silhouette_search_s: float = 2.0  # each pair's lag is searched this far either side of the starting offsets (motion can be far off on short clips)
+    silhouette_min_overlap: float = 0.5  # ... among the lags that leave this share of the shorter clip (and min_overlap_s) in common
+    silhouette_shift_px: float = 8.0  # each view's projections may shift up to this many analysis pixels (2 px steps): calibration error, mask bias
+    silhouette_window_s: float = 10.0  # at most this much common time is used (the middle of the common span)
+    silhouette_contrast: float = 0.01  # confidence 1 = the score one frame off is this share worse than at the result (pose2sim: 1.2-2.2% worse)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -44,6 +44,12 @@ from sfm_face.capture.signals import (
     match_light_events,
     solve_offsets,
 )
+from sfm_face.capture.silhouette_sync import (
+    RigCamera,
+    SilhouetteResult,
+    read_rig_cameras,
+    refine_offsets,
+)
 from sfm_face.config import config_hash, config_to_dict
 from sfm_face.errors import ConfigError, InputError
 from sfm_face.progress import Progress
@@ -260,10 +266,12 @@ def measure_offsets(
     videos = [Path(v) for v in videos]
     infos = probe_videos(videos, config)
     n = len(videos)
+    rig = read_rig_cameras(Path(config.cameras), videos, infos) if config.cameras and n > 1 else None
     names = phone_names(n)
     method = SyncMethod.MANUAL if config.offsets_s else config.method
     warnings: list[str] = []
     pairs: list[PairResult] = []
+    silhouette: SilhouetteResult | None = None
     if method == SyncMethod.MANUAL:
         if len(config.offsets_s) != n:
             raise ConfigError(
@@ -332,6 +340,11 @@ def measure_offsets(
                         pairs.append(r)
                         logger.info("%s-%s %s: delay %.5f s, confidence %.2f", names[a], names[b], r.method, r.delay_s, r.confidence)
         offsets, conf, per_method = _solve(n, pairs, infos, config, videos, warnings)
+        if rig is not None and any(m == "visual" for m in per_method[1:]):
+            silhouette = _silhouette_refine(videos, infos, rig, offsets, per_method, config, progress)
+            for k in range(1, n):
+                if per_method[k] == "visual":
+                    offsets[k], conf[k], per_method[k] = silhouette.offsets_s[k], silhouette.confidence[k], "silhouette"
     _check_overlap(videos, infos, offsets)
     for k in range(1, n):
         if conf[k] < config.warn_confidence:
@@ -342,6 +355,15 @@ def measure_offsets(
             warnings.append(msg)
             logger.warning(msg)
     methods_used = sorted(set(per_method[1:])) or ["none"]
+    extra = {} if silhouette is None else {"silhouette": {
+        "cameras": str(Path(config.cameras).absolute()),
+        "lattice_frames": silhouette.lattice_frames.tolist(),
+        "pair_lags_frames": [[names[a], names[b], lag] for a, b, lag in silhouette.pair_lags],
+        "shifts_px": [list(s) for s in silhouette.shifts_px],
+        "score": silhouette.score,
+        "num_voxels": silhouette.num_voxels,
+        "voxel_size": silhouette.voxel_m,
+    }}
     return {
         "format_version": FORMAT_VERSION,
         "convention": CONVENTION,
@@ -380,8 +402,19 @@ def measure_offsets(
             }
             for p in pairs
         ],
+        **extra,
         "config": config_to_dict(config),
     }
+
+
+def _silhouette_refine(videos: list[Path], infos: list[VideoInfo], cams: list[RigCamera], offsets: NDArray[np.float64],
+                       per_method: list[str], config: SyncConfig, progress: Progress) -> SilhouetteResult:
+    """Frame-exact offsets of the motion-synced phones by silhouette coherence (:mod:`sfm_face.capture.silhouette_sync`)."""
+    fixed = {k for k in range(len(videos)) if per_method[k] != "visual"}
+    res = refine_offsets(videos, infos, cams, offsets, fixed, config, progress=progress)
+    logger.info("silhouette coherence: lattice offsets %s frames, score %.4f, %d voxels of %.3f", res.lattice_frames.tolist(),
+                res.score, res.num_voxels, res.voxel_m)
+    return res
 
 
 def _connected(n: int, edges: set[tuple[int, int]]) -> bool:
@@ -509,7 +542,12 @@ def run(
     videos = [Path(v) for v in videos]
     workspace.create()
     out = sync_path(workspace)
-    digest = config_hash(config, video_signature(videos))
+    signature = video_signature(videos)
+    if config.cameras:  # a new calibration in the same place makes the result stale too
+        cam = Path(config.cameras)
+        files = sorted(cam.iterdir()) if cam.is_dir() else [cam]
+        signature = [*signature, [[str(f), f.stat().st_size, f.stat().st_mtime_ns] for f in files if f.is_file()]]
+    digest = config_hash(config, signature)
     if not overwrite and workspace.stage_is_current(STAGE, digest, [out]):
         logger.info("sync: current, skipped (%s)", out)
         return out

@@ -1,0 +1,476 @@
+"""Frame-exact time offsets of calibrated static phones from silhouette coherence.
+
+When the phones stand still and their calibration is known (a COLMAP model of the static scene, or a
+rig calibration file), the subject's silhouettes must agree in 3-D at the right offsets: the visual
+hull carved by all views but one, projected into that view, covers its silhouette only when every
+view shows the same instant (silhouette coherence, Hernandez, Schmitt & Cipolla, "Silhouette
+coherence for camera calibration under circular motion", PAMI 2007, used here for time instead of
+pose; Sinha & Pollefeys 2004 use the epipolar tangents of two views). A moving limb seen one frame
+early in one view is carved away and leaves that view's silhouette uncovered, so the score is sharp
+at the frame level where the motion signals (:mod:`sfm_face.capture.sync`) are smooth.
+
+Steps (:func:`refine_offsets`): subject masks per frame from a median background that is re-estimated
+twice without the masked pixels (the plain median keeps ghosts of a subject that stands still); a voxel
+grid over the region every view's silhouettes meet in; for each pair, the 2-view score at every lag
+within ``silhouette_search_s`` of the starting offsets (lags leaving less than ``silhouette_min_overlap`` of the shorter clip skipped), and a robust (Cauchy) solve of the pair
+lags; then a per-view 2-D shift of the projections (a few pixels of calibration error or mask bias),
+a joint local search of all views' lags, the shifts again, a last local search, and a parabola through
+each view's score at -1, 0, +1 frame for a sub-frame value.
+
+Offsets lie on the lattice where frame j of video k meets frame j + m of the reference (cameras that
+are genlocked, or phones read at their nearest frames); times follow :mod:`sfm_face.capture.sync`'s
+convention ``world = offset_k + local_k``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import logging
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from sfm_face.capture.config import MaskConfig, SyncConfig
+from sfm_face.capture.decode import VideoInfo, iter_frames
+from sfm_face.errors import InputError
+from sfm_face.progress import Progress
+
+logger = logging.getLogger(__name__)
+
+_COLMAP_DIST = {  # COLMAP camera model -> indices of (k1, k2, p1, p2) in its params after f/fx, fy, cx, cy
+    "SIMPLE_PINHOLE": (), "PINHOLE": (), "SIMPLE_RADIAL": (3,), "RADIAL": (3, 4), "OPENCV": (4, 5, 6, 7),
+}
+
+
+@dataclass(frozen=True, kw_only=True)
+class RigCamera:
+    """One static phone's calibration at its video's displayed pixels (OpenCV convention: pixel centres at integers).
+
+    Attributes:
+        K: (3, 3) intrinsics.
+        dist: (5,) OpenCV distortion k1, k2, p1, p2, k3.
+        R: (3, 3) rotation cam_from_world.
+        t: (3,) translation cam_from_world.
+        size: (width, height) of the video in pixels.
+    """
+
+    K: NDArray[np.float64]
+    dist: NDArray[np.float64]
+    R: NDArray[np.float64]
+    t: NDArray[np.float64]
+    size: tuple[int, int]
+
+    @property
+    def centre(self) -> NDArray[np.float64]:
+        """(3,) camera centre in the world frame."""
+        return -self.R.T @ self.t
+
+    def project(self, X: NDArray[np.float64], scale: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Pixels (B, 2) of world points X (B, 3) in an image scaled by ``scale`` (OpenCV convention), and depths (B,)."""
+        S = np.array([[scale, 0, 0.5 * scale - 0.5], [0, scale, 0.5 * scale - 0.5], [0, 0, 1]])
+        uv, _ = cv2.projectPoints(X.reshape(-1, 1, 3), cv2.Rodrigues(self.R)[0], self.t, S @ self.K, self.dist)
+        uv = uv.reshape(-1, 2)
+        Xc = X @ self.R.T + self.t
+        z = Xc[:, 2]
+        # Far outside the field of view a radial polynomial can fold back into the image: such points are dropped.
+        w, h = self.size
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xn = Xc[:, :2] / z[:, None]
+        lim_x = 1.5 * max(abs(-self.K[0, 2] / self.K[0, 0]), abs((w - self.K[0, 2]) / self.K[0, 0]))
+        lim_y = 1.5 * max(abs(-self.K[1, 2] / self.K[1, 1]), abs((h - self.K[1, 2]) / self.K[1, 1]))
+        far = ~(z > 0) | ~(np.abs(xn[:, 0]) < lim_x) | ~(np.abs(xn[:, 1]) < lim_y)
+        uv[far] = -1e6
+        return uv, z
+
+
+def _matrix(path: Path, key: str, field: str, value: object, shape: tuple[int, ...]) -> NDArray[np.float64]:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        a = np.zeros(0)
+    if a.shape != shape or not np.isfinite(a).all():
+        raise InputError(f"{path}: camera {key!r} needs {field} as {'x'.join(map(str, shape))} numbers; see docs/capture_sync.md for the file format")
+    return a
+
+
+def read_rig_cameras(path: Path, videos: list[Path], infos: list[VideoInfo]) -> list[RigCamera]:
+    """The calibration of every video's phone, from a JSON file or a COLMAP model folder.
+
+    JSON: ``{"cameras": {KEY: {"K": 3x3, "dist": [k1, k2, p1, p2(, k3)], "R": 3x3 cam_from_world, "t": [3],
+    "image_size": [w, h]}}}`` with KEY the video's file name, its stem, or ``phoneK`` (K-th video).
+    COLMAP model (``cameras.bin``/``images.bin`` or ``.txt``): the first registered image of each phone,
+    named ``phoneK/...`` (the keyframes' rig layout) or starting with the video's stem.
+
+    Raises:
+        InputError: unreadable file, a phone without a camera, a calibration made at another image size.
+    """
+    names = [f"phone{k + 1}" for k in range(len(videos))]
+    out: list[RigCamera] = []
+    if path.is_dir():
+        import pycolmap
+
+        try:
+            rec = pycolmap.Reconstruction(str(path))
+        except Exception as exc:  # pycolmap raises plain RuntimeError/ValueError on unreadable models
+            raise InputError(f"{path}: not a readable COLMAP model ({exc}); give a sparse model folder or a cameras JSON file") from None
+        images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+        for k, v in enumerate(videos):
+            im = next((i for i in images if i.name.startswith(names[k] + "/") or i.name.startswith(v.stem)), None)
+            if im is None:
+                raise InputError(f"{path}: no registered image of {names[k]} ({v.name}); register that phone first (sfm-face sparse) or give a cameras JSON file")
+            cam = im.camera
+            model = cam.model.name
+            if model not in _COLMAP_DIST:
+                raise InputError(f"{path}: camera model {model} of {im.name} is not supported here; use PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV")
+            K = np.array(cam.calibration_matrix(), dtype=np.float64)
+            K[0, 2] -= 0.5  # COLMAP puts the first pixel's centre at 0.5
+            K[1, 2] -= 0.5
+            dist = np.zeros(5)
+            params = np.asarray(cam.params, dtype=np.float64)
+            for slot, i in enumerate(_COLMAP_DIST[model]):
+                dist[slot] = params[i]
+            m = np.array(im.cam_from_world().matrix(), dtype=np.float64)
+            out.append(RigCamera(K=K, dist=dist, R=m[:, :3], t=m[:, 3], size=(int(cam.width), int(cam.height))))
+    else:
+        try:
+            data = json.loads(path.read_text())
+            cams = data["cameras"]
+            if not isinstance(cams, dict):
+                raise TypeError
+        except FileNotFoundError:
+            raise InputError(f"{path}: no such cameras file; check the path") from None
+        except (OSError, ValueError, KeyError, TypeError):
+            raise InputError(f"{path}: not a cameras JSON file ({{\"cameras\": {{...}}}}); see docs/capture_sync.md for the format") from None
+        for k, v in enumerate(videos):
+            key = next((c for c in (v.name, v.stem, names[k]) if c in cams), None)
+            if key is None:
+                raise InputError(f"{path}: no camera for {v.name} (keys tried: {v.name}, {v.stem}, {names[k]}); add one per video")
+            c = cams[key]
+            if not isinstance(c, dict):
+                raise InputError(f"{path}: camera {key!r} is not an object; see docs/capture_sync.md for the format")
+            dist = np.zeros(5)
+            raw = c.get("dist", [0.0] * 5)
+            d = _matrix(path, key, "dist", raw, (len(raw) if isinstance(raw, list) and len(raw) in (4, 5) else 5,))
+            dist[: min(5, len(d))] = d[:5]
+            K = _matrix(path, key, "K", c.get("K"), (3, 3))
+            R = _matrix(path, key, "R", c.get("R"), (3, 3))
+            t = _matrix(path, key, "t", c.get("t"), (3,))
+            size = _matrix(path, key, "image_size", c.get("image_size"), (2,))
+            out.append(RigCamera(K=K, dist=dist, R=R, t=t, size=(int(size[0]), int(size[1]))))
+    for k, (cam, info) in enumerate(zip(out, infos, strict=True)):
+        if cam.size != (info.width, info.height):
+            raise InputError(
+                f"{path}: {names[k]} is calibrated at {cam.size[0]}x{cam.size[1]} but {videos[k].name} is "
+                f"{info.width}x{info.height}; give the calibration at the video's size"
+            )
+    return out
+
+
+# -- masks -------------------------------------------------------------------------------------------
+def silhouettes(video: Path, info: VideoInfo, start_s: float, end_s: float, config: SyncConfig) -> tuple[
+        NDArray[np.float64], NDArray[np.bool_], float]:
+    """Subject masks of a video's frames with local times in [start_s, end_s].
+
+    Frames are decoded at twice ``silhouette_max_size`` and halved (area filter); the median background
+    (of at most 100 frames spread over the span) is re-estimated ``silhouette_background_passes`` times
+    from the pixels outside the dilated masks.
+
+    Returns:
+        local times (T,), masks (T, h, w) bool, scale (analysis pixels per video pixel).
+    """
+    from sfm_face.capture.masks import (  # masks -> keyframes -> sync -> here
+        background_model,
+        subject_mask,
+    )
+
+    frames, times = [], []
+    for f in iter_frames(video, max_size=2 * config.silhouette_max_size):
+        if f.time_s < start_s - 1e-6 or f.time_s > end_s + 1e-6:
+            continue
+        h, w = f.image.shape[:2]
+        frames.append(cv2.resize(f.image, (max(1, w // 2), max(1, h // 2)), interpolation=cv2.INTER_AREA))
+        times.append(f.time_s)
+    if len(frames) < 3:
+        raise InputError(f"{video}: only {len(frames)} frames in the common time span; give clips that overlap longer")
+    cfg = MaskConfig(close_px=config.silhouette_close_px, threshold_k=config.silhouette_threshold_k)
+    sub = np.stack(frames[:: max(1, -(-len(frames) // 100))])
+    bg = background_model(sub, cfg)
+    kernel = np.ones((15, 15), np.uint8)
+    for _ in range(config.silhouette_background_passes):
+        away = np.stack([cv2.dilate(subject_mask(f, bg, cfg), kernel) == 0 for f in sub])
+        vals = np.where(away[..., None], sub.astype(np.float32), np.nan)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels: the subject never left them
+            med = np.nanmedian(vals, axis=0)
+        med = np.where(away.any(0)[..., None], med, np.median(sub, axis=0))
+        bg = cv2.GaussianBlur(med.astype(np.float32), (0, 0), cfg.blur_sigma)
+    masks = np.stack([subject_mask(f, bg, cfg) > 0 for f in frames])
+    return np.asarray(times), masks, masks.shape[2] / float(info.width)
+
+
+# -- hull --------------------------------------------------------------------------------------------
+class _Hull:
+    """Voxels of the region every view's silhouettes meet in, projected once into each view's analysis image."""
+
+    def __init__(self, cams: list[RigCamera], masks: list[NDArray[np.bool_]], scales: list[float], config: SyncConfig,
+                 names: list[str], source: Path) -> None:
+        self.masks = [m.reshape(len(m), -1) for m in masks]
+        self.hw = [m.shape[1:] for m in masks]
+        union = [m.any(0) for m in masks]
+        C = np.stack([c.centre for c in cams])
+        mid = C.mean(0)
+        half = 1.5 * max(float(np.linalg.norm(C - mid, axis=1).max()), 1e-6)
+        box = np.stack([mid - half, mid + half])
+        for pass_ in range(3):  # two coarse carves shrink the box to the silhouettes' meeting region, then the grid
+            ext = box[1] - box[0]
+            step = float(ext.max()) / (40, 64)[pass_] if pass_ < 2 else float((np.prod(ext) / config.silhouette_voxels) ** (1 / 3))
+            axes = [np.arange(box[0, i] + step / 2, box[1, i], step) for i in range(3)]
+            X = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+            inside = np.ones(len(X), bool)
+            proj = []
+            for k, cam in enumerate(cams):
+                uv, z = cam.project(X, scales[k])
+                h, w = self.hw[k]
+                uv = np.where(np.isfinite(uv), uv, -1e6).clip(-1e6, 1e6)  # behind the camera, distortion blown up
+                u, v = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+                ok = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+                ok[ok] &= union[k][v[ok], u[ok]]
+                inside &= ok
+                proj.append(uv)
+            if inside.sum() < 8:
+                raise InputError(
+                    f"{source}: the subject's silhouettes in {', '.join(names)} do not meet in 3-D with these cameras; "
+                    "check that the calibration belongs to these videos (same phones, same order)"
+                )
+            P = X[inside]
+            if pass_ < 2:
+                box = np.stack([P.min(0) - step, P.max(0) + step])
+        self.step = step
+        self.uv = [p[inside] for p in proj]
+        self.num_voxels = int(inside.sum())
+        self.kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+        self.set_shifts([(0.0, 0.0)] * len(cams))
+
+    def set_shifts(self, shifts: list[tuple[float, float]]) -> None:
+        """Shift each view's projections by (du, dv) analysis pixels; voxels leaving a view's image or its union mask drop out."""
+        idx, ok_all = [], np.ones(len(self.uv[0]), bool)
+        for k, uv in enumerate(self.uv):
+            h, w = self.hw[k]
+            u = np.round(uv[:, 0] + shifts[k][0]).astype(np.int64)
+            v = np.round(uv[:, 1] + shifts[k][1]).astype(np.int64)
+            ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            i = np.where(ok, v * w + u, 0)
+            ok &= self.masks[k].any(0)[i]
+            ok_all &= ok
+            idx.append(i)
+        self.idx = [i[ok_all] for i in idx]
+        self.shifts = [tuple(s) for s in shifts]
+
+    def uncovered(self, frames: list[int], views: tuple[int, ...], carvers: tuple[int, ...]) -> NDArray[np.float64]:
+        """(V, 2) [silhouette pixels of view k the hull of the other carvers leaves uncovered, silhouette pixels] at one instant."""
+        occ = [self.masks[k][frames[k]][self.idx[k]] for k in range(len(self.masks))]
+        out = np.zeros((len(self.masks), 2))
+        for k in views:
+            hull = np.ones(len(self.idx[k]), bool)
+            for j in carvers:
+                if j != k:
+                    hull &= occ[j]
+            h, w = self.hw[k]
+            img = np.zeros(h * w, np.uint8)
+            img[self.idx[k][hull]] = 255
+            img = cv2.morphologyEx(img.reshape(h, w), cv2.MORPH_CLOSE, self.kernel).reshape(-1)
+            sil = self.masks[k][frames[k]]
+            out[k] = ((sil & (img == 0)).sum(), sil.sum())
+        return out
+
+
+@dataclass(frozen=True, kw_only=True)
+class SilhouetteResult:
+    """Offsets from silhouette coherence."""
+
+    offsets_s: NDArray[np.float64]  # (N,) world = offset + local, offset of the first = 0
+    lattice_frames: NDArray[np.int64]  # (N,) the best lattice offsets, in frames of the reference
+    confidence: NDArray[np.float64]  # (N,) (mean score at -1/+1 frame - score) / (silhouette_contrast x score); inf for fixed phones
+    pair_lags: list[tuple[int, int, int]]  # (a, b, lag of b against a in frames) of the 2-view step
+    shifts_px: list[tuple[float, float]]  # per-view projection shifts found, in video pixels
+    score: float  # sum over views of the uncovered share of the silhouettes at the result
+    num_voxels: int  # voxels of the hull grid
+    voxel_m: float  # voxel side, world units
+
+
+def robust_lags(pairs: list[tuple[int, int, float]], n: int, fixed: dict[int, float], iterations: int = 20) -> NDArray[np.float64]:
+    """Offsets (N,) from pair lags (a, b, o_b - o_a) by least squares with Cauchy reweighting (scale 1); ``fixed`` offsets are held."""
+    free = [k for k in range(n) if k not in fixed]
+    col = {k: i for i, k in enumerate(free)}
+    A = np.zeros((len(pairs), len(free)))
+    y = np.zeros(len(pairs))
+    for r, (a, b, lag) in enumerate(pairs):
+        y[r] = lag - fixed.get(b, 0.0) + fixed.get(a, 0.0)
+        if b in col:
+            A[r, col[b]] += 1
+        if a in col:
+            A[r, col[a]] -= 1
+    w = np.ones(len(pairs))
+    x = np.zeros(len(free))
+    for _ in range(iterations):
+        sw = np.sqrt(w)
+        x = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)[0]
+        w = 1.0 / (1.0 + (y - A @ x) ** 2)
+    out = np.array([fixed.get(k, 0.0) for k in range(n)])
+    for k, i in col.items():
+        out[k] = x[i]
+    return out
+
+
+def refine_offsets(videos: list[Path], infos: list[VideoInfo], cams: list[RigCamera], offsets0: NDArray[np.float64],
+                   fixed: set[int], config: SyncConfig, *, progress: Progress | None = None) -> SilhouetteResult:
+    """Offsets of the non-fixed videos from silhouette coherence, searched around ``offsets0``.
+
+    Args:
+        videos: N >= 2 videos (phone1 first, its offset 0).
+        infos: Their :class:`VideoInfo`.
+        cams: Their calibrations (:func:`read_rig_cameras`).
+        offsets0: (N,) starting offsets in seconds (audio, light switches or motion).
+        fixed: Indices whose offsets are kept (the reference 0 always is).
+        config: ``silhouette_*`` options.
+        progress: Optional progress reporting.
+    """
+    progress = progress or Progress()
+    n = len(videos)
+    fixed = set(fixed) | {0}
+    dt = 1.0 / infos[0].fps
+    R = int(np.ceil(config.silhouette_search_s / dt))
+    # Lattice: frame j of video k meets frame j + m of the reference when offset_k = start_0 - start_k + m dt.
+    base = np.array([infos[0].start_s - i.start_s for i in infos])
+    m0 = np.round((offsets0 - base) / dt).astype(np.int64)
+    span_lo = max(offsets0[k] + infos[k].start_s for k in range(n))
+    span_hi = min(offsets0[k] + infos[k].end_s for k in range(n))
+    if span_hi - span_lo < dt:  # the starting offsets leave no common time: decode around their middle (pad covers the search)
+        span_lo = span_hi = 0.5 * (span_lo + span_hi)
+    if span_hi - span_lo > config.silhouette_window_s:
+        mid = 0.5 * (span_lo + span_hi)
+        span_lo, span_hi = mid - 0.5 * config.silhouette_window_s, mid + 0.5 * config.silhouette_window_s
+    pad = (R + 3) * dt
+    min_common = 3.0
+    times, masks, scales = [], [], []
+    with progress.task("sync: silhouettes", total=n) as task:
+        for k in range(n):
+            tk, mk, sk = silhouettes(videos[k], infos[k], span_lo - offsets0[k] - pad, span_hi - offsets0[k] + pad, config)
+            times.append(tk)
+            masks.append(mk)
+            scales.append(sk)
+            task.advance()
+    names = [f"phone{k + 1}" for k in range(n)]
+    hull = _Hull(cams, masks, scales, config, names, videos[0])
+
+    def frames_at(m: NDArray[np.int64], step: int, views: tuple[int, ...]) -> list[list[int]]:
+        """Per instant (frames of the lattice in the views' common span, every ``step``-th), each view's nearest frame."""
+        off = base + m * dt
+        lo = max(off[k] + times[k][0] for k in views) - 0.5 * dt
+        hi = min(off[k] + times[k][-1] for k in views) + 0.5 * dt
+        world = off[0] + times[0][0] + dt * np.arange(np.floor((lo - off[0] - times[0][0]) / dt), np.ceil((hi - off[0] - times[0][0]) / dt) + 1)
+        inst = world[(world >= lo) & (world <= hi)][::step]
+        idx = []
+        for k in range(n):
+            j = np.clip(np.searchsorted(times[k], inst - off[k]), 1, len(times[k]) - 1)
+            j = np.where(np.abs(times[k][j - 1] - (inst - off[k])) <= np.abs(times[k][j] - (inst - off[k])), j - 1, j)
+            idx.append(j)
+        return [[int(idx[k][i]) for k in range(n)] for i in range(len(inst))]
+
+    def score(m: NDArray[np.int64], step: int = 1, views: tuple[int, ...] | None = None) -> float:
+        views = views or tuple(range(n))
+        inst = frames_at(m, step, views)
+        if len(inst) * step < min_common:
+            return float("inf")
+        tot = np.zeros((n, 2))
+        for fr in inst:
+            tot += hull.uncovered(fr, views, views)
+        return float((tot[list(views), 0] / np.maximum(tot[list(views), 1], 1)).sum())
+
+    # Lags that leave too little common time are not searched: there any two silhouette sequences can agree.
+    durations = [t[-1] - t[0] for t in times]
+    pair_lags = []
+    with progress.task("sync: silhouette pairs", total=n * (n - 1) // 2) as task:
+        for a, b in itertools.combinations(range(n), 2):
+            min_common = max(config.min_overlap_s, config.silhouette_min_overlap * min(durations[a], durations[b])) / dt
+            best, lag_best = np.inf, 0
+            for lag in range(-R, R + 1):
+                m = m0.copy()
+                m[b] += lag
+                v = score(m, step=2, views=(a, b))
+                if v < best:
+                    best, lag_best = v, lag
+            pair_lags.append((a, b, int(m0[b] - m0[a] + lag_best)))
+            task.advance()
+    min_common = max(config.min_overlap_s, config.silhouette_min_overlap * min(durations)) / dt
+    m = np.round(robust_lags([(a, b, float(lag)) for a, b, lag in pair_lags], n, {k: float(m0[k]) for k in fixed})).astype(np.int64)
+    logger.info("silhouette pairs %s -> lattice offsets %s", pair_lags, m.tolist())
+    free = [k for k in range(n) if k not in fixed]
+    rad = config.silhouette_shift_px
+    grid = np.arange(-rad, rad + 1e-9, 2.0)
+
+    def fit_shifts(m: NDArray[np.int64]) -> None:
+        sh = [tuple(s) for s in hull.shifts]
+        for _ in range(2):
+            for k in range(1, n):
+                def f(s: tuple[float, float], k: int = k) -> float:
+                    trial = list(sh)
+                    trial[k] = s
+                    hull.set_shifts(trial)
+                    return score(m, step=4)
+                sh[k] = min(itertools.product(grid, grid), key=f)
+        hull.set_shifts(sh)
+
+    def local(m: NDArray[np.int64], r: int, step: int) -> NDArray[np.int64]:
+        """Best lattice offsets within r frames of m for every free view: all combinations up to 4 free views, else coordinate descent."""
+        offs = range(-r, r + 1)
+        if len(free) <= 4:
+            cands = []
+            for e in itertools.product(offs, repeat=len(free)):
+                c = m.copy()
+                c[free] += np.asarray(e, dtype=np.int64)
+                cands.append(c)
+            return min(cands, key=lambda c: score(c, step=step))
+        for _ in range(3):
+            before = m.copy()
+            for k in free:
+                trials = []
+                for e in offs:
+                    c = m.copy()
+                    c[k] += e
+                    trials.append(c)
+                m = min(trials, key=lambda c: score(c, step=step))
+            if (m == before).all():
+                break
+        return m
+
+    with progress.task("sync: silhouette refinement", total=2) as task:
+        fit_shifts(m)
+        m = local(m, 2, 2)
+        task.advance()
+        fit_shifts(m)
+        m = local(m, 1, 1)
+        task.advance()
+    s0 = score(m)
+    sub = m.astype(np.float64)
+    conf = np.full(n, np.inf)
+    for k in free:
+        v = []
+        for e in (-1, 1):
+            c = m.copy()
+            c[k] += e
+            v.append(score(c))
+        den = v[0] - 2 * s0 + v[1]
+        if den > 0:
+            sub[k] += float(np.clip(0.5 * (v[0] - v[1]) / den, -0.5, 0.5))
+        conf[k] = (0.5 * (v[0] + v[1]) - s0) / (config.silhouette_contrast * max(s0, 1e-9))
+    return SilhouetteResult(
+        offsets_s=base + sub * dt, lattice_frames=m, confidence=conf, pair_lags=pair_lags,
+        shifts_px=[(float(s[0] / scales[k]), float(s[1] / scales[k])) for k, s in enumerate(hull.shifts)],
+        score=s0, num_voxels=hull.num_voxels, voxel_m=hull.step,
+    )
