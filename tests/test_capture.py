@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
-from types import ModuleType
 
 import cv2
 import numpy as np
@@ -22,7 +20,7 @@ from sfm_face.capture.signals import (
     solve_offsets,
 )
 from sfm_face.workspace import Workspace
-from tests.conftest import shared_dataset
+from tests.conftest import load_script, shared_dataset
 
 
 def _head_videos(root: Path, **overrides: object) -> Path:
@@ -193,17 +191,9 @@ def test_keyframes_rig_layout(synthetic_videos: Path, tmp_path: Path) -> None:
     assert fig["keyframes"] == 5
 
 
-def _bench_sync() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("bench_sync_pose2sim", Path(__file__).resolve().parents[1] / "scripts" / "bench_sync_pose2sim.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def _trim_copy(src: Path, dst: Path, skip: int) -> None:
     """Re-encode ``src`` without its first ``skip`` frames, PTS restarting at 0 (60 fps): scripts/bench_sync_pose2sim.py."""
-    _bench_sync().trim_copy(src, dst, skip)
+    load_script("bench_sync_pose2sim").trim_copy(src, dst, skip)
 
 
 def test_pose2sim_decode_mixed_codecs() -> None:
@@ -245,7 +235,7 @@ def test_pose2sim_trims_silhouette_sync_exact(tmp_path: Path) -> None:
     camera within 0.22 frame on 5 trim sets (docs/capture_sync.md).
     """
     data_dir = shared_dataset("pose2sim_demo_singleperson")
-    bench = _bench_sync()
+    bench = load_script("bench_sync_pose2sim")
     cams = bench.qualisys_cameras_json(data_dir, tmp_path / "cameras.json")
     trims = [0, 7, 3, 12]
     copies = []

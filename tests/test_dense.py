@@ -455,13 +455,9 @@ def head_capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
     ws.sparse_model_dir(0).mkdir(parents=True)
     pycolmap.Reconstruction(str(cap / "gt")).write(str(ws.sparse_model_dir(0)))
     ws.images_dir.symlink_to(cap / "images")
-    import importlib.util
+    from tests.conftest import load_script
 
-    spec = importlib.util.spec_from_file_location("bench_dense", Path(__file__).resolve().parents[1] / "scripts" / "bench_dense.py")
-    assert spec is not None and spec.loader is not None
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    bench.write_gt_masks(ws, cap)  # subject masks, as a segmentation stage would give
+    load_script("bench_dense").write_gt_masks(ws, cap)  # subject masks, as a segmentation stage would give
     return root
 
 

@@ -8,29 +8,19 @@ sparse model 0.253% / 90.7% (the same in fresh runs); ~20 s each on 2 cores.
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
-from types import ModuleType
 
 import pytest
 
 from sfm_face import dense
 from sfm_face.workspace import Workspace
-from tests.conftest import shared_dataset
-
-
-def _bench() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("bench_dense", Path(__file__).resolve().parents[1] / "scripts" / "bench_dense.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from tests.conftest import load_script, shared_dataset
 
 
 @pytest.mark.parametrize("gt_poses", [True, False], ids=["gt_cameras", "our_sparse_model"])
 def test_spot_accuracy_and_completeness(tmp_path: Path, gt_poses: bool) -> None:
     mesh = shared_dataset("spot_cow") / "cow.obj"
-    bench = _bench()
+    bench = load_script("bench_dense")
     ws = Workspace(tmp_path / "ws")
     cap = bench.render_capture(mesh, ws, "960x540", 4, gt_poses=gt_poses)
     bench.write_gt_masks(ws, cap)  # subject masks, as a segmentation stage would give

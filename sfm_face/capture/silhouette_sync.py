@@ -222,6 +222,7 @@ class _Hull:
         self.masks = [m.reshape(len(m), -1) for m in masks]
         self.hw = [m.shape[1:] for m in masks]
         union = [m.any(0) for m in masks]
+        self.union = [u.reshape(-1) for u in union]  # (h w,) where each view's subject ever is
         C = np.stack([c.centre for c in cams])
         mid = C.mean(0)
         half = 1.5 * max(float(np.linalg.norm(C - mid, axis=1).max()), 1e-6)
@@ -236,7 +237,6 @@ class _Hull:
             for k, cam in enumerate(cams):
                 uv, z = cam.project(X, scales[k])
                 h, w = self.hw[k]
-                uv = np.where(np.isfinite(uv), uv, -1e6).clip(-1e6, 1e6)  # behind the camera, distortion blown up
                 u, v = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
                 ok = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
                 ok[ok] &= union[k][v[ok], u[ok]]
@@ -265,7 +265,7 @@ class _Hull:
             v = np.round(uv[:, 1] + shifts[k][1]).astype(np.int64)
             ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
             i = np.where(ok, v * w + u, 0)
-            ok &= self.masks[k].any(0)[i]
+            ok &= self.union[k][i]
             ok_all &= ok
             idx.append(i)
         self.idx = [i[ok_all] for i in idx]
@@ -356,7 +356,6 @@ def refine_offsets(videos: list[Path], infos: list[VideoInfo], cams: list[RigCam
         mid = 0.5 * (span_lo + span_hi)
         span_lo, span_hi = mid - 0.5 * config.silhouette_window_s, mid + 0.5 * config.silhouette_window_s
     pad = (R + 3) * dt
-    min_common = 3.0
     times, masks, scales = [], [], []
     with progress.task("sync: silhouettes", total=n) as task:
         for k in range(n):
@@ -367,6 +366,11 @@ def refine_offsets(videos: list[Path], infos: list[VideoInfo], cams: list[RigCam
             task.advance()
     names = [f"phone{k + 1}" for k in range(n)]
     hull = _Hull(cams, masks, scales, config, names, videos[0])
+    # Lags that leave too little common time are not scored: there any two silhouette sequences can agree.
+    durations = [t[-1] - t[0] for t in times]
+
+    def min_frames(views: tuple[int, ...]) -> float:
+        return max(config.min_overlap_s, config.silhouette_min_overlap * min(durations[k] for k in views)) / dt
 
     def frames_at(m: NDArray[np.int64], step: int, views: tuple[int, ...]) -> list[list[int]]:
         """Per instant (frames of the lattice in the views' common span, every ``step``-th), each view's nearest frame."""
@@ -385,19 +389,16 @@ def refine_offsets(videos: list[Path], infos: list[VideoInfo], cams: list[RigCam
     def score(m: NDArray[np.int64], step: int = 1, views: tuple[int, ...] | None = None) -> float:
         views = views or tuple(range(n))
         inst = frames_at(m, step, views)
-        if len(inst) * step < min_common:
+        if len(inst) * step < min_frames(views):
             return float("inf")
         tot = np.zeros((n, 2))
         for fr in inst:
             tot += hull.uncovered(fr, views, views)
         return float((tot[list(views), 0] / np.maximum(tot[list(views), 1], 1)).sum())
 
-    # Lags that leave too little common time are not searched: there any two silhouette sequences can agree.
-    durations = [t[-1] - t[0] for t in times]
     pair_lags = []
     with progress.task("sync: silhouette pairs", total=n * (n - 1) // 2) as task:
         for a, b in itertools.combinations(range(n), 2):
-            min_common = max(config.min_overlap_s, config.silhouette_min_overlap * min(durations[a], durations[b])) / dt
             best, lag_best = np.inf, 0
             for lag in range(-R, R + 1):
                 m = m0.copy()
@@ -407,7 +408,6 @@ def refine_offsets(videos: list[Path], infos: list[VideoInfo], cams: list[RigCam
                     best, lag_best = v, lag
             pair_lags.append((a, b, int(m0[b] - m0[a] + lag_best)))
             task.advance()
-    min_common = max(config.min_overlap_s, config.silhouette_min_overlap * min(durations)) / dt
     m = np.round(robust_lags([(a, b, float(lag)) for a, b, lag in pair_lags], n, {k: float(m0[k]) for k in fixed})).astype(np.int64)
     logger.info("silhouette pairs %s -> lattice offsets %s", pair_lags, m.tolist())
     free = [k for k in range(n) if k not in fixed]

@@ -839,6 +839,11 @@ def fill_candidates(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig) -> 
     return np.concatenate(out_c), np.concatenate(out_n), np.concatenate(out_r)
 
 
+def _view_cosines(cams: Cameras, X: NDArray[np.float64], n: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(B, V) cosine of the angle between each point's normal (B, 3) and its direction to each camera."""
+    return np.stack([np.einsum("bi,bi->b", n, C - X) / np.linalg.norm(C - X, axis=1) for C in cams.C], axis=1)
+
+
 def _inside_outlines(views: list[View], cams: Cameras, grid: Grid, X: NDArray[np.float64], cfg: DenseConfig) -> NDArray[np.bool_]:
     """Whether points (B, 3) lie inside every view's refined silhouette (:func:`silhouette_edges`) within
     ``fill_grazing_outline_px``: a sub-pixel visual-hull test (the masks are grown, their cells 2 px wide)."""
@@ -892,7 +897,13 @@ def accept_filled(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[
     for a in range(0, len(ref), cfg.batch):
         c, n, r = centre[a : a + cfg.batch], normal[a : a + cfg.batch], ref[a : a + cfg.batch]
         ar = np.arange(len(r))
-        vis = visible(views, cams, grid, c, n, cfg, depth_test=True)
+        grazing_on = cfg.fill_grazing_deg < 90.0
+        if grazing_on:  # V(p) is the views that see it at all, less those beyond max_view_angle_deg
+            cosv = _view_cosines(cams, c, n)
+            seen = visible(views, cams, grid, c, n, dataclasses.replace(cfg, max_view_angle_deg=89.99), depth_test=True)
+            vis = seen & (cosv > np.cos(np.radians(cfg.max_view_angle_deg)))
+        else:
+            vis = visible(views, cams, grid, c, n, cfg, depth_test=True)
         ncc, std = ncc_matrix(views, cams, r, c, n, vis, mu=cfg.patch_size, level=cfg.level, max_stretch=_stretch_cap(vis, cfg),
                               stretch_px=cfg.stretch_px, stretch_filter=cfg.stretch_filter)
         v = np.nan_to_num(ncc, nan=-1.0)
@@ -902,10 +913,8 @@ def accept_filled(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[
         textured = std > cfg.fill_min_texture
         matched = Vs.sum(1) >= 1
         waived = np.zeros(len(r), bool)
-        if cfg.fill_grazing_deg < 90.0:
-            seen = visible(views, cams, grid, c, n, dataclasses.replace(cfg, max_view_angle_deg=89.99), depth_test=True)
+        if grazing_on:
             seen[ar, r] = False
-            cosv = np.stack([np.einsum("bi,bi->b", n, cams.C[k] - c) / np.linalg.norm(cams.C[k] - c, axis=1) for k in range(V)], axis=1)
             grazing = seen & (cosv < np.cos(np.radians(cfg.fill_grazing_deg)))
             contradicted = seen & ~grazing & ~(v > cfg.fill_ncc)
             waived = ~matched & grazing.any(1) & ~contradicted.any(1)
@@ -1035,7 +1044,7 @@ def contour_patches(views: list[View], cams: Cameras, grid: Grid, P: Patches, cf
         vis = visible(views, cams, grid, X, n, cfg, depth_test=True)
         vis[:, j] = False
         hull = _inside_hull(cams, grid, X)
-        cosv = np.stack([np.einsum("bi,bi->b", n, cams.C[k] - X) / np.linalg.norm(cams.C[k] - X, axis=1) for k in range(V)], axis=1)
+        cosv = _view_cosines(cams, X, n)
         ref = np.argmax(np.where(vis, cosv, -np.inf), axis=1)
         keep = vis.any(1) & hull
         count("contour_visible", int(keep.sum()))
