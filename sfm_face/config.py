@@ -96,6 +96,8 @@ class VerifyConfig:
     max_iterations: int = 1024  # AC-RANSAC iterations per model (OpenMVG's default 1024)
     max_threshold_px: float = 8.0  # upper bound of the adaptive threshold in pixels (guards against wrong models)
     min_inliers: int = 15  # verified pairs need this many inliers (COLMAP min_num_inliers 15)
+    plane_parallax: bool = True  # F: DEGENSAC's plane-and-parallax step when one plane holds most inliers (acransac.
+    # _plane_and_parallax); without it a barn wall's F drops the subject's matches (synthetic Spot: 70 of 1300 kept)
     polish: bool = False  # robust Sampson polish of F after the linear refit: 3x slower, same registrations (docs/sparse.md)
     strict_ratio: float = 0.7  # when F fails on all matches, retry on those with Lowe ratio below this (castle: 10 -> 11/11)
     planar_ratio: float = 0.85  # H inliers / F inliers above this marks the pair PLANAR (COLMAP uses 0.8 on ratios)
@@ -153,6 +155,13 @@ class MapperConfig:
     # (measured on Spot: 0.25-0.5 best, 2 loses half the gain; the mean reprojection error is ~0.33 px)
     rig_min_motion_deg: float = 3.0  # rig mode: below this rotation of the subject between instants, warn that rig
     # mode adds no new views
+    final_loss: RobustLoss = RobustLoss.CAUCHY  # loss of the final bundle adjustments after the incremental mapping
+    # (sfm.mapping.refine_robust); pycolmap's own global adjustment is least squares, and with 4 views a handful of
+    # wrong matches within its 4 px filter swings the poses (demo: relative rotations 0.44 deg -> 0.08 deg; docs/sparse.md)
+    final_loss_scale_px: float = 0.5  # residual (px) above which `final_loss` flattens (measured: 0.25-0.5 best, 1 loses
+    # a third of the gain; AC-RANSAC's thresholds on these captures are 0.2-0.6 px)
+    final_filter_px: float = 1.0  # between the two final adjustments, observations reprojecting further than this are
+    # dropped (pycolmap's mapper keeps up to 4 px); 0: no final refinement
     intrinsics: str = ""  # known intrinsics: path of the JSON written by `sfm-face calibrate`; each image gets the camera
     # whose name equals its folder (or, for images not in a folder, its file stem) or one of its `_`/`-`/`.`-separated
     # parts (image cam01.png or cam01/x.png <-> int_cam01_img); "" = intrinsics from EXIF/prior (docs/rig.md)

@@ -265,3 +265,55 @@ def test_shape_errors() -> None:
         AcRansacConfig(max_iterations=0)
     with pytest.raises(ConfigError):
         AcRansacConfig(reserve_fraction=1.0)
+
+
+def _wall_and_subject(seed: int, n_wall: int = 800, n_subject: int = 80, sigma: float = 0.3, out_ratio: float = 0.2) -> dict[str, np.ndarray]:
+    """A barn-like scene: a textured wall far behind (most matches) and a small subject in front of it.
+
+    Camera 2 turns 25 deg about the subject, as phones on an arc do; the wall's matches all obey one
+    homography, the subject's do not.
+    """
+    rng = np.random.default_rng(seed)
+    r2 = _rot([0.0, 1.0, 0.0], -25.0)
+    c2 = np.array([-2.2, 0.0, 0.5])  # on a circle of radius ~5 around the subject at z = 5
+    t2 = -r2 @ c2
+    wall = np.c_[rng.uniform(-6, 6, 4 * n_wall), rng.uniform(-3, 3, 4 * n_wall), np.full(4 * n_wall, 14.0)]
+    subject = rng.normal(0.0, 0.35, (4 * n_subject, 3)) + np.array([0.0, 0.0, 5.0])
+    pts, labels = [], []
+    for xs, n, lab in ((wall, n_wall, 0), (subject, n_subject, 1)):
+        p1, p2 = _project(xs), _project(xs @ r2.T + t2)
+        ok = np.all((p1 >= 0) & (p1 < SIZE) & (p2 >= 0) & (p2 < SIZE), axis=1) & ((xs @ r2.T + t2)[:, 2] > 0)
+        idx = np.nonzero(ok)[0][:n]
+        pts.append((p1[idx], p2[idx]))
+        labels.append(np.full(len(idx), lab))
+    x1 = np.concatenate([p[0] for p in pts]) + rng.normal(0, sigma, (sum(len(p[0]) for p in pts), 2))
+    x2 = np.concatenate([p[1] for p in pts]) + rng.normal(0, sigma, x1.shape)
+    lab = np.concatenate(labels)
+    n_out = int(out_ratio / (1 - out_ratio) * len(x1))
+    x1 = np.vstack([x1, rng.uniform(0, 1, (n_out, 2)) * SIZE])
+    x2 = np.vstack([x2, rng.uniform(0, 1, (n_out, 2)) * SIZE])
+    lab = np.concatenate([lab, np.full(n_out, -1)])
+    tx = np.array([[0, -t2[2], t2[1]], [t2[2], 0, -t2[0]], [-t2[1], t2[0], 0]])
+    f_true = np.linalg.inv(K).T @ tx @ r2 @ np.linalg.inv(K)
+    return {"x1": x1, "x2": x2, "label": lab, "F": f_true}
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_plane_and_parallax_keeps_the_subject_in_front_of_a_wall(seed: int) -> None:
+    """A dominant plane (the wall) must not cost the subject's matches (DEGENSAC's plane-and-parallax step).
+
+    Measured (seeds 0-5): with the step 96-100% of the subject's matches are inliers, without it 0-1%
+    (the F of the wall alone is free where the wall cannot fix it).
+    """
+    sc = _wall_and_subject(seed)
+    subject = sc["label"] == 1
+    without = estimate_fundamental(sc["x1"], sc["x2"], SIZE, SIZE, AcRansacConfig(seed=seed, plane_parallax=False))
+    assert without is not None and without.inliers[subject].mean() < 0.2  # the degeneracy the step is for
+    with_pp = estimate_fundamental(sc["x1"], sc["x2"], SIZE, SIZE, AcRansacConfig(seed=seed))
+    assert with_pp is not None and with_pp.meaningful
+    assert with_pp.inliers[subject].mean() > 0.9
+    err = np.sqrt(np.einsum("ij,ij->i", np.c_[sc["x2"], np.ones(len(sc["x2"]))], np.c_[sc["x1"], np.ones(len(sc["x1"]))] @ with_pp.model.T) ** 2
+                  / np.sum((np.c_[sc["x1"], np.ones(len(sc["x1"]))] @ with_pp.model.T)[:, :2] ** 2, axis=1))
+    # The epipolar lines of the estimated F pass through the true subject matches (noise 0.3 px).
+    assert np.median(err[subject]) < 0.5
+    assert with_pp.inliers[sc["label"] == -1].mean() < 0.05

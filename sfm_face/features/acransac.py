@@ -124,6 +124,9 @@ class AcRansacConfig:
         refine: Refit the model on all inliers with a least-squares solver after the loop.
         polish: After the linear refit of F or E, minimise the robust Sampson error with
             scipy's least squares (more accurate models, about 3x the cost of the whole loop).
+        plane_parallax: F only: when one homography explains most of the best F's inliers (a
+            dominant plane), also try the F's compatible with it through pairs of off-plane
+            matches (DEGENSAC, Chum, Werner & Matas 2005) and keep the one with the lower NFA.
         seed: Seed of ``numpy.random.default_rng``; results are deterministic given it.
     """
 
@@ -134,6 +137,7 @@ class AcRansacConfig:
     min_inliers: int = 15
     refine: bool = True
     polish: bool = True
+    plane_parallax: bool = True
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -1133,7 +1137,120 @@ def estimate_fundamental(
         n=a.shape[0],
         name="F",
     )
-    return _ac_ransac(kernel, config)
+    result = _ac_ransac(kernel, config)
+    if config.plane_parallax and result is not None:
+        result = _plane_and_parallax(kernel, result, a, b, x1h, size1, s2, config)
+    return result
+
+
+def _skew(v: FloatArray) -> FloatArray:
+    """(B, 3) vectors -> (B, 3, 3) cross-product matrices ``[v]_x``."""
+    out = np.zeros((v.shape[0], 3, 3))
+    out[:, 0, 1], out[:, 0, 2], out[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    out[:, 1, 0], out[:, 2, 0], out[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return out
+
+
+def _plane_and_parallax(
+    kernel: _Kernel,
+    result: AcRansacResult,
+    a: FloatArray,
+    b: FloatArray,
+    x1h: FloatArray,
+    size1: tuple[float, float],
+    size2: tuple[float, float],
+    config: AcRansacConfig,
+) -> AcRansacResult:
+    """DEGENSAC's plane-and-parallax step (Chum, Werner & Matas, CVPR 2005) after the F loop.
+
+    When one homography H explains most of the best F's inliers, that F was fitted to a dominant
+    plane (a wall, a floor, a far background) and is free in the directions the plane cannot
+    fix: the off-plane matches (the subject in front of it) are wrongly left out (synthetic Spot
+    in a barn: 200 correct subject matches 9-43 px off such an F). Every F compatible with H is
+    ``F = [e']_x H`` (Hartley & Zisserman, sec. 13.3), and two off-plane matches fix the epipole
+    ``e'``: the lines ``(H x1_i) x x2_i`` meet there. Pairs of off-plane matches are tried, each
+    ``F`` is scored by the same NFA (with the 7-point sample size, so it is not favoured), and the
+    best one replaces ``result`` when its NFA is lower, after the usual refit on its inliers.
+
+    Returns:
+        ``result`` or the better plane-and-parallax model.
+    """
+    inl = np.nonzero(result.inliers)[0]
+    if inl.size < 8:
+        return result
+    hcfg = AcRansacConfig(
+        max_iterations=_PARALLAX_H_ITERATIONS, max_threshold_px=config.max_threshold_px,
+        min_inliers=config.min_inliers, refine=True, polish=False, seed=config.seed,
+    )
+    h = estimate_homography(a[inl], b[inl], size1, size2, hcfg)
+    if h is None or not h.meaningful or h.num_inliers < _PARALLAX_PLANE_SHARE * inl.size:
+        return result
+    H = h.model
+    res_h = _transfer_residuals(H[None], x1h, b)[0]
+    off = np.nonzero(res_h > max(_PARALLAX_OFF_PLANE * h.threshold_px**2, 1.0))[0]
+    m = off.size
+    if m < 2:
+        return result
+    rng = np.random.default_rng(config.seed + 1)
+    if m * (m - 1) // 2 <= _PARALLAX_PAIRS:
+        i0, i1 = np.triu_indices(m, 1)
+    else:
+        i0 = rng.integers(0, m, size=_PARALLAX_PAIRS)
+        i1 = (i0 + rng.integers(1, m, size=_PARALLAX_PAIRS)) % m
+    lines = np.cross(x1h[off] @ H.T, _homog(b[off]))
+    lines /= np.maximum(np.linalg.norm(lines[:, :2], axis=1, keepdims=True), 1e-300)
+    epi = np.cross(lines[i0], lines[i1])
+    epi /= np.maximum(np.linalg.norm(epi, axis=1, keepdims=True), 1e-300)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        models = _normalise_model(_skew(epi) @ H)
+    models = models[np.all(np.isfinite(models), axis=(1, 2))]
+    if models.shape[0] == 0:
+        return result
+    n = kernel.n
+    tables = _NfaTables(n, kernel.sample_size, kernel.log10_alpha0, kernel.d)
+    max_res = math.inf if config.max_threshold_px is None else float(config.max_threshold_px) ** 2
+    best_nfa, best_j = math.inf, -1
+    for start in range(0, models.shape[0], _PARALLAX_CHUNK):
+        chunk = models[start : start + _PARALLAX_CHUNK]
+        srt = np.sort(kernel.fast_residuals(chunk), axis=1)
+        nfa, _ = tables.best(srt, np.ones(chunk.shape[0], np.int64), max_res)
+        j = int(np.argmin(nfa))
+        if nfa[j] < best_nfa:
+            best_nfa, best_j = float(nfa[j]), start + j
+    row = kernel.residuals(models[best_j : best_j + 1])[0]
+    nfa_j, k_j = tables.best(np.sort(row)[None], np.ones(1, np.int64), max_res)
+    if not nfa_j[0] < result.log10_nfa:
+        return result
+    k = int(k_j[0])
+    thr2 = float(np.partition(row, k - 1)[k - 1])
+    model, inliers, log_nfa = models[best_j], row <= thr2, float(nfa_j[0])
+    if config.refine:
+        model, inliers, log_nfa = _refine(kernel, tables, model, row, thr2, log_nfa)
+    logger.debug(
+        "F: plane and parallax: %d -> %d inliers, log10 NFA %.1f -> %.1f",
+        result.num_inliers, int(np.count_nonzero(inliers)), result.log10_nfa, log_nfa,
+    )  # fmt: skip
+    return AcRansacResult(
+        model=np.asarray(model, dtype=np.float64),
+        inliers=inliers,
+        threshold_px=math.sqrt(max(thr2, 0.0)),
+        log10_nfa=float(log_nfa),
+        iterations=result.iterations + models.shape[0],
+        max_log10_nfa=config.max_log10_nfa,
+        min_inliers=config.min_inliers,
+    )
+
+
+# Plane-and-parallax step (_plane_and_parallax): AC-RANSAC iterations of the dominant plane's H
+# (fitted on the F inliers, mostly inliers, so it exits early), the share of the F inliers H must
+# explain to count as dominant (DEGENSAC tests 5 of the 7 sample points, i.e. 0.7), how far off the
+# plane a match must be (times H's squared threshold, at least 1 px^2), the pairs of off-plane
+# matches tried at most, and how many models are scored at once.
+_PARALLAX_H_ITERATIONS = 256
+_PARALLAX_PLANE_SHARE = 0.5
+_PARALLAX_OFF_PLANE = 4.0
+_PARALLAX_PAIRS = 2048
+_PARALLAX_CHUNK = 256
 
 
 def estimate_homography(

@@ -277,6 +277,7 @@ def verify_pair(
         max_threshold_px=config.max_threshold_px,
         min_inliers=config.min_inliers,
         polish=config.polish,
+        plane_parallax=config.plane_parallax,
         seed=config.seed,
     )
     if calib is not None:

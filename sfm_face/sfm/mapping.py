@@ -23,7 +23,7 @@ from sfm_face.errors import InputError, ReconstructionError
 from sfm_face.features.match import STAGE as MATCHING_STAGE
 from sfm_face.progress import Progress
 from sfm_face.sfm.database import write_database
-from sfm_face.sfm.rig import apply_rig
+from sfm_face.sfm.rig import _LOSS, _stderr_to, apply_rig
 from sfm_face.workspace import Workspace, atomic_dir
 
 logger = logging.getLogger(__name__)
@@ -159,6 +159,39 @@ def _map_once(
     return sorted(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()), reverse=True)
 
 
+def refine_robust(rec: pycolmap.Reconstruction, config: MapperConfig, num_images: int, *, log_path: Path | None = None) -> dict[str, Any]:
+    """Final robust bundle adjustments of a model: ``final_loss`` BA, drop observations beyond
+    ``final_filter_px``, ``final_loss`` BA again (intrinsics refined as in the mapping).
+
+    pycolmap's last global adjustment is least squares over every observation within 4 px. With a
+    few views most tracks have two observations and the poses are weakly fixed, so a handful of
+    wrong matches moves them (demo capture: 4 observations of 4508 held relative rotations 0.44 deg
+    off; after this 0.08 deg). Returns figures (observations dropped, reprojection error).
+    """
+    if config.final_filter_px <= 0 or rec.num_points3D() == 0:
+        return {}
+    popts = pipeline_options(config, num_images)
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = popts.ba_refine_focal_length
+    opts.refine_principal_point = popts.ba_refine_principal_point
+    opts.refine_extra_params = popts.ba_refine_extra_params
+    opts.print_summary = False
+    opts.ceres.loss_function_type = _LOSS[config.final_loss]
+    opts.ceres.loss_function_scale = config.final_loss_scale_px
+    before = float(rec.compute_mean_reprojection_error())
+    with _stderr_to(log_path):
+        pycolmap.bundle_adjustment(rec, opts)
+        dropped = int(pycolmap.ObservationManager(rec).filter_all_points3D(config.final_filter_px, popts.mapper.filter_min_tri_angle))
+        pycolmap.bundle_adjustment(rec, opts)
+    return {
+        "loss": str(config.final_loss),
+        "loss_scale_px": config.final_loss_scale_px,
+        "observations_dropped": dropped,
+        "reprojection_error_before_px": before,
+        "reprojection_error_after_px": float(rec.compute_mean_reprojection_error()),
+    }
+
+
 def run(workspace: Workspace, config: MapperConfig, *, overwrite: bool = False, progress: Progress | None = None) -> Path:
     """Write the COLMAP database and run incremental mapping.
 
@@ -220,6 +253,8 @@ def run(workspace: Workspace, config: MapperConfig, *, overwrite: bool = False, 
             raise ReconstructionError(f"mapping failed: {explain_failure(workspace, config)}")
         rig_log = workspace.logs_dir / "pycolmap_rig.log"
         rig_figs = apply_rig(workspace.database_path, models[0], config, log_path=rig_log) if config.rig else None
+        # Rig mode's own adjustment is robust already (rig_loss).
+        final_figs = {} if config.rig else refine_robust(models[0], config, n_images, log_path=workspace.logs_dir / "pycolmap_final.log")
         for k, rec in enumerate(models):
             out = tmp / str(k)
             out.mkdir()
@@ -242,6 +277,8 @@ def run(workspace: Workspace, config: MapperConfig, *, overwrite: bool = False, 
     }
     if rig_figs is not None:
         figures["rig"] = rig_figs
+    if final_figs:
+        figures["final_refinement"] = final_figs
     if len(registered) < n_images:
         figures["unregistered"] = explain_failure(workspace, config, registered)
         logger.warning("%d of %d images registered; %s", len(registered), n_images, figures["unregistered"])
