@@ -1,7 +1,10 @@
-"""Texture stage: PSNR of the re-rendered GT mesh, exposure balance, atlas, bad input, end-to-end on the demo."""
+"""Texture stage: PSNR of the re-rendered GT mesh, exposure balance, atlas sizing and simplification, bad input,
+end-to-end on the demo."""
 
 from __future__ import annotations
 
+import logging
+import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -19,7 +22,7 @@ from sfm_face.texture import (
     render_textured,
     texture_mesh,
 )
-from sfm_face.texture.atlas import make_atlas
+from sfm_face.texture.atlas import atlas_capacity, make_atlas, plan_atlas
 from sfm_face.texture.bake import exposure_gains
 
 
@@ -102,6 +105,147 @@ def test_atlas_layout_and_limits() -> None:
         make_atlas(1_000_000, 512)
     with pytest.raises(ConfigError, match="texture size"):
         make_atlas(10, 4)
+
+
+def test_atlas_plan_grows_then_simplifies() -> None:
+    # the issue's meshes: 2048 px holds (2048 // 3)^2 = 465,124 faces, 4096 px 1,863,225
+    assert atlas_capacity(2048, 3) == 465_124 and atlas_capacity(4096, 3) == 1_863_225
+    for faces in (537_893, 639_186):
+        plan = plan_atlas(faces, 2048, max_size=4096)
+        assert (plan.size, plan.faces, plan.simplify) == (4096, faces, False)
+    assert plan_atlas(465_124, 2048, max_size=4096).size == 2048  # fits: textured exactly as before
+    assert plan_atlas(465_125, 2048, max_size=4096).size == 4096
+    plan = plan_atlas(2_000_000, 2048, max_size=4096)
+    assert (plan.size, plan.capacity, plan.faces, plan.simplify) == (4096, 1_863_225, 1_863_225, True)
+    plan = plan_atlas(2_000_000, 2048, max_size=1024)  # a ceiling below the size: no growth
+    assert (plan.size, plan.faces) == (2048, 465_124)
+    assert plan_atlas(20_000, 100, max_size=4096).size == 800  # doublings of a size that is no power of two
+    with pytest.raises(ConfigError, match="texture size 32"):
+        plan_atlas(10, 32, max_size=4096)
+    with pytest.raises(ConfigError, match="max_texture_size 20000"):
+        plan_atlas(10, 2048, max_size=20000)
+    with pytest.raises(ConfigError, match="min_cell_texels 1"):
+        plan_atlas(10, 2048, max_size=4096, min_cell=1)
+
+
+def _sphere_colour(p: np.ndarray) -> np.ndarray:
+    """(N, 3) smooth RGB field on the unit sphere (a few radians per unit: varies across every face)."""
+    x, y, z = p.T
+    return np.stack([0.5 + 0.3 * np.sin(3.0 * x + 2.0 * y), 0.5 + 0.3 * np.cos(2.0 * y - 3.0 * z),
+                     0.5 + 0.25 * np.sin(2.5 * z + x)], 1)
+
+
+@pytest.fixture(scope="module")
+def sphere_capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Four 160x120 pinhole views of the unit sphere coloured by ``_sphere_colour``, rendered exactly
+    (ray-sphere intersection), laid out as a workspace: ``images/phoneK.png`` and a COLMAP text model in
+    ``sparse/0``."""
+    import cv2
+
+    from sfm_face.synthetic.camera import PinholeCamera, look_at, write_colmap_model
+
+    out = tmp_path_factory.mktemp("spherecap")
+    (out / "images").mkdir()
+    w, h, f = 160, 120, 150.0
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    d_cam = np.stack([(u.ravel() - w / 2) / f, (v.ravel() - h / 2) / f, np.ones(u.size)], 1)
+    cams, names = [], []
+    for k, az in enumerate(np.radians([-60.0, -20.0, 20.0, 60.0])):
+        centre = 3.0 * np.array([np.sin(az), 0.3, np.cos(az)]) / np.linalg.norm([np.sin(az), 0.3, np.cos(az)])
+        cam_from_world = look_at(centre, np.zeros(3))
+        d = d_cam @ cam_from_world[:3, :3]  # world_from_cam rotation applied to row vectors
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        b = d @ centre
+        disc = b * b - (centre @ centre - 1.0)
+        t = -b - np.sqrt(np.maximum(disc, 0.0))
+        rgb = np.where((disc > 0)[:, None], _sphere_colour(centre + t[:, None] * d), 0.0).reshape(h, w, 3)
+        names.append(f"phone{k + 1}.png")
+        cv2.imwrite(str(out / "images" / names[-1]), (rgb[:, :, ::-1] * 255.0 + 0.5).astype(np.uint8))
+        cams.append(PinholeCamera(width=w, height=h, fx=f, fy=f, cx=w / 2, cy=h / 2, cam_from_world=cam_from_world))
+    write_colmap_model(cams, names, out / "sparse" / "0")
+    return out
+
+
+def _fine_sphere() -> tuple[np.ndarray, np.ndarray]:
+    """An icosphere of 20,480 faces (5 midpoint subdivisions), vertices on the unit sphere."""
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh.create_icosahedron(1.0).subdivide_midpoint(5)
+    v = np.asarray(m.vertices, np.float64)
+    return v / np.linalg.norm(v, axis=1, keepdims=True), np.asarray(m.triangles, np.int64)
+
+
+def _sphere_views(cap: Path) -> list:
+    import pycolmap
+
+    return load_views(cap / "images", pycolmap.Reconstruction(str(cap / "sparse" / "0")))
+
+
+def _min_psnr(model: object, views: list) -> float:
+    out = []
+    for v in views:
+        img, hit = render_textured(model.vertices, model.triangles, model.corner_uvs, model.texture, v)  # type: ignore[attr-defined]
+        assert hit.sum() > 5000
+        out.append(psnr(img, v.rgb, hit))
+    return min(out)
+
+
+def test_atlas_grows_when_that_suffices(sphere_capture: Path) -> None:
+    views = _sphere_views(sphere_capture)
+    vertices, triangles = _fine_sphere()
+    # 64 px holds 441 faces at 3 texels, 128 1,764, 256 7,225, 512 28,900 >= 20,480: four doublings, no simplification
+    model = texture_mesh(vertices, triangles, views, TextureConfig(texture_size=64))
+    fig = model.figures
+    assert (fig["texture_size"], fig["texture_size_requested"], fig["simplified"]) == (512, 64, False)
+    assert fig["faces"] == fig["faces_in"] == 20_480 and model.texture.shape == (512, 512, 3)
+    assert model.triangles is triangles and fig["cell_texels"] == 3
+    assert _min_psnr(model, views) > 33.0  # measured 36.6-41.4 dB per view
+
+
+def test_too_many_faces_are_simplified_to_fit(sphere_capture: Path, caplog: pytest.LogCaptureFixture) -> None:
+    views = _sphere_views(sphere_capture)
+    vertices, triangles = _fine_sphere()
+    before = vertices.copy(), triangles.copy()
+    cfg = TextureConfig(texture_size=128, max_texture_size=128)  # holds (128 // 3)^2 = 1,764 faces
+    with caplog.at_level(logging.WARNING, logger="sfm_face.texture.stage"):
+        model = texture_mesh(vertices, triangles, views, cfg)
+    fig = model.figures
+    assert fig["simplified"] and fig["faces_in"] == 20_480 and fig["faces"] == len(model.triangles)
+    assert 0.9 * 1764 <= fig["faces"] <= fig["atlas_capacity_faces"] == 1764
+    assert fig["texture_size"] == 128 and model.texture.shape == (128, 128, 3) and model.corner_uvs.shape == (fig["faces"], 3, 2)
+    assert "simplified copy" in caplog.text
+    assert np.array_equal(vertices, before[0]) and np.array_equal(triangles, before[1])  # the input is left alone
+    # the coarse sphere still reproduces the views (a neutral grey texture gives 13.5-14.2 dB)
+    assert _min_psnr(model, views) > 28.0  # measured 31.5-35.4 dB per view (all 20,480 faces at 512 px: 36.6-41.4)
+    with pytest.raises(ConfigError, match="simplify_to_fit is off"):
+        texture_mesh(vertices, triangles, views, replace(cfg, simplify_to_fit=False))
+
+
+def test_stage_textures_a_simplified_copy(sphere_capture: Path, tmp_path: Path) -> None:
+    """`run` on a mesh too large for the atlas: WS/mesh untouched, WS/texture the simplified model, resumable."""
+    from sfm_face.surface import Mesh, write_mesh_ply
+    from sfm_face.texture import run
+    from sfm_face.workspace import Workspace
+
+    ws = Workspace(tmp_path / "ws").create()
+    shutil.copytree(sphere_capture / "images", ws.images_dir)
+    shutil.copytree(sphere_capture / "sparse", ws.sparse_dir)
+    vertices, triangles = _fine_sphere()
+    mesh_file = write_mesh_ply(ws.root / "mesh" / "poisson_d8.ply", Mesh(vertices=vertices, triangles=triangles))
+    mesh_bytes = mesh_file.read_bytes()
+    cfg = TextureConfig(texture_size=128, max_texture_size=128)
+    obj = run(ws, cfg)
+    assert mesh_file.read_bytes() == mesh_bytes
+    fig = ws.read_report()["stages"]["texture"]
+    assert fig["simplified"] is True and fig["faces_in"] == 20_480 and fig["faces"] <= 1764 and fig["texture_size"] == 128
+    text = obj.read_text()
+    assert text.count("\nf ") == fig["faces"] and text.count("\nv ") == fig["vertices"]
+    assert read_mesh_ply(obj.parent / "model.ply").triangles.shape == (fig["faces"], 3)
+    stamp = obj.stat().st_mtime_ns
+    assert run(ws, cfg) == obj and obj.stat().st_mtime_ns == stamp  # current: skipped
+    with pytest.raises(ConfigError, match="texture size 32"):
+        run(ws, replace(cfg, texture_size=32), overwrite=True)
+    assert obj.stat().st_mtime_ns == stamp
 
 
 def test_exposure_gains_exact() -> None:

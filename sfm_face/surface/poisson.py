@@ -285,8 +285,17 @@ def trim(
     return out, counts
 
 
-def simplify(mesh: Mesh, target_faces: int) -> Mesh:
-    """Quadric edge collapse (Garland & Heckbert 1997, pymeshlab) to ``target_faces``, boundaries preserved."""
+def simplify(mesh: Mesh, target_faces: int, *, preserve_topology: bool = False) -> Mesh:
+    """Quadric edge collapse (Garland & Heckbert 1997, pymeshlab) to ``target_faces``, boundaries preserved.
+
+    Args:
+        mesh: the mesh (not modified; a new one is returned).
+        target_faces: faces wanted; 0 or more than the mesh has returns ``mesh`` itself.
+        preserve_topology: refuse collapses that change the genus or close holes (pymeshlab
+            ``preservetopology``); the collapse may then stop above ``target_faces``.
+    Returns:
+        The simplified mesh (at most ``target_faces`` faces unless a constraint stopped it).
+    """
     import pymeshlab
 
     if target_faces <= 0 or len(mesh.triangles) <= target_faces:
@@ -298,7 +307,7 @@ def simplify(mesh: Mesh, target_faces: int) -> Mesh:
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=mesh.vertices, face_matrix=mesh.triangles.astype(np.int32), **kw))
     ms.meshing_decimation_quadric_edge_collapse(
         targetfacenum=int(target_faces), preserveboundary=True, boundaryweight=2.0, preservenormal=True,
-        optimalplacement=True, planarquadric=True, autoclean=True,
+        optimalplacement=True, planarquadric=True, autoclean=True, preservetopology=preserve_topology,
     )
     m = ms.current_mesh()
     col = m.vertex_color_matrix()[:, :3].astype(np.float64) if mesh.colours is not None else None

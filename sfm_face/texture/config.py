@@ -18,7 +18,14 @@ class TextureConfig:
     """Everything `sfm-face texture` does (see docs/surface.md)."""
 
     mesh: str = ""  # mesh to texture; "" = the output of the last `sfm-face mesh` run (WS/mesh/poisson_d{D}.ply)
-    texture_size: int = 2048  # side of the square atlas in texels (issue 9 default)
+    texture_size: int = 2048  # side of the square atlas in texels (issue 9 default); the starting size: a mesh with
+    # more faces than it holds at min_cell_texels grows it by powers of two up to max_texture_size (64..16384)
+    max_texture_size: int = 4096  # ceiling of that growth; 4096 holds 1,863,225 faces at 3 texels, so the depth-10
+    # Poisson meshes seen (537,893 and 639,186 faces, issue) need no simplification; 4096 loads on practically every
+    # phone GPU and WebGL viewer (8192 not on all); 639,186 faces at 4096: stage peak 2.3 GiB RSS, 17 MB PNG, 47 s
+    # (measured, docs/surface.md), 8192 holds 4x the texels: ~4x memory and PNG; = texture_size keeps the size fixed
+    simplify_to_fit: bool = True  # a mesh with more faces than max_texture_size holds is textured as a simplified
+    # copy (quadric edge collapse to the capacity, WS/mesh untouched); False: such a mesh is a ConfigError
     mode: BlendMode = BlendMode.BLEND  # view combination
     cos_power: float = 1.0  # weight = cos(normal, ray)^p * (focal / depth)^2: p = 1 is seed 001's cosine weight;
     # cos * (f / d)^2 is the face's projected area per unit area, i.e. its resolution in that view
@@ -28,4 +35,5 @@ class TextureConfig:
     visibility_epsilon_rel: float = 1e-3  # a ray hitting within this fraction of the mesh diagonal before the face
     # still counts as seeing it (ray-cast float noise)
     fill_rgb: tuple[float, float, float] = (0.5, 0.5, 0.5)  # neutral colour of faces no camera sees
-    min_cell_texels: int = 3  # smallest per-face cell side; fewer is an error (simplify with --target-faces)
+    min_cell_texels: int = 3  # smallest per-face cell side (>= 2): 3 x 3 texels put 6 inside the triangle, its corners
+    # and edge midpoints; the atlas grows or the mesh is simplified rather than going below it

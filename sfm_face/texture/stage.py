@@ -12,12 +12,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sfm_face.config import config_hash
-from sfm_face.errors import InputError
+from sfm_face.errors import ConfigError, InputError, ReconstructionError
 from sfm_face.progress import Progress
 from sfm_face.surface.cloud import load_reconstruction
-from sfm_face.surface.poisson import read_mesh_ply
+from sfm_face.surface.poisson import Mesh, read_mesh_ply, simplify
 from sfm_face.surface.stage import latest_mesh
-from sfm_face.texture.atlas import make_atlas
+from sfm_face.texture.atlas import atlas_capacity, make_atlas, plan_atlas
 from sfm_face.texture.bake import bake, raycasting_scene, view_weights
 from sfm_face.texture.config import TextureConfig
 from sfm_face.texture.export import vertex_colours_from_atlas, write_coloured_ply, write_obj
@@ -32,18 +32,57 @@ FORMAT = 1  # bumped when the texture files change meaning
 
 @dataclass(frozen=True, kw_only=True)
 class TexturedModel:
-    """A mesh with its per-face atlas, texture and vertex colours."""
+    """A mesh with its per-face atlas, texture and vertex colours.
 
-    vertices: NDArray[np.float64]  # (V, 3)
-    triangles: NDArray[np.int64]  # (F, 3)
+    ``vertices`` and ``triangles`` are the mesh that was textured: the input mesh, or a simplified
+    copy of it when it had more faces than the largest allowed atlas holds (``figures["simplified"]``).
+    """
+
+    vertices: NDArray[np.float64]  # (V, 3) the textured mesh's
+    triangles: NDArray[np.int64]  # (F, 3) the textured mesh's
     corner_uvs: NDArray[np.float64]  # (F, 3, 2) OBJ UVs
     texture: NDArray[np.float32]  # (S, S, 3) RGB in [0, 1]
     vertex_colours: NDArray[np.float64]  # (V, 3) in [0, 1]
-    figures: dict[str, Any]  # counts, gains, seconds
+    figures: dict[str, Any]  # counts (faces_in, faces, simplified, texture_size chosen), gains, seconds
+
+
+def simplified_copy(vertices: NDArray[np.float64], triangles: NDArray[np.int64], max_faces: int) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """A copy of the mesh simplified to at most ``max_faces`` faces (the inputs are not modified).
+
+    Quadric edge collapse (Garland & Heckbert 1997, pymeshlab, :func:`sfm_face.surface.simplify`),
+    boundaries preserved, first with the topology preserved too; when that constraint stops the
+    collapse above ``max_faces`` the rest is collapsed without it (single-threaded). 639,186 ->
+    300,000 faces: 11.6 s CPU, 10-20 s wall on a shared 2-core CPU at load 3.5-5.4; -> 465,124
+    (the 2048 px capacity): 7.9 s CPU (docs/surface.md).
+
+    Args:
+        vertices: (V, 3).
+        triangles: (F, 3) with F > ``max_faces``.
+        max_faces: faces the atlas holds.
+    Returns:
+        (V', 3) vertices and (F', 3) triangles with 0 < F' <= ``max_faces``.
+    Raises:
+        ReconstructionError: the collapse could not get down to ``max_faces``.
+    """
+    out = simplify(Mesh(vertices=vertices, triangles=triangles), max_faces, preserve_topology=True)
+    if len(out.triangles) > max_faces:  # the topology constraint stopped the collapse early: finish without it
+        out = simplify(out, max_faces)
+    if not 0 < len(out.triangles) <= max_faces:
+        raise ReconstructionError(
+            f"quadric edge collapse left {len(out.triangles)} faces, not 1..{max_faces} (what the atlas holds); "
+            f"simplify with `sfm-face mesh --target-faces {max_faces}` and texture that mesh"
+        )
+    return out.vertices, out.triangles
 
 
 def texture_mesh(vertices: NDArray[np.float64], triangles: NDArray[np.int64], views: list[TexView], config: TextureConfig) -> TexturedModel:
     """Texture a mesh from posed images (the library form of `sfm-face texture`).
+
+    The atlas is sized for the mesh (:func:`sfm_face.texture.atlas.plan_atlas`): ``texture_size``
+    when the faces fit at ``min_cell_texels`` texels each, else the smallest doubling of it up to
+    ``max_texture_size`` that holds them; a mesh too large even for that is replaced by a
+    simplified copy with as many faces as the atlas holds (:func:`simplified_copy`, a warning,
+    ``figures["simplified"]``). The inputs are never modified.
 
     Args:
         vertices: (V, 3) in the frame of the views.
@@ -51,15 +90,34 @@ def texture_mesh(vertices: NDArray[np.float64], triangles: NDArray[np.int64], vi
         views: the posed images.
         config: options.
     Returns:
-        The textured model.
+        The textured model (its mesh is the simplified copy when one was needed).
     Raises:
-        ConfigError: atlas too small for the faces.
-        ReconstructionError: no view sees any face.
+        InputError: wrong array shapes.
+        ConfigError: a texture size, ceiling or cell side out of range, or a mesh too large for
+            ``max_texture_size`` with ``simplify_to_fit`` off.
+        ReconstructionError: no view sees any face; the simplification could not fit the atlas.
     """
     if vertices.ndim != 2 or vertices.shape[1] != 3 or triangles.ndim != 2 or triangles.shape[1] != 3:
         raise InputError(f"texture_mesh: vertices (V, 3) and triangles (F, 3) expected, got {vertices.shape} and {triangles.shape}")
+    ts = time.perf_counter()
+    faces_in, vertices_in = len(triangles), len(vertices)
+    plan = plan_atlas(faces_in, config.texture_size, max_size=config.max_texture_size, min_cell=config.min_cell_texels)
+    if plan.size != config.texture_size:
+        logger.info("texture: %d faces need a %d px atlas (texture_size %d holds %d at %d texels per face)", faces_in, plan.size,
+                    config.texture_size, atlas_capacity(config.texture_size, config.min_cell_texels), config.min_cell_texels)
+    if plan.simplify:
+        if not config.simplify_to_fit:
+            raise ConfigError(
+                f"{faces_in} faces do not fit a {plan.size}px atlas at {config.min_cell_texels} texels per face (at most "
+                f"{plan.capacity}) and simplify_to_fit is off; turn it on, raise max_texture_size or simplify with "
+                f"`sfm-face mesh --target-faces {plan.capacity}`"
+            )
+        vertices, triangles = simplified_copy(vertices, triangles, plan.capacity)
+        logger.warning("texture: %d faces do not fit a %d px atlas at %d texels per face; textured a simplified copy with %d faces "
+                       "(quadric edge collapse, %.1f s), the mesh file keeps all of them (raise max_texture_size to keep more)",
+                       faces_in, plan.size, config.min_cell_texels, len(triangles), time.perf_counter() - ts)
     t0 = time.perf_counter()
-    atlas = make_atlas(len(triangles), config.texture_size, min_cell=config.min_cell_texels)
+    atlas = make_atlas(len(triangles), plan.size, min_cell=config.min_cell_texels)
     scene = raycasting_scene(vertices, triangles)
     w = view_weights(vertices, triangles, views, config, scene)
     t1 = time.perf_counter()
@@ -67,17 +125,23 @@ def texture_mesh(vertices: NDArray[np.float64], triangles: NDArray[np.int64], vi
     t2 = time.perf_counter()
     vcol = vertex_colours_from_atlas(triangles, atlas.corner_uvs, baked.texture, len(vertices), baked.seen_faces)
     figures = {
+        "faces_in": faces_in,
+        "vertices_in": vertices_in,
         "faces": len(triangles),
         "vertices": len(vertices),
+        "simplified": plan.simplify,
         "views": len(views),
         "faces_seen": int(baked.seen_faces.sum()),
         "faces_unseen_share": float(1.0 - baked.seen_faces.mean()),
         "mean_views_per_seen_face": float(w.visible[baked.seen_faces].sum(1).mean()),
         "best_view_share": {v.name: float(np.mean(baked.best_view[baked.seen_faces] == k)) for k, v in enumerate(views)},
         "gains": {v.name: baked.gains[k].round(4).tolist() for k, v in enumerate(views)},
-        "texture_size": config.texture_size,
+        "texture_size": plan.size,
+        "texture_size_requested": config.texture_size,
+        "atlas_capacity_faces": plan.capacity,
         "cell_texels": atlas.cell,
         "mode": str(config.mode),
+        "seconds_simplify": round(t0 - ts, 3),
         "seconds_visibility": round(t1 - t0, 3),
         "seconds_bake": round(t2 - t1, 3),
     }
@@ -98,7 +162,9 @@ def run(workspace: Workspace, config: TextureConfig, *, overwrite: bool = False,
     """Texture the workspace's mesh from its registered images.
 
     Visibility by ray casting against the mesh, weights cos * resolution (seed 001), per-image
-    exposure gains, a per-face atlas of ``config.texture_size``; unseen faces get ``fill_rgb``.
+    exposure gains, a per-face atlas of ``config.texture_size`` grown up to ``max_texture_size``
+    when the mesh needs it; a mesh too large even for that is textured as a simplified copy (see
+    :func:`texture_mesh`; the mesh file is left as it is). Unseen faces get ``fill_rgb``.
     Writes ``WS/texture/model.obj`` + ``.mtl`` + ``.png`` and ``model.ply`` (vertex colours) into
     a temporary folder that replaces ``WS/texture`` only on success. Resumable by config hash and
     the mesh's and model's fingerprints.
@@ -107,10 +173,11 @@ def run(workspace: Workspace, config: TextureConfig, *, overwrite: bool = False,
         ``WS/texture/model.obj``.
     Raises:
         InputError: no workspace, mesh, sparse model or images.
-        ConfigError: bad texture size, too many faces for the atlas.
-        ReconstructionError: no camera sees the mesh.
+        ConfigError: a texture size or cell out of range; too many faces with ``simplify_to_fit`` off.
+        ReconstructionError: no camera sees the mesh; the simplification could not fit the atlas.
     """
     progress = progress or Progress()
+    plan_atlas(1, config.texture_size, max_size=config.max_texture_size, min_cell=config.min_cell_texels)  # bad sizes fail before any reading
     workspace.require()
     mesh_file = Path(config.mesh) if config.mesh else latest_mesh(workspace)
     if mesh_file is None:
@@ -139,5 +206,6 @@ def run(workspace: Workspace, config: TextureConfig, *, overwrite: bool = False,
     figures = {"seconds": round(time.perf_counter() - t0, 3), "mesh": str(mesh_file), **model_tex.figures}
     workspace.update_report(STAGE, figures)
     workspace.mark_stage_done(STAGE, digest, {"outputs": [str(p) for p in outputs]})
-    logger.info("texture: %d faces (%d seen) in %.1f s -> %s", len(mesh.triangles), model_tex.figures["faces_seen"], figures["seconds"], out)
+    logger.info("texture: %d faces (%d seen) in a %d px atlas in %.1f s -> %s", len(model_tex.triangles), model_tex.figures["faces_seen"],
+                model_tex.figures["texture_size"], figures["seconds"], out)
     return out
