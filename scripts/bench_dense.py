@@ -9,7 +9,7 @@ into WS/capture, the sparse stage runs on it (or, with ``--gt-poses``, the groun
 are written as ``WS/sparse/0``), and the cloud is scored against the ground truth after a
 similarity alignment of camera centres: accuracy (90%) and completeness at 0.6% of the GT
 bounding-box diagonal over surface seen by two or more phones. ``--gt-masks`` writes subject
-masks from the GT mesh into WS/masks (the silhouette, dilated by 3 px) so that the barn
+masks from the GT mesh into WS/masks (its silhouettes; the dense stage grows them by 3 px) so that the barn
 backdrop is left out, as a segmentation stage would. Also prints the peak memory (ru_maxrss).
 """
 
@@ -56,25 +56,13 @@ def render_capture(mesh: Path, ws: Workspace, size: str, phones: int, *, gt_pose
 
 
 def write_gt_masks(ws: Workspace, cap: Path) -> None:
-    """Silhouettes of the GT mesh in every GT camera, dilated by 3 px, as COLMAP-layout masks."""
-    import open3d as o3d
+    """Silhouettes of the GT mesh in every GT camera as COLMAP-layout masks (the dense stage grows them by
+    DenseConfig.mask_margin_px)."""
+    from sfm_face.evaluate.masks import gt_silhouettes
 
-    mesh = o3d.io.read_triangle_mesh(str(cap / "gt" / "mesh_world.ply"))
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
-    rec = pycolmap.Reconstruction(str(cap / "gt"))
-    for im in rec.images.values():
-        cam = im.camera
-        u, v = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
-        m = np.array(im.cam_from_world().matrix())
-        K = np.array(cam.calibration_matrix())
-        d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3) @ m[:, :3]
-        c = -m[:, :3].T @ m[:, 3]
-        r = np.hstack([np.broadcast_to(c, d.shape), d]).astype(np.float32)
-        hit = np.isfinite(scene.cast_rays(o3d.core.Tensor(r))["t_hit"].numpy()).reshape(cam.height, cam.width)
-        mask = cv2.dilate(hit.astype(np.uint8) * 255, np.ones((7, 7), np.uint8))
-        ws.mask_path(im.name).parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(ws.mask_path(im.name)), mask)
+    for name, hit in gt_silhouettes(cap / "gt").items():
+        ws.mask_path(name).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(ws.mask_path(name)), hit.astype(np.uint8) * 255)
 
 
 def score(ws: Workspace, cap: Path, ply: Path) -> dict[str, float]:

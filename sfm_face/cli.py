@@ -95,6 +95,17 @@ def _load_config_file(path: Path | None) -> dict[str, Any]:
     return data
 
 
+#: The `--subject` option of sparse, dense and run (docs/subject.md).
+SubjectOption = Annotated[
+    str,
+    typer.Option(
+        "--subject",
+        help="What to reconstruct: auto (find the subject the phones look at: its box and masks, the background left out), "
+        "all (everything), masks:DIR (your masks, <image name>.png), box:X0,Y0,Z0,X1,Y1,Z1 (a box in the sparse model's frame).",
+    ),
+]
+
+
 def _override(cfg: Any, **values: Any) -> Any:
     changes = {k: v for k, v in values.items() if v is not None}
     return dataclasses.replace(cfg, **changes) if changes else cfg
@@ -130,8 +141,9 @@ def sparse(
     init_min_inliers: Annotated[int | None, typer.Option(help="Inliers the first image pair needs (default 50; COLMAP 100).")] = None,
     init_min_tri_angle: Annotated[float | None, typer.Option(help="Triangulation angle in degrees the first pair needs (default 8; COLMAP 16).")] = None,
     threads: Annotated[int | None, typer.Option(help="Matching threads (default 2).")] = None,
+    subject: SubjectOption = "auto",
 ) -> None:
-    """Photos to a COLMAP sparse model: features, matching, AC-RANSAC verification, pycolmap mapping."""
+    """Photos to a COLMAP sparse model: features, matching, AC-RANSAC verification, pycolmap mapping; then the subject's box and masks."""
     ws = Workspace(output)
     _guard(ws.create)
     _setup_logging(_state["verbose"], ws)
@@ -150,10 +162,14 @@ def sparse(
 
     cfg = _guard(build)
     from sfm_face import sparse as sparse_stage
+    from sfm_face import subject as subject_stage
 
+    subject_cfg = _guard(subject_stage.parse_subject, subject)
     with RichProgress(console) as progress:
         model = _guard(sparse_stage.run, images, ws, cfg, overwrite=overwrite, progress=progress, masks_folder=masks)
+        _guard(subject_stage.run, ws, subject_cfg, overwrite=overwrite, progress=progress)
     _print_sparse_summary(ws, model)
+    _print_subject(ws)
 
 
 @app.command("run")
@@ -170,6 +186,7 @@ def run_cmd(
     mask_mode: Annotated[str, typer.Option(help="Videos: subject masks: auto (motion in rig mode, none in static mode), none, motion, file.")] = "auto",
     mask_folder: Annotated[Path | None, typer.Option(help="--mask-mode file: folder holding phoneK/frame_NNNN.png.png.")] = None,
     rig_instants: Annotated[int | None, typer.Option(help="Rig mode: at most this many keyframe instants, evenly spread, are reconstructed (default 12; 0: all).")] = None,
+    subject: SubjectOption = "auto",
 ) -> None:
     """The whole pipeline: videos (sync, keyframes) or photos -> sparse -> dense -> mesh -> textured mesh."""
     from sfm_face import pipeline
@@ -180,7 +197,9 @@ def run_cmd(
     _setup_logging(_state["verbose"], ws)
 
     def build() -> pipeline.PipelineConfig:
-        base = pipeline.PipelineConfig()
+        from sfm_face.subject import parse_subject
+
+        base = dataclasses.replace(pipeline.PipelineConfig(), subject=parse_subject(subject))
         try:
             stage = pipeline.Stage(until)
         except ValueError:
@@ -346,6 +365,21 @@ def _print_sparse_summary(ws: Workspace, model: Path) -> None:
     if m.get("unregistered"):
         console.print(f"[yellow]warning:[/] {m['unregistered']}", highlight=False)
     console.print(f"figures: {ws.report_path}", highlight=False)
+
+
+def _print_subject(ws: Workspace) -> None:
+    fig = ws.read_report().get("stages", {}).get("subject", {})
+    if not fig:
+        return
+    if fig.get("method") == "all":
+        why = f" ({fig['fallback']})" if fig.get("fallback") else ""
+        console.print(f"[bold green]subject[/] none: everything the phones see is reconstructed{why}", highlight=False)
+        return
+    console.print(
+        f"[bold green]subject[/] {fig.get('method')}: {fig.get('subject_points', '?')} of {fig.get('points', '?')} sparse points, "
+        f"masks ({fig.get('masks_source')}) cover {100 * fig.get('coverage_mean', 0):.0f}% of the images; {ws.subject_path}",
+        highlight=False,
+    )
 
 
 def _parse_offsets(text: str | None) -> tuple[float, ...]:
@@ -563,9 +597,11 @@ def dense_cmd(
     min_images: Annotated[int | None, typer.Option(help="Images a patch needs, reference included (default 3, PMVS2).")] = None,
     two_view: Annotated[bool | None, typer.Option("--two-view/--no-two-view", help="Accept 2-image patches with a stricter NCC (default: when <= 4 images).")] = None,
     rounds: Annotated[int | None, typer.Option(help="Expand + filter rounds (default 3).")] = None,
+    subject: SubjectOption = "auto",
 ) -> None:
-    """Sparse model to an oriented, coloured point cloud dense/points.ply (PMVS-style patches, Furukawa & Ponce 2010)."""
+    """Sparse model to an oriented, coloured point cloud dense/points.ply (PMVS-style patches, Furukawa & Ponce 2010), on the subject only."""
     from sfm_face import dense as dense_stage
+    from sfm_face import subject as subject_stage
 
     ws = Workspace(workspace)
     _setup_logging(_state["verbose"], ws)
@@ -576,8 +612,11 @@ def dense_cmd(
         return _override(base, level=level, min_images=min_images, two_view=two_view, rounds=rounds)  # type: ignore[no-any-return]
 
     cfg = _guard(build)
+    subject_cfg = _guard(subject_stage.parse_subject, subject)
     with RichProgress(console) as progress:
+        _guard(subject_stage.run, ws, subject_cfg, overwrite=overwrite, progress=progress)
         out = _guard(dense_stage.run, ws, cfg, overwrite=overwrite, progress=progress)
+    _print_subject(ws)
     fig = ws.read_report().get("stages", {}).get("dense", {})
     console.print(
         f"[bold green]dense cloud[/] {out}: {fig.get('points', '?')} points from {fig.get('images', '?')} images, "

@@ -4,7 +4,7 @@ Stages, each resumable (skipped when current) and each with its own progress bar
 
 - videos: ``sync`` (WS/sync.json) -> ``keyframes`` (WS/images/phoneK/frame_NNNN.png)
 - photos: the folder is linked into WS/images
-- then ``sparse`` (features, matching, mapping) -> ``dense`` -> ``mesh`` -> ``texture``.
+- then ``sparse`` (features, matching, mapping) -> ``subject`` (box and masks) -> ``dense`` -> ``mesh`` -> ``texture``.
 
 ``until`` stops after a named stage. The summary of what was made and where is returned.
 """
@@ -26,6 +26,7 @@ from sfm_face.config import SparseConfig
 from sfm_face.dense.config import DenseConfig
 from sfm_face.errors import ConfigError, InputError
 from sfm_face.progress import Progress
+from sfm_face.subject.config import SubjectConfig
 from sfm_face.surface.config import MeshConfig
 from sfm_face.texture.config import TextureConfig
 from sfm_face.workspace import Workspace
@@ -73,6 +74,7 @@ class PipelineConfig:
     masks: MaskConfig | None = None  # videos only: subject masks; None: motion masks when the phones stood still
     # (auto), none otherwise
     sparse: SparseConfig = field(default_factory=SparseConfig)  # features, matching, mapping
+    subject: SubjectConfig = field(default_factory=SubjectConfig)  # the subject's box and masks, after sparse (auto by default)
     dense: DenseConfig = field(default_factory=DenseConfig)  # PMVS-style patches
     mesh: MeshConfig = field(default_factory=MeshConfig)  # screened Poisson
     texture: TextureConfig = field(default_factory=TextureConfig)  # texture atlas
@@ -235,13 +237,14 @@ def rig_dense_config(config: PipelineConfig, max_image_side: int) -> DenseConfig
 
 
 def run_after_sparse(workspace: Workspace, config: PipelineConfig, *, overwrite: bool = False, progress: Progress | None = None) -> dict[str, Path]:
-    """Dense, mesh and texture on a workspace whose sparse model exists (as far as ``until``)."""
-    from sfm_face import dense
+    """Subject, dense, mesh and texture on a workspace whose sparse model exists (as far as ``until``)."""
+    from sfm_face import dense, subject
     from sfm_face.surface import stage as surface_stage
     from sfm_face.texture import stage as texture_stage
 
     out: dict[str, Path] = {}
     stop = _ORDER.index(config.until)
+    out["subject"] = subject.run(workspace, config.subject, overwrite=overwrite, progress=progress)
     if stop >= _ORDER.index(Stage.DENSE):
         out["dense"] = dense.run(workspace, config.dense, overwrite=overwrite, progress=progress)
     if stop >= _ORDER.index(Stage.MESH):

@@ -38,6 +38,7 @@ class Workspace:
           images/            the images used (symlinks to the inputs, or copies)
           image_list.txt     optional: only these images of images/ are used (one name per line)
           masks/             optional per-image masks, COLMAP layout (images/a.png -> masks/a.png.png)
+          subject.json       the subject's box in the sparse model's frame, how it was found (`subject` stage)
           features/          <image name>.npz: keypoints and descriptors of each image
           matches.npz        putative and verified matches of every pair
           database.db        COLMAP database: cameras, images, keypoints, matches, two-view geometries
@@ -90,6 +91,27 @@ class Workspace:
     @property
     def report_path(self) -> Path:
         return self.root / "report.json"
+
+    @property
+    def subject_path(self) -> Path:
+        """``subject.json``: the subject's box, how it was found, where its masks came from."""
+        return self.root / "subject.json"
+
+    def read_subject(self) -> dict[str, Any]:
+        """``subject.json`` ({} when absent)."""
+        return self.read_json(self.subject_path) or {}
+
+    def feature_mask_path(self, image_name: str) -> Path | None:
+        """The mask that restricts ``image_name``'s features, or None.
+
+        Masks the user gave or the motion masks of videos restrict the features (COLMAP's
+        convention); the masks the subject stage made itself do not: the background's features
+        register the phones (restricted to the subject, 4-phone Spot came out 0.43 deg off).
+        """
+        path = self.mask_path(image_name)
+        if not path.exists() or self.read_subject().get("masks_source") == "auto":
+            return None
+        return path
 
     def features_path(self, image_name: str) -> Path:
         return self.features_dir / f"{image_name}.npz"

@@ -278,7 +278,9 @@ def run(workspace: Workspace, config: MaskConfig | None = None, *, overwrite: bo
     kf = _read_keyframes(workspace)
     out = workspace.masks_dir
     if config.mode == MaskMode.NONE:
-        if out.exists():
+        # Only this stage's own masks are removed: the subject stage's (subject.json) stay theirs.
+        own = (workspace.read_json(workspace.manifest_path(STAGE)) or {}).get("config", {}).get("mode") in ("motion", "file")
+        if out.exists() and own:
             shutil.rmtree(out)
             logger.info("masks: mode none, removed %s", out)
         workspace.invalidate_stage(STAGE)

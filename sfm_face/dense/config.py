@@ -13,6 +13,8 @@ class DenseConfig:
     comment says they were measured with ``scripts/bench_dense.py`` (see docs/dense.md).
     """
 
+    mask_margin_px: int = 3  # masks (WS/masks: the subject's outline) are grown by this many pixels: the contour patches
+    # search the silhouette inside the grown mask (every dense figure in docs/dense.md was measured with outlines grown by 3 px)
     level: int | None = None  # pyramid level of the reference samples; None: 0 up to `auto_level_pixels`, else 1 (PMVS2 uses 1)
     auto_level_pixels: float = 4.0e6  # registered pixels in all (measured: Spot 4 x 960x540 = 2.1 MP at level 0 in ~8 s; temple 16 x 640x480 = 4.9 MP at level 1 in ~48 s)
     patch_size: int = 7  # mu: the patch is a mu x mu grid of samples (PMVS2 `wsize` 7)

@@ -84,7 +84,7 @@ def run(workspace: Workspace, config: DenseConfig, *, overwrite: bool = False, p
         return out
     t0 = time.perf_counter()
     config = resolve_level(config, rec)
-    views, index = load_views(workspace, rec, levels=config.level + 3)  # type: ignore[operator]
+    views, index = load_views(workspace, rec, levels=config.level + 3, mask_margin_px=config.mask_margin_px)  # type: ignore[operator]
     t1 = time.perf_counter()
     ids = [pid for pid in rec.points3D]  # type: ignore[attr-defined]
     points = np.array([rec.points3D[p].xyz for p in ids], np.float64).reshape(-1, 3)  # type: ignore[attr-defined]

@@ -118,13 +118,15 @@ def load_model(workspace: Workspace) -> object:
     return rec
 
 
-def load_views(workspace: Workspace, rec: object, *, levels: int) -> tuple[list[View], dict[int, int]]:
+def load_views(workspace: Workspace, rec: object, *, levels: int, mask_margin_px: int = 0) -> tuple[list[View], dict[int, int]]:
     """Undistort every registered image of ``rec`` to pinhole and build its grey pyramid.
 
     Args:
         workspace: the workspace (images in ``images/``, optional masks in ``masks/``).
         rec: pycolmap.Reconstruction.
         levels: pyramid levels to build (>= 1).
+        mask_margin_px: masks are grown by this many pixels (a mask is the subject's outline; the
+            dense stage looks a little beyond it).
     Returns:
         The views (sorted by name) and a map image_id -> view index.
     Raises:
@@ -148,6 +150,9 @@ def load_views(workspace: Workspace, rec: object, *, levels: int) -> tuple[list[
             maps_cache[im.camera_id] = pinhole_maps(cam)
         maps = maps_cache[im.camera_id]
         mask = _read_mask(workspace.mask_path(im.name), bgr.shape[:2])
+        if mask is not None and mask_margin_px > 0:
+            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * mask_margin_px + 1, 2 * mask_margin_px + 1))
+            mask = cv2.dilate(mask.astype(np.uint8), k) > 0
         if maps is None:
             K = np.array(cam.calibration_matrix(), np.float64)
         else:

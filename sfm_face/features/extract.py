@@ -196,10 +196,8 @@ def run(workspace: Workspace, config: FeatureConfig, *, overwrite: bool = False,
     if len(names) < 2:
         raise InputError(f"{workspace.images_dir}: fewer than 2 images in the workspace; run `sfm-face sparse IMAGES -o {workspace.root}`")
     # Masks restrict the features: a changed mask makes the features stale too.
-    image_stamps = {
-        n: [_stamp(workspace.images_dir / n), _stamp(workspace.mask_path(n)) if workspace.mask_path(n).exists() else None]
-        for n in names
-    }
+    mask_paths = {n: workspace.feature_mask_path(n) for n in names}
+    image_stamps = {n: [_stamp(workspace.images_dir / n), _stamp(m) if m is not None else None] for n, m in mask_paths.items()}
     digest = config_hash(config, image_stamps)
     outputs = [workspace.features_path(n) for n in names]
     if not overwrite and workspace.stage_is_current(STAGE, digest, outputs):
@@ -213,7 +211,8 @@ def run(workspace: Workspace, config: FeatureConfig, *, overwrite: bool = False,
 
     def one(name: str) -> tuple[str, int, int]:
         gray = read_image(workspace.images_dir / name, grayscale=True)
-        mask = _read_mask(workspace.mask_path(name), gray.shape)
+        m = mask_paths[name]
+        mask = _read_mask(m, gray.shape) if m is not None else None
         feats = detect(gray, config, mask)
         workspace.write_npz(workspace.features_path(name), **feats.to_arrays())
         return name, feats.num_sift, feats.num_orb
