@@ -168,6 +168,7 @@ def sparse(
     with RichProgress(console) as progress:
         model = _guard(sparse_stage.run, images, ws, cfg, overwrite=overwrite, progress=progress, masks_folder=masks)
         _guard(subject_stage.run, ws, subject_cfg, overwrite=overwrite, progress=progress)
+        _guard(_refine_cameras, ws, cfg, overwrite=overwrite, progress=progress)
     _print_sparse_summary(ws, model)
     _print_subject(ws)
 
@@ -365,6 +366,15 @@ def _print_sparse_summary(ws: Workspace, model: Path) -> None:
     if m.get("unregistered"):
         console.print(f"[yellow]warning:[/] {m['unregistered']}", highlight=False)
     console.print(f"figures: {ws.report_path}", highlight=False)
+
+
+def _refine_cameras(ws: Workspace, cfg: SparseConfig, *, overwrite: bool, progress: RichProgress) -> None:
+    """The cameras refined from patch tracks on the subject (few views; sfm_face.dense.refine)."""
+    from sfm_face.dense import DenseConfig
+    from sfm_face.dense.refine import RefineConfig
+    from sfm_face.dense.refine import run as refine
+
+    refine(ws, RefineConfig(), DenseConfig(), cfg.mapper, overwrite=overwrite, progress=progress)
 
 
 def _print_subject(ws: Workspace) -> None:

@@ -4,7 +4,8 @@ Stages, each resumable (skipped when current) and each with its own progress bar
 
 - videos: ``sync`` (WS/sync.json) -> ``keyframes`` (WS/images/phoneK/frame_NNNN.png)
 - photos: the folder is linked into WS/images
-- then ``sparse`` (features, matching, mapping) -> ``subject`` (box and masks) -> ``dense`` -> ``mesh`` -> ``texture``.
+- then ``sparse`` (features, matching, mapping) -> ``subject`` (box and masks) -> ``refine`` (cameras from
+  patch tracks on the subject, few views) -> ``dense`` -> ``mesh`` -> ``texture``.
 
 ``until`` stops after a named stage. The summary of what was made and where is returned.
 """
@@ -22,8 +23,9 @@ from typing import Any
 import numpy as np
 
 from sfm_face.capture.config import KeyframeConfig, MaskConfig, MaskMode, SyncConfig
-from sfm_face.config import SparseConfig
+from sfm_face.config import MapperConfig, SparseConfig
 from sfm_face.dense.config import DenseConfig
+from sfm_face.dense.refine import RefineConfig
 from sfm_face.errors import ConfigError, InputError
 from sfm_face.progress import Progress
 from sfm_face.subject.config import SubjectConfig
@@ -75,6 +77,7 @@ class PipelineConfig:
     # (auto), none otherwise
     sparse: SparseConfig = field(default_factory=SparseConfig)  # features, matching, mapping
     subject: SubjectConfig = field(default_factory=SubjectConfig)  # the subject's box and masks, after sparse (auto by default)
+    refine: RefineConfig = field(default_factory=RefineConfig)  # cameras refined from patch tracks on the subject (few views)
     dense: DenseConfig = field(default_factory=DenseConfig)  # PMVS-style patches
     mesh: MeshConfig = field(default_factory=MeshConfig)  # screened Poisson
     texture: TextureConfig = field(default_factory=TextureConfig)  # texture atlas
@@ -236,15 +239,19 @@ def rig_dense_config(config: PipelineConfig, max_image_side: int) -> DenseConfig
     return dense
 
 
-def run_after_sparse(workspace: Workspace, config: PipelineConfig, *, overwrite: bool = False, progress: Progress | None = None) -> dict[str, Path]:
+def run_after_sparse(workspace: Workspace, config: PipelineConfig, *, overwrite: bool = False, progress: Progress | None = None,
+                     mapper: MapperConfig | None = None) -> dict[str, Path]:
     """Subject, dense, mesh and texture on a workspace whose sparse model exists (as far as ``until``)."""
     from sfm_face import dense, subject
     from sfm_face.surface import stage as surface_stage
     from sfm_face.texture import stage as texture_stage
 
     out: dict[str, Path] = {}
+    from sfm_face.dense import refine
+
     stop = _ORDER.index(config.until)
     out["subject"] = subject.run(workspace, config.subject, overwrite=overwrite, progress=progress)
+    refine.run(workspace, config.refine, config.dense, mapper or config.sparse.mapper, overwrite=overwrite, progress=progress)
     if stop >= _ORDER.index(Stage.DENSE):
         out["dense"] = dense.run(workspace, config.dense, overwrite=overwrite, progress=progress)
     if stop >= _ORDER.index(Stage.MESH):
@@ -297,7 +304,7 @@ def run(
         after = config
         if mode is VideoMode.RIG:
             after = dataclasses.replace(config, dense=rig_dense_config(config, _max_image_side(workspace)))
-        out.update(run_after_sparse(workspace, after, overwrite=overwrite, progress=progress))
+        out.update(run_after_sparse(workspace, after, overwrite=overwrite, progress=progress, mapper=sparse_cfg.mapper))
         return out
     out["sparse"] = sparse.run(files[0], workspace, config.sparse, overwrite=overwrite, progress=progress)
     out.update(run_after_sparse(workspace, config, overwrite=overwrite, progress=progress))

@@ -69,6 +69,11 @@ class View:
         return self.K @ np.hstack([self.R, self.t[:, None]])
 
 
+#: Number of leading focal/centre parameters of the COLMAP models with distortion (the rest are coefficients).
+_FOCAL_AND_CENTRE = {"SIMPLE_RADIAL": 3, "RADIAL": 3, "SIMPLE_RADIAL_FISHEYE": 3, "RADIAL_FISHEYE": 3, "OPENCV": 4, "FULL_OPENCV": 4,
+                     "OPENCV_FISHEYE": 4, "THIN_PRISM_FISHEYE": 4}
+
+
 def pinhole_maps(camera: object) -> tuple[NDArray[np.float64], NDArray[np.float32], NDArray[np.float32]] | None:
     """Undistortion maps from a COLMAP camera with distortion to a pinhole with the same f, c and size.
 
@@ -80,8 +85,8 @@ def pinhole_maps(camera: object) -> tuple[NDArray[np.float64], NDArray[np.float3
     """
     model = camera.model.name  # type: ignore[attr-defined]
     K = np.array(camera.calibration_matrix(), np.float64)  # type: ignore[attr-defined]
-    if model in _PINHOLE:
-        return None
+    if model in _PINHOLE or not np.any(np.asarray(camera.params)[_FOCAL_AND_CENTRE.get(model, 3):]):  # type: ignore[attr-defined]
+        return None  # no distortion (or all its coefficients 0: few views keep them at 0): the image as it is
     w, h = int(camera.width), int(camera.height)  # type: ignore[attr-defined]
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     x = (u - K[0, 2]) / K[0, 0]
