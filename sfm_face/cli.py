@@ -106,6 +106,30 @@ SubjectOption = Annotated[
 ]
 
 
+def _threads(value: int | None) -> int | None:
+    """Check `--threads` and hand OpenCV the same count (its own parallel loops); None: the defaults."""
+    if value is None:
+        return None
+    if value < 1:
+        raise ConfigError(f"--threads {value}: give 1 or more threads (1: single-threaded, for timing or debugging)")
+    import cv2
+
+    cv2.setNumThreads(value)
+    return value
+
+
+def _with_threads(cfg: SparseConfig, threads: int | None) -> SparseConfig:
+    """``cfg`` with every thread count of the sparse stages set to ``threads`` (None: unchanged)."""
+    if threads is None:
+        return cfg
+    return dataclasses.replace(
+        cfg,
+        features=dataclasses.replace(cfg.features, num_threads=threads),
+        matching=dataclasses.replace(cfg.matching, num_threads=threads),
+        mapper=dataclasses.replace(cfg.mapper, num_threads=threads),
+    )
+
+
 def _override(cfg: Any, **values: Any) -> Any:
     changes = {k: v for k, v in values.items() if v is not None}
     return dataclasses.replace(cfg, **changes) if changes else cfg
@@ -140,7 +164,7 @@ def sparse(
     intrinsics: Annotated[Path | None, typer.Option(help="Calibrated intrinsics (the JSON of `sfm-face calibrate`), held fixed; an image gets the camera named like its folder or file stem (cam01 <-> int_cam01_img).")] = None,
     init_min_inliers: Annotated[int | None, typer.Option(help="Inliers the first image pair needs (default 50; COLMAP 100).")] = None,
     init_min_tri_angle: Annotated[float | None, typer.Option(help="Triangulation angle in degrees the first pair needs (default 8; COLMAP 16).")] = None,
-    threads: Annotated[int | None, typer.Option(help="Matching threads (default 2).")] = None,
+    threads: Annotated[int | None, typer.Option(help="Threads of every step (features, matching, pycolmap, OpenCV); default: 2 for features and matching, all cores for pycolmap and OpenCV. Results do not depend on it.")] = None,
     subject: SubjectOption = "auto",
 ) -> None:
     """Photos to a COLMAP sparse model: features, matching, AC-RANSAC verification, pycolmap mapping; then the subject's box and masks."""
@@ -151,14 +175,14 @@ def sparse(
     def build() -> SparseConfig:
         data = _load_config_file(config_file)
         base = config_from_dict(SparseConfig, data, where=str(config_file or "config")) if data else SparseConfig()
-        return SparseConfig(
+        return _with_threads(SparseConfig(
             features=_override(base.features, max_image_size=max_image_size, max_sift_features=max_sift, max_orb_features=max_orb, orb=(None if max_orb is None else max_orb > 0),
                                 affine_max_tilt=affine_tilt),
-            matching=_override(base.matching, pair_mode=pair_mode, num_threads=threads),
+            matching=_override(base.matching, pair_mode=pair_mode),
             verify=base.verify,
             mapper=_override(base.mapper, camera_mode=camera_mode, camera_params=camera_params, init_min_num_inliers=init_min_inliers, init_min_tri_angle=init_min_tri_angle,
                              intrinsics=str(intrinsics) if intrinsics else None),
-        )
+        ), _threads(threads))
 
     cfg = _guard(build)
     from sfm_face import sparse as sparse_stage
@@ -188,6 +212,7 @@ def run_cmd(
     mask_folder: Annotated[Path | None, typer.Option(help="--mask-mode file: folder holding phoneK/frame_NNNN.png.png.")] = None,
     rig_instants: Annotated[int | None, typer.Option(help="Rig mode: at most this many keyframe instants, evenly spread, are reconstructed (default 12; 0: all).")] = None,
     subject: SubjectOption = "auto",
+    threads: Annotated[int | None, typer.Option(help="Threads of every step (see `sfm-face sparse --threads`); results do not depend on it.")] = None,
 ) -> None:
     """The whole pipeline: videos (sync, keyframes) or photos -> sparse -> dense -> mesh -> textured mesh."""
     from sfm_face import pipeline
@@ -200,7 +225,8 @@ def run_cmd(
     def build() -> pipeline.PipelineConfig:
         from sfm_face.subject import parse_subject
 
-        base = dataclasses.replace(pipeline.PipelineConfig(), subject=parse_subject(subject))
+        base = pipeline.PipelineConfig()
+        base = dataclasses.replace(base, subject=parse_subject(subject), sparse=_with_threads(base.sparse, _threads(threads)))
         try:
             stage = pipeline.Stage(until)
         except ValueError:

@@ -66,6 +66,7 @@ class FeatureConfig:
     affine_max_tilt: int = 0  # ASIFT (Morel & Yu 2009, cv2.AffineFeature): SIFT also on views of the image warped to this
     # tilt; 0 = off. For cameras far apart (pose2sim's front pair, 49 deg apart: 75 true matches at tilt 5 instead of 28; docs/rig.md)
     affine_max_features: int = 40000  # ASIFT keypoints kept per image (strongest first); each tilt adds views, ~6 s per 1 Mpx image at tilt 5
+    num_threads: int = 2  # images whose features are detected at once (OpenCV releases the GIL); results do not depend on it
     affine_merge_px: float = 2.0  # ASIFT keypoints within one cell of this many px are one (the strongest kept): repeats of one corner would vote as many inliers
 
 

@@ -149,7 +149,7 @@ def test_no_subject_falls_back_to_all(tmp_path: Path, caplog: pytest.LogCaptureF
     assert data["method"] == "all" and data["requested"] == "auto" and "do not meet" in data["fallback"]
     assert not ws.masks_dir.exists()
     assert "reconstructing everything" in caplog.text
-    assert "no subject found" in ws.read_report()["stages"]["subject"]["warning"]
+    assert "no subject found" in ws.read_report()["stages"]["subject"]["warnings"][0]
 
 
 def test_user_masks_are_checked_and_copied(head_workspace: Workspace, tmp_path: Path) -> None:

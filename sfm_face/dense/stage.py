@@ -7,13 +7,14 @@ import logging
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from sfm_face.config import config_hash
 from sfm_face.dense.config import DenseConfig
 from sfm_face.dense.ply import write_points_ply
 from sfm_face.dense.pmvs import densify
-from sfm_face.dense.views import load_model, load_views
+from sfm_face.dense.views import View, load_model, load_views
 from sfm_face.errors import ConfigError
 from sfm_face.progress import Progress
 from sfm_face.workspace import Workspace
@@ -36,6 +37,8 @@ def _check(config: DenseConfig) -> None:
         raise ConfigError(f"level={config.level}: must be in 0..4; use 0 (full size) or 1 (half)")
     if config.min_images < 2:
         raise ConfigError(f"min_images={config.min_images}: must be >= 2; use 3 (PMVS2) or 2 with two_view")
+    if config.mask_margin_px < 0:
+        raise ConfigError(f"mask_margin_px={config.mask_margin_px}: must be >= 0; use 3")
     if config.cell_size < 1 or config.rounds < 1 or config.optimise_iterations < 1:
         raise ConfigError("cell_size, rounds and optimise_iterations must be >= 1; use the defaults 2, 3 and 5")
 
@@ -57,6 +60,46 @@ def _fingerprint(workspace: Workspace) -> list[object]:
     if workspace.masks_dir.is_dir():
         out += sorted([str(p.relative_to(workspace.masks_dir)), p.stat().st_mtime_ns] for p in workspace.masks_dir.rglob("*.png"))
     return out
+
+
+#: Below this median share of the subject's mask cells holding a dense point the report warns.
+LOW_COVERAGE = 0.5
+
+
+def mask_coverage(views: list[View], centres: np.ndarray, vstar: np.ndarray, config: DenseConfig) -> dict[str, float]:
+    """Per view with a mask: the share of its mask's cells (``cell_size`` px at level 0) that hold a patch it sees.
+
+    A completeness proxy without ground truth: parts of the subject only this phone sees cannot be dense,
+    so a few phones give 0.6-0.8 (demo: 0.7-0.8); far below means the surface is missing.
+    """
+    out: dict[str, float] = {}
+    cs = max(1, config.cell_size)
+    for j, v in enumerate(views):
+        if v.mask is None:
+            continue
+        h, w = (v.height + cs - 1) // cs, (v.width + cs - 1) // cs
+        cells = cv2.resize(v.mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_AREA) > 0
+        if not cells.any():
+            continue
+        x = centres[vstar[:, j]] @ v.R.T + v.t
+        ok = x[:, 2] > 0
+        uv = x[ok, :2] / x[ok, 2:3] @ v.K[:2, :2].T + v.K[:2, 2]
+        c = np.floor(uv / cs).astype(np.int64)
+        inside = (c[:, 0] >= 0) & (c[:, 0] < w) & (c[:, 1] >= 0) & (c[:, 1] < h)
+        hit = np.zeros((h, w), bool)
+        hit[c[inside, 1], c[inside, 0]] = True
+        # a patch covers its cell and the 8 around it (cells of 2 px; patches are seeded one per cell at `level`)
+        hit = cv2.dilate(hit.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        out[v.name] = float((hit & cells).sum() / cells.sum())
+    return out
+
+
+def _share_in_subject_box(workspace: Workspace, centres: np.ndarray) -> float | None:
+    box = workspace.read_subject().get("region_in_world")
+    if not box or len(centres) == 0:
+        return None
+    lo, hi = np.asarray(box["min"]), np.asarray(box["max"])
+    return float(np.all((centres >= lo) & (centres <= hi), axis=1).mean())
 
 
 def run(workspace: Workspace, config: DenseConfig, *, overwrite: bool = False, progress: Progress | None = None) -> Path:
@@ -106,6 +149,18 @@ def run(workspace: Workspace, config: DenseConfig, *, overwrite: bool = False, p
         logger.warning("dense: no photo-consistent patch found (textureless or black images?); wrote an empty %s", out)
     write_points_ply(out, P.centre, P.normal, colours, P.score, P.vstar.sum(1))
     t3 = time.perf_counter()
+    coverage = mask_coverage(views, P.centre, P.vstar, config)
+    in_subject = _share_in_subject_box(workspace, P.centre)
+    warnings = []
+    if coverage and np.median(list(coverage.values())) < LOW_COVERAGE:
+        warnings.append(
+            f"the dense points cover {100 * np.median(list(coverage.values())):.0f}% of the subject's mask cells (median over the images; "
+            f"below {100 * LOW_COVERAGE:.0f}%): much of the subject has no surface; check the masks (WS/masks), the images' sharpness "
+            "and the overlap of the phones"
+        )
+    if in_subject is not None and in_subject < 0.5:
+        warnings.append(f"only {100 * in_subject:.0f}% of the dense points lie in the subject's box (subject.json): most of the cloud is "
+                        "background; use --subject auto or give masks (--subject masks:DIR)")
     figures = {
         "seconds": round(t3 - t0, 3),
         "seconds_undistort": round(t1 - t0, 3),
@@ -118,6 +173,10 @@ def run(workspace: Workspace, config: DenseConfig, *, overwrite: bool = False, p
         "two_view_points": int((P.vstar.sum(1) == 2).sum()),
         "mean_confidence": float(P.score.mean()) if len(P) else 0.0,
         "share_confidence_above_0.7": float((P.score > 0.7).mean()) if len(P) else 0.0,
+        "mask_coverage": coverage,
+        "mask_coverage_median": float(np.median(list(coverage.values()))) if coverage else None,
+        "share_in_subject_box": in_subject,
+        "warnings": warnings,
         "candidates_optimised": stats.optimised,
         "patches_per_second": round(stats.optimised / max(stats.optimise_seconds, 1e-9), 1),
         **stats.counts,

@@ -218,7 +218,7 @@ def run(workspace: Workspace, config: FeatureConfig, *, overwrite: bool = False,
         return name, feats.num_sift, feats.num_orb
 
     counts: dict[str, tuple[int, int]] = {}
-    with progress.task("features", total=len(names)) as task, ThreadPoolExecutor(max_workers=2) as pool:
+    with progress.task("features", total=len(names)) as task, ThreadPoolExecutor(max_workers=max(1, config.num_threads)) as pool:
         for name, n_sift, n_orb in pool.map(one, names):
             counts[name] = (n_sift, n_orb)
             task.advance()

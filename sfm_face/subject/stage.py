@@ -354,8 +354,7 @@ def run(workspace: Workspace, config: SubjectConfig, *, overwrite: bool = False,
         "coverage_min": float(np.min(cover)) if cover else 0.0,
         **figs,
     }
-    if data["fallback"]:
-        report["warning"] = f"no subject found ({data['fallback']}): the whole scene was reconstructed"
+    report["warnings"] = [f"no subject found ({data['fallback']}): the whole scene was reconstructed"] if data["fallback"] else []
     workspace.update_report(STAGE, report)
     workspace.mark_stage_done(STAGE, digest, {"outputs": [str(out)]})
     logger.info("subject: %s, %d of %d sparse points, masks %s -> %s", data["method"], data["subject_points"], len(points),

@@ -6,6 +6,8 @@ import logging
 import time
 from pathlib import Path
 
+import numpy as np
+
 from sfm_face.config import config_hash
 from sfm_face.progress import Progress
 from sfm_face.surface.cloud import crop, dense_path, load_cloud, load_reconstruction, subject_box
@@ -26,7 +28,7 @@ def mesh_path(workspace: Workspace, depth: int) -> Path:
 
 def _fingerprint(workspace: Workspace) -> list[object]:
     out: list[object] = []
-    for p in [dense_path(workspace)] + [workspace.sparse_model_dir(0) / f for f in ("cameras.bin", "images.bin", "points3D.bin")]:
+    for p in [dense_path(workspace), workspace.subject_path] + [workspace.sparse_model_dir(0) / f for f in ("cameras.bin", "images.bin", "points3D.bin")]:
         if p.exists():
             st = p.stat()
             out.append([p.name, st.st_size, st.st_mtime_ns])
@@ -63,6 +65,9 @@ def run(workspace: Workspace, config: MeshConfig, *, overwrite: bool = False, pr
         rec = load_reconstruction(workspace) if has_sparse else None
         cloud, cams = load_cloud(workspace, config, rec)
         box = subject_box(cloud.points, cams, config)
+        region = workspace.read_subject().get("region_in_world")
+        if region:  # the subject stage's box (grown by its region margin): nothing outside it is the subject
+            box = (np.maximum(box[0], region["min"]), np.minimum(box[1], region["max"]))
         sub = crop(cloud, *box)
         task.advance()
         t1 = time.perf_counter()

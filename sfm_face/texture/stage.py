@@ -144,6 +144,8 @@ def texture_mesh(vertices: NDArray[np.float64], triangles: NDArray[np.int64], vi
         "seconds_simplify": round(t0 - ts, 3),
         "seconds_visibility": round(t1 - t0, 3),
         "seconds_bake": round(t2 - t1, 3),
+        "warnings": [f"the mesh's {faces_in} faces do not fit a {plan.size} px atlas: a simplified copy with {len(triangles)} faces "
+                     "was textured (WS/mesh keeps them all; raise max_texture_size or lower --octree-depth)"] if plan.simplify else [],
     }
     return TexturedModel(vertices=vertices, triangles=triangles, corner_uvs=atlas.corner_uvs, texture=baked.texture,
                          vertex_colours=vcol, figures=figures)
