@@ -485,8 +485,8 @@ def test_head_capture_accuracy(head_capture: Path) -> None:
     assert run(ws, cfg) == out and out.stat().st_mtime_ns == mtime
 
 
-ACC_TOL = 0.0105  # measured 0.86% of the diagonal (head, 480x270, level 1; 0.80% before hole filling and contour patches, 0.77% before the grazing-view changes); margin 1.2x
-COMPL_TOL = 0.30  # measured 38.7% at 0.6% of the diagonal (36.0% before hole filling and contour patches, 36.9% before the grazing-view changes, 33% before the LM)
+ACC_TOL = 0.013  # measured 1.09% of the diagonal on the cow's head (480x270, level 1; the worst tenth lies where the neck meets the floor and round the eyes, ears and horns); margin 1.2x. The earlier blob head measured 0.86% (0.80% before hole filling and contour patches, 0.77% before the grazing-view changes)
+COMPL_TOL = 0.30  # measured 35.6% at 0.6% of the diagonal on the cow's head; the blob head measured 38.7% (36.0% before hole filling and contour patches, 36.9% before the grazing-view changes, 33% before the LM)
 
 
 def _text_model(folder: Path, names: list[str]) -> None:

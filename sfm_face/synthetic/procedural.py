@@ -188,3 +188,79 @@ def straw_texture(size: int, *, seed: int) -> NDArray[np.float32]:
     img = mix * straw + (1.0 - mix) * dirt
     img = img * (1.0 + 0.25 * n1[..., None])
     return np.clip(img, 0.0, 1.0).astype(np.float32)
+
+
+def value_noise_3d(
+    points: NDArray[np.float64],
+    *,
+    period: float,
+    rng: np.random.Generator,
+    lattice: int = 32,
+) -> NDArray[np.float32]:
+    """One octave of smooth solid (3D) value noise evaluated at points.
+
+    Random values on a cubic lattice with one node every `period` (in the points' units) are
+    interpolated trilinearly with smoothstep weights; the lattice wraps after `lattice` nodes,
+    so it repeats every `lattice * period`.
+
+    Args:
+        points: (N, 3) positions.
+        period: Spacing of the lattice nodes (the feature size), > 0.
+        rng: Source of randomness.
+        lattice: Nodes per axis of the periodic lattice.
+
+    Returns:
+        (N,) float32, roughly zero mean and unit standard deviation.
+    """
+    grid = rng.standard_normal(lattice**3).astype(np.float32)  # node (i, j, k) at (i L + j) L + k
+    q = points / period
+    base = np.floor(q)
+    f = (q - base).astype(np.float32)
+    w1 = f * f * (3.0 - 2.0 * f)  # smoothstep: no creases at the lattice cells
+    w0 = 1.0 - w1
+    i0 = base.astype(np.int64) % lattice
+    i1 = (i0 + 1) % lattice
+    out = np.zeros(len(points), np.float32)
+    for ix, wx in ((i0[:, 0], w0[:, 0]), (i1[:, 0], w1[:, 0])):
+        for iy, wy in ((i0[:, 1], w0[:, 1]), (i1[:, 1], w1[:, 1])):
+            row = (ix * lattice + iy) * lattice
+            wxy = wx * wy
+            out += wxy * (w0[:, 2] * grid[row + i0[:, 2]] + w1[:, 2] * grid[row + i1[:, 2]])
+    # Trilinear blending of unit-variance nodes shrinks the variance; rescale to about one.
+    return out / np.float32(0.6)
+
+
+def fractal_noise_3d(
+    points: NDArray[np.float64],
+    *,
+    finest_period: float,
+    octaves: int,
+    persistence: float,
+    seed: int,
+) -> NDArray[np.float32]:
+    """Multi-octave (fBm) solid value noise at points, finest octave first.
+
+    The 3D counterpart of `fractal_noise`: octave k has period `finest_period * 2**k` and
+    amplitude `persistence**(octaves-1-k)` relative to the coarsest. Being a function of
+    position, it has the same feature size everywhere on a surface, whatever its UV map.
+
+    Args:
+        points: (N, 3) positions.
+        finest_period: Feature size of the finest octave, in the points' units.
+        octaves: Number of octaves, >= 1.
+        persistence: Amplitude ratio between successive finer octaves, in (0, 1].
+        seed: Seed of the generator.
+
+    Returns:
+        (N,) float32 with zero mean and unit standard deviation (over the given points).
+    """
+    rng = np.random.default_rng(seed)
+    acc = np.zeros(len(points), np.float32)
+    amp = 1.0
+    # An irrational offset per octave keeps the lattices of different octaves from aligning.
+    for k in range(octaves):
+        shift = np.float64(k) * 0.6180339887 * finest_period * 2**k
+        acc += amp * value_noise_3d(points + shift, period=finest_period * 2**k, rng=rng)
+        amp /= max(persistence, 1e-6)
+    acc -= acc.mean()
+    return (acc / (float(acc.std()) or 1.0)).astype(np.float32)
