@@ -91,6 +91,10 @@ class PipelineConfig:
     # round (DenseConfig.ncc_after, PMVS2's 0.7 otherwise; lowered by ncc_relax_per_round each round); 0 = config.dense's
     rig_dense_max_optimise_views: int = 8  # rig mode: a patch is optimised over at most this many of its best views
     # besides the reference (DenseConfig.max_optimise_views, 4 otherwise; all views: slower and no better); -1 = config.dense's
+    rig_orb: bool = False  # rig mode: ORB keypoints too (FeatureConfig.orb, which turns them on up to orb_max_images
+    # images: rig runs of <= 6 instants x 4 phones). Rig mode has tens of views per point and ORB's corners are less
+    # precise: procedural head, 6 instants, with ORB 0.64 px, focal 4.6% long, images 0.41 deg off, mesh 0.97% / 32%;
+    # SIFT only 0.32 px, 2.1%, 0.19 deg (docs/rig.md)
 
 
 def classify_inputs(inputs: list[Path]) -> tuple[str, list[Path]]:
@@ -296,6 +300,8 @@ def run(
             else:
                 workspace.write_image_list(picked)
             sparse_cfg = dataclasses.replace(sparse_cfg, mapper=dataclasses.replace(sparse_cfg.mapper, rig=True))
+            if not config.rig_orb and sparse_cfg.features.orb:
+                sparse_cfg = dataclasses.replace(sparse_cfg, features=dataclasses.replace(sparse_cfg.features, orb=False))
         else:
             workspace.clear_image_list()
         workspace.update_report("pipeline", {"mode": str(mode), "why": why, "mask_mode": str(masks_cfg.mode)})

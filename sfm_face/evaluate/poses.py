@@ -132,42 +132,51 @@ def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip((tr - 1) / 2, -1.0, 1.0)))
 
 
-def pose_errors(est: dict[str, CameraPose], gt: dict[str, CameraPose]) -> PoseErrors:
+def _by_name(gt: dict[str, CameraPose], exact: bool) -> dict[str, CameraPose]:
+    return dict(gt) if exact else {Path(k).name: v for k, v in gt.items()}
+
+
+def _key(name: str, exact: bool) -> str:
+    return name if exact else Path(name).name
+
+
+def pose_errors(est: dict[str, CameraPose], gt: dict[str, CameraPose], *, exact_names: bool = False) -> PoseErrors:
     """Align ``est`` to ``gt`` by a similarity of camera centres, then compare every common camera.
 
-    A name in ``est`` is matched to ``gt`` by its base name (folders dropped).
+    A name in ``est`` is matched to ``gt`` by its base name (folders dropped), or as it is with
+    ``exact_names`` (the rig layout ``phoneK/frame_NNNN.png``, whose base names repeat per phone).
     """
-    gt_by_base = {Path(k).name: v for k, v in gt.items()}
-    names = sorted(n for n in est if Path(n).name in gt_by_base)
+    gt_by_base = _by_name(gt, exact_names)
+    names = sorted(n for n in est if _key(n, exact_names) in gt_by_base)
     radius_all = np.array([p.center for p in gt.values()])
     radius = float(np.median(np.linalg.norm(radius_all - radius_all.mean(0), axis=1)))
     if len(names) < 3:
         return PoseErrors(names=names, rotation_deg=np.zeros(0), center_error=np.zeros(0), scene_radius=radius, registered=len(est), total=len(gt))
     c_est = np.array([est[n].center for n in names])
-    c_gt = np.array([gt_by_base[Path(n).name].center for n in names])
+    c_gt = np.array([gt_by_base[_key(n, exact_names)].center for n in names])
     s, R_al, t_al = umeyama(c_est, c_gt)
     c_aligned = (s * (R_al @ c_est.T)).T + t_al
     # est world -> gt world: x_gt = s R_al x_est + t_al, so R_cam_from_gtworld = R_est R_al^T.
     R_est_aligned = np.array([est[n].R @ R_al.T for n in names])
-    R_gt = np.array([gt_by_base[Path(n).name].R for n in names])
+    R_gt = np.array([gt_by_base[_key(n, exact_names)].R for n in names])
     rot = rotation_angle_deg(R_gt @ np.transpose(R_est_aligned, (0, 2, 1)))
     cerr = np.linalg.norm(c_aligned - c_gt, axis=1)
     return PoseErrors(names=names, rotation_deg=rot, center_error=cerr, scene_radius=radius, registered=len(est), total=len(gt))
 
 
-def relative_rotation_errors_deg(est: dict[str, CameraPose], gt: dict[str, CameraPose]) -> np.ndarray:
+def relative_rotation_errors_deg(est: dict[str, CameraPose], gt: dict[str, CameraPose], *, exact_names: bool = False) -> np.ndarray:
     """Alignment-free pose check: for every pair (a, b) of common cameras, the angle between the
-    estimated and true relative rotations ``R_b R_a^T``.
+    estimated and true relative rotations ``R_b R_a^T`` (names matched as in :func:`pose_errors`).
 
     Returns:
         (M,) degrees, one per pair (empty with fewer than two common cameras).
     """
-    gt_by_base = {Path(k).name: v for k, v in gt.items()}
-    names = sorted(n for n in est if Path(n).name in gt_by_base)
+    gt_by_base = _by_name(gt, exact_names)
+    names = sorted(n for n in est if _key(n, exact_names) in gt_by_base)
     if len(names) < 2:
         return np.zeros(0)
     R_e = np.array([est[n].R for n in names])
-    R_g = np.array([gt_by_base[Path(n).name].R for n in names])
+    R_g = np.array([gt_by_base[_key(n, exact_names)].R for n in names])
     ia, ib = np.triu_indices(len(names), k=1)
     rel_e = R_e[ib] @ np.transpose(R_e[ia], (0, 2, 1))
     rel_g = R_g[ib] @ np.transpose(R_g[ia], (0, 2, 1))

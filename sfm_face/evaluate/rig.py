@@ -13,6 +13,14 @@ cameras by their centres (Umeyama 1991). Phone-to-phone relative poses
 the truth (the phones stand still); they are compared with the model's, translation in % of the
 true baseline after the similarity's scale. The surface counted in completeness is the GT
 surface seen by two or more phones at one instant, at any of the instants (``seen_any_instant``).
+
+This is what `sfm-face evaluate WS --gt CAPTURE/gt` runs when ``gt/`` is a video capture's (it
+holds ``subject_poses.json``). A rig model must not be scored in the world (room) frame: the
+static phones of ``gt/images.txt`` and ``gt/mesh_world_rest.ply`` (the subject at its rest
+pose) describe no instant of the clip. Aligned per instant to the static phones, Spot's
+960x540 rig mesh (8 instants, 40 degree turn) scores 0.7-5.3% against ``mesh_world_rest.ply``
+with its cameras within 0.05% of the diagonal; in the subject frame the same mesh scores 0.23%
+(docs/rig.md).
 """
 
 from __future__ import annotations
@@ -28,7 +36,9 @@ import numpy as np
 from sfm_face.errors import InputError
 from sfm_face.evaluate.poses import (
     CameraPose,
+    pose_errors,
     poses_from_reconstruction,
+    relative_rotation_errors_deg,
     rotation_angle_deg,
     umeyama,
 )
@@ -77,7 +87,7 @@ def load_rig_ground_truth(capture_dir: str | Path, keyframes: dict[str, Any], *,
     """Cameras and visible surface of every keyframe image, in the subject frame.
 
     Args:
-        capture_dir: The capture folder of ``sfm-face synth --videos`` (holds ``gt/``).
+        capture_dir: The capture folder of ``sfm-face synth --videos`` (holds ``gt/``), or that ``gt/``.
         keyframes: The content of ``WS/keyframes.json``.
         num_samples: GT surface samples.
         seed: Sampling seed.
@@ -89,7 +99,9 @@ def load_rig_ground_truth(capture_dir: str | Path, keyframes: dict[str, Any], *,
     from sfm_face.synthetic.mesh import load_mesh, sample_surface
     from sfm_face.synthetic.render import RenderConfig, RenderScene, visibility
 
-    gt_dir = Path(capture_dir) / "gt"
+    gt_dir = Path(capture_dir)
+    if not (gt_dir / "subject_poses.json").exists():  # the capture folder rather than its gt/
+        gt_dir = gt_dir / "gt"
     poses_path = gt_dir / "subject_poses.json"
     if not poses_path.exists():
         raise InputError(f"{poses_path}: missing; give the folder written by `sfm-face synth --videos`")
@@ -133,6 +145,12 @@ def load_rig_ground_truth(capture_dir: str | Path, keyframes: dict[str, Any], *,
         phones={k: v[0] for k, v in phones_world.items()},
         sizes={n: (p.width, p.height) for n, p in zip(order, pinholes, strict=True)},
     )
+
+
+def model_instants(rec: Any, gt: RigGroundTruth) -> list[str]:
+    """The keyframe instants (``frame_NNNN.png``) of which ``rec`` holds at least one image, in time order."""
+    held = {img.name for img in rec.images.values()}
+    return [kf for kf, names in gt.instants.items() if any(n in held for n in names)]
 
 
 def relative_pose_errors(est: dict[str, CameraPose], gt: RigGroundTruth, scale: float) -> dict[str, dict[str, float]]:
@@ -195,6 +213,9 @@ def evaluate(
     icp: bool = False,
     threshold_rel: float = 0.006,
     crop_margin_rel: float = 0.05,
+    accuracy_quantile: float = 0.9,
+    min_phones: int = 2,
+    visual_hull: bool = True,
 ) -> dict[str, Any]:
     """Registration, relative poses and surface scores of a model and its cloud.
 
@@ -209,9 +230,14 @@ def evaluate(
         threshold_rel: Completeness threshold, share of the GT diagonal.
         crop_margin_rel: Points outside the GT box grown by this share of its diagonal, or
             outside the GT silhouettes, are not scored (as :mod:`sfm_face.evaluate.run`).
+        accuracy_quantile: Accuracy = the distance covering this share of the points.
+        min_phones: A GT sample counts in completeness when this many phones see it at one instant.
+        visual_hull: Also drop the points outside the GT silhouettes (else only the box crop).
 
     Returns:
-        Figures (JSON-ready).
+        Figures (JSON-ready): ``cameras`` and ``relative_rotation_*`` as :mod:`sfm_face.evaluate.run`
+        gives them (every image against its own ``cam_from_subject``), ``relative_poses`` per
+        phone, ``surface``, ``frame`` ("subject").
     """
     est = poses_from_reconstruction(rec)
     wanted = instants if instants is not None else list(gt.instants)
@@ -227,7 +253,7 @@ def evaluate(
     # diagonal) and inside its GT silhouettes count; the masks' margin lets some backdrop in.
     margin = crop_margin_rel * gt.surface.diagonal
     inside = np.all((pts >= gt.surface.vertices.min(0) - margin) & (pts <= gt.surface.vertices.max(0) + margin), axis=1)
-    if inside.any():
+    if visual_hull and inside.any():
         cams = []
         for n in common:
             c = gt.cameras[n]
@@ -240,8 +266,17 @@ def evaluate(
         tr = icp_refine(pts, gt.surface, max_distance=0.02 * gt.surface.diagonal)
         pts = pts @ tr[:3, :3].T + tr[:3, 3]
     reg_instants = sum(1 for kf in wanted if all(n in est for n in gt.instants[kf]))
-    scores = score_points(pts, gt.surface, threshold_rel=threshold_rel, seen=gt.seen_any_instant(2))
+    scores = score_points(
+        pts, gt.surface, threshold_rel=threshold_rel, accuracy_quantile=accuracy_quantile, seen=gt.seen_any_instant(min_phones)
+    )
+    truth = {n: gt.cameras[n] for n in names}
+    errs = pose_errors({n: est[n] for n in common}, truth, exact_names=True)
+    rel = relative_rotation_errors_deg({n: est[n] for n in common}, truth, exact_names=True)
     return {
+        "frame": "subject",
+        "cameras": errs.as_dict(),
+        "relative_rotation_median_deg": float(np.median(rel)) if len(rel) else float("nan"),
+        "relative_rotation_max_deg": float(np.max(rel)) if len(rel) else float("nan"),
         "images": len(names),
         "registered_images": len(common),
         "instants": len(wanted),

@@ -5,6 +5,12 @@ registered cameras, rotation and centre errors, then scores the best available g
 workspace (dense cloud, else mesh vertices, else sparse points) with accuracy and completeness
 (:mod:`sfm_face.evaluate.surface`), optionally after an ICP refinement on the surface. Figures
 are written into ``report.json`` under ``evaluate``.
+
+The ground truth of a video capture (``sfm-face synth --videos``: ``gt/subject_poses.json``)
+is that of a moving subject: each keyframe image ``phoneK/frame_NNNN.png`` is compared with its
+own camera in the subject's frame (:mod:`sfm_face.evaluate.rig`, which needs the workspace's
+``keyframes.json``), and the geometry with ``gt/mesh_subject.ply``. The static phones of
+``gt/images.txt`` are the rig, not the cameras of any image.
 """
 
 from __future__ import annotations
@@ -69,6 +75,36 @@ def _geometry_points(ws: Workspace, which: str, rec: Any) -> tuple[str, np.ndarr
     return "sparse", pts
 
 
+def is_video_capture(gt_dir: str | Path) -> bool:
+    """Whether ``gt_dir`` is the ``gt/`` of a video capture (a subject moving before static phones)."""
+    return Path(gt_dir).is_dir() and (Path(gt_dir) / "subject_poses.json").exists()
+
+
+def _run_video(workspace: Workspace, gt_dir: Path, config: EvaluateConfig, rec: Any) -> dict[str, Any]:
+    """The figures of a workspace made from a video capture, in the subject's frame (:mod:`sfm_face.evaluate.rig`)."""
+    from sfm_face.evaluate import rig
+
+    keyframes = workspace.read_json(workspace.root / "keyframes.json")
+    if not keyframes or not keyframes.get("keyframes"):
+        raise InputError(
+            f"{workspace.root / 'keyframes.json'}: missing; {gt_dir} is a video capture's ground truth, compared image by image "
+            f"with the keyframes: reconstruct the videos with `sfm-face run {gt_dir.parent / 'videos'}/*.mp4 -o {workspace.root}`"
+        )
+    gt = rig.load_rig_ground_truth(gt_dir, keyframes)
+    instants = rig.model_instants(rec, gt)
+    if not instants:
+        raise InputError(f"{workspace.sparse_model_dir(0)}: none of its images is a keyframe of keyframes.json (phoneK/frame_NNNN.png)")
+    kind, pts = _geometry_points(workspace, config.geometry, rec)
+    figures = rig.evaluate(
+        rec, pts, gt, instants=instants, icp=config.icp, threshold_rel=config.threshold_rel,
+        crop_margin_rel=config.crop_margin_rel, accuracy_quantile=config.accuracy_quantile,
+        min_phones=config.min_views, visual_hull=config.visual_hull,
+    )
+    figures["geometry"] = kind
+    figures["gt_diagonal"] = gt.surface.diagonal
+    return figures
+
+
 def run(workspace: Workspace, gt_dir: str | Path, config: EvaluateConfig) -> dict[str, Any]:
     """Evaluate ``workspace`` against ``gt_dir``; returns (and stores in report.json) the figures."""
     import pycolmap
@@ -78,6 +114,10 @@ def run(workspace: Workspace, gt_dir: str | Path, config: EvaluateConfig) -> dic
     if not (model_dir / "images.bin").exists() and not (model_dir / "images.txt").exists():
         raise InputError(f"{model_dir}: no sparse model; run `sfm-face sparse IMAGES -o {workspace.root}` first")
     rec = pycolmap.Reconstruction(str(model_dir))
+    if is_video_capture(gt_dir):
+        figures = _run_video(workspace, Path(gt_dir), config, rec)
+        workspace.update_report("evaluate", figures)
+        return figures
     est = poses_from_reconstruction(rec)
     gt_poses = read_gt_poses(gt_dir)
     errs = pose_errors(est, gt_poses)

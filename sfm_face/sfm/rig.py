@@ -13,6 +13,10 @@ bundle adjustment refines ``rig_from_world`` per instant and ``sensor_from_rig``
 (shared by every instant) with the points. ``cam_from_world`` of an image is then
 ``sensor_from_rig(phone) @ rig_from_world(instant)``.
 
+Phones of one image size share one focal length, kept fixed in that adjustment: the median
+of the mapping's per-phone estimates to start, then the value that minimises the adjustment's
+cost (:func:`search_shared_focal`), and the rig is adjusted again with it.
+
 If the subject did not move between the instants there are no new views: every frame pose is
 the same. :func:`rig_figures` measures the largest rotation between frame poses and
 :func:`apply_rig` logs a plain warning below ``MapperConfig.rig_min_motion_deg``.
@@ -21,6 +25,7 @@ the same. :func:`rig_figures` measures the largest rotation between frame poses 
 from __future__ import annotations
 
 import contextlib
+import copy
 import logging
 import os
 import re
@@ -132,6 +137,7 @@ def share_focal_lengths(rec: pycolmap.Reconstruction) -> dict[str, float]:
     off). Phones of one model film at one size with one focal length: the median of their
     estimates is kept fixed in the rig adjustment (baselines 0.2-0.3% off; a common focal error
     mostly scales the model). Videos give no EXIF, so the image size stands for the model.
+    The median is where :func:`search_shared_focal` starts.
 
     Returns:
         {"WxH": focal length} per size shared by two or more cameras.
@@ -151,6 +157,101 @@ def share_focal_lengths(rec: pycolmap.Reconstruction) -> dict[str, float]:
             c.params = p
         out[f"{w}x{h}"] = f
     return out
+
+
+#: Shared focal length search (:func:`search_shared_focal`): first steps either side of the median (share of f), the
+#: farthest it may go, the step below which it stops, and the relative cost change that ends each trial adjustment.
+FOCAL_SEARCH_STEP = 0.02
+FOCAL_SEARCH_RANGE = 0.10
+FOCAL_SEARCH_TOL = 0.001
+FOCAL_SEARCH_FUNCTION_TOL = 1e-7
+
+
+def _set_focal(cams: list[pycolmap.Camera], f: float) -> None:
+    for c in cams:
+        p = np.asarray(c.params, np.float64).copy()
+        p[list(c.focal_length_idxs())] = f
+        c.params = p
+
+
+def _adjustment_cost(rec: pycolmap.Reconstruction, opts: pycolmap.BundleAdjustmentOptions) -> float:
+    """Final (robust) cost of the rig bundle adjustment of ``rec`` (in place) with ``opts``."""
+    cfg = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        cfg.add_image(image_id)
+    cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)
+    summary = pycolmap.create_default_ceres_bundle_adjuster(opts, cfg, rec).solve()
+    return float(summary.ceres_summary.final_cost)
+
+
+def search_shared_focal(rec: pycolmap.Reconstruction, opts: pycolmap.BundleAdjustmentOptions) -> dict[str, Any]:
+    """The shared focal length of each image size that minimises the rig adjustment's cost (sets it in ``rec``).
+
+    The median of the per-phone focal lengths of the incremental mapping is a start, not an
+    estimate of the rig's: each phone's trades with its distance to the subject, and the median
+    came out 0.7-4.6% long (Spot 960x540 12 instants +0.68%; procedural head 640x360, 8 instants
+    +1.59%, 6 instants +2.13%, +4.6% with ORB). A focal length that is x% long scales the subject
+    by about x% against its cameras (head, 8 instants: mesh 0.505% of the diagonal, 0.31% after an
+    ICP). With it fixed, the rig adjustment's final cost is a smooth, nearly parabolic function
+    of the shared focal length whose minimum lies within 0.14-0.6% of the truth in the same four
+    runs: each trial (from the same model, ``FOCAL_SEARCH_FUNCTION_TOL``) evaluates it; a parabola
+    through three bracketing trials gives the next, until the step is below ``FOCAL_SEARCH_TOL``.
+    Several image sizes are searched one after the other.
+
+    Returns:
+        {"WxH": {"start_px", "focal_px", "trials": [[f, cost], ...]}}.
+    """
+    groups: dict[tuple[int, int], list[pycolmap.Camera]] = defaultdict(list)
+    for cam in rec.cameras.values():
+        groups[(int(cam.width), int(cam.height))].append(cam)
+    trial_opts = copy.deepcopy(opts)
+    trial_opts.ceres.solver_options.function_tolerance = FOCAL_SEARCH_FUNCTION_TOL
+    out: dict[str, Any] = {}
+    for (w, h), cams in groups.items():
+        if len(cams) < 2:
+            continue
+        f0 = float(np.asarray(cams[0].params)[list(cams[0].focal_length_idxs())].mean())
+        best, trials = _search_focal(rec, [c.camera_id for c in cams], f0, trial_opts)
+        f = f0 * (1.0 + best)
+        _set_focal(cams, f)
+        out[f"{w}x{h}"] = {"start_px": f0, "focal_px": f, "trials": [[f0 * (1.0 + v), trials[v]] for v in sorted(trials)]}
+    return out
+
+
+def _search_focal(
+    rec: pycolmap.Reconstruction, camera_ids: list[int], f0: float, opts: pycolmap.BundleAdjustmentOptions
+) -> tuple[float, dict[float, float]]:
+    """(best x, {x: cost}) over shared focal lengths f0 (1 + x) of ``camera_ids`` (see :func:`search_shared_focal`)."""
+    trials: dict[float, float] = {}
+
+    def cost(x: float) -> float:
+        x = round(x, 6)
+        if x not in trials:
+            trial = pycolmap.Reconstruction(rec)
+            _set_focal([trial.cameras[i] for i in camera_ids], f0 * (1.0 + x))
+            trials[x] = _adjustment_cost(trial, opts)
+        return trials[x]
+
+    step, reach = FOCAL_SEARCH_STEP, FOCAL_SEARCH_RANGE
+    lo, mid, hi = -step, 0.0, step
+    while cost(lo) < cost(mid) and lo > -reach:  # walk down until the minimum is bracketed
+        lo, mid, hi = round(max(lo - step, -reach), 6), lo, mid
+    while cost(hi) < cost(mid) and hi < reach:  # or up
+        lo, mid, hi = mid, hi, round(min(hi + step, reach), 6)
+    for _ in range(6):
+        a, b, _ = np.polyfit([lo, mid, hi], [cost(lo), cost(mid), cost(hi)], 2)
+        if a <= 0:
+            break
+        x = float(np.clip(-b / (2.0 * a), lo, hi))
+        cost(x)
+        if abs(x - mid) < FOCAL_SEARCH_TOL:
+            break
+        pts = sorted(v for v in trials if lo <= v <= hi)
+        k = pts.index(min(pts, key=cost))
+        if k in (0, len(pts) - 1):
+            break
+        lo, mid, hi = pts[k - 1], pts[k], pts[k + 1]
+    return min(trials, key=lambda v: trials[v]), trials
 
 
 _LOSS = {
@@ -222,6 +323,7 @@ def apply_rig(
     opts.refine_sensor_from_rig = True
     opts.refine_rig_from_world = True
     opts.print_summary = False
+    search: dict[str, Any] = {}
     if config.rig_loss is not RobustLoss.TRIVIAL:
         # A few features straddle the mask edge (background that is still relative to the phones) or
         # an artefact of the resampled images; least squares lets them bend the rig (docs/rig.md).
@@ -229,8 +331,16 @@ def apply_rig(
         opts.ceres.loss_function_scale = config.rig_loss_scale_px
     with _stderr_to(log_path):
         pycolmap.bundle_adjustment(rec, opts)
+        if shared:  # the median is a start: the shared focal length the rig adjustment fits best, then adjust again
+            search = search_shared_focal(rec, opts)
+            pycolmap.bundle_adjustment(rec, opts)
+    for size, v in search.items():
+        shared[size] = v["focal_px"]
+        logger.info("rig: shared focal length %s %.1f px (median of the phones %.1f px, %d trial adjustments)",
+                    size, v["focal_px"], v["start_px"], len(v["trials"]))
     figs = rig_figures(rec)
     figs["shared_focal_px"] = shared
+    figs["shared_focal_search"] = search
     figs["loss"] = {"function": str(config.rig_loss), "scale_px": config.rig_loss_scale_px}
     if figs["subject_motion_deg"] < config.rig_min_motion_deg:
         figs["warning"] = (
