@@ -70,8 +70,10 @@ def test_demo_command_end_to_end(tmp_path: Path) -> None:
     report = Workspace(ws).read_report()["stages"]
     cams = report["evaluate"]["cameras"]
     assert cams["registered"] == 4
-    assert cams["rotation_median_deg"] < 2.0, cams  # measured 1.25 deg: the head has little texture of its own
-    assert report["evaluate"]["relative_rotation_max_deg"] < 1.5  # measured 0.84
+    # Measured on the cow's head with the subject's camera refinement: 0.013 deg, relative rotations at most
+    # 0.018 deg (0.07 / 0.19 deg before the refinement; 1.25 / 0.84 deg before the plane-and-parallax step).
+    assert cams["rotation_median_deg"] < 0.1, cams
+    assert report["evaluate"]["relative_rotation_max_deg"] < 0.1
     assert (ws / "report.html").exists()
     assert np.isfinite(report["mapping"]["mean_reprojection_error_px"])
     # Rerun: the capture is cached and every stage is current.

@@ -56,8 +56,9 @@ class RefineConfig:
     """Camera refinement from patch tracks (see the module docstring)."""
 
     enabled: bool = True  # run it at all
-    max_images: int = 16  # only for captures of at most this many registered images (more views tie the poses down
-    # through the sparse tracks alone; templeSparseRing, 16 views, has mean track length 4)
+    max_images: int = 8  # only for captures of at most this many registered images: the gain was measured on 4 phones
+    # (relative rotations 0.07-0.09 -> 0.01-0.02 deg); with more views the sparse tracks are long (templeSparseRing, 16
+    # views: mean track length 4) and the coarse pass grows with the views
     level: int = 1  # pyramid level of the coarse dense pass (1: a quarter of the pixels, ~5x faster than level 0)
     max_tracks: int = 4000  # patches tracked at most (evenly subsampled; simulation: 3000 tracks at 0.15 px reach 0.017 deg)
     window_px: int = 11  # side of the tracked window in the reference image, full-resolution pixels (odd)

@@ -174,8 +174,8 @@ def carve_hull(
         fin = (z > 0) & np.all(np.isfinite(uv), axis=1)
         col = np.full(len(idx), -1, np.int64)
         row = np.full(len(idx), -1, np.int64)
-        col[fin] = np.floor(uv[fin, 0]).astype(np.int64)
-        row[fin] = np.floor(uv[fin, 1]).astype(np.int64)
+        col[fin] = np.floor(np.clip(uv[fin, 0], -1.0, w)).astype(np.int64)
+        row[fin] = np.floor(np.clip(uv[fin, 1], -1.0, h)).astype(np.int64)
         inside = fin & (col >= 0) & (col < w) & (row >= 0) & (row < h)
         carve = np.zeros(len(idx), bool)
         carve[inside] = ~grown[row[inside], col[inside]]
@@ -201,8 +201,8 @@ def hull_silhouette(
         return out.astype(bool)
     uv, z = project(voxels)
     ok = (z > 0) & np.all(np.isfinite(uv), axis=1)
-    col = np.floor(uv[ok, 0]).astype(np.int64)
-    row = np.floor(uv[ok, 1]).astype(np.int64)
+    col = np.floor(np.clip(uv[ok, 0], -1.0, w)).astype(np.int64)
+    row = np.floor(np.clip(uv[ok, 1], -1.0, h)).astype(np.int64)
     inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
     out[row[inside], col[inside]] = 1
     radius = int(np.ceil(0.75 * side * focal_px / max(float(np.median(z[ok])), 1e-12))) if ok.any() else 1
