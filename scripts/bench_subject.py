@@ -2,7 +2,7 @@
 """Subject isolation with nothing given: mask IoU, dense points on the subject, accuracy, completeness, times.
 
     python scripts/bench_subject.py CAPTURE [CAPTURE ...] [--out DIR] [--with-all]
-    python scripts/bench_subject.py demo spot head640 [--out DIR]      # render the issue's three rows first
+    python scripts/bench_subject.py demo spot head640 [--out DIR] [--seeds 0,1,2]   # render the issue's three rows first
 
 CAPTURE is a `sfm-face synth` capture folder (images/ and gt/) or one of the names ``demo`` (the demo's
 capture: the sample cow's head, 4 phones 960x540 in the barn), ``spot`` (../shared/data/spot_cow, same
@@ -38,26 +38,30 @@ from sfm_face.workspace import Workspace
 REPO = Path(__file__).resolve().parents[1]
 
 
-def render(name: str, out: Path) -> Path:
-    """Render one of the named captures into ``out`` (reused when already there)."""
+def render(name: str, out: Path, seed: int = 0) -> Path:
+    """Render one of the named captures into ``out`` (reused when already there); ``seed`` sets the phones'
+    height jitter and the sensor noise (another capture of the same subject and rig)."""
+    import dataclasses
+
     from sfm_face.demo import DemoConfig
     from sfm_face.synthetic.camera import PhoneRigConfig
     from sfm_face.synthetic.sample import make_sample_head
     from sfm_face.synthetic.stills import StillsConfig, render_stills
 
-    cap = out / f"capture_{name}"
+    cap = out / (f"capture_{name}" if seed == 0 else f"capture_{name}_seed{seed}")
     if (cap / "gt" / "images.txt").exists():
         return cap
     if name == "demo":
-        render_stills(make_sample_head(out / "head"), cap, DemoConfig().stills)
+        cfg = DemoConfig().stills
     elif name == "spot":
-        mesh = REPO.parent / "shared" / "data" / "spot_cow" / "cow.obj"
-        render_stills(mesh, cap, StillsConfig(rig=PhoneRigConfig(width=960, height=540, num_phones=4)))
+        cfg = StillsConfig(rig=PhoneRigConfig(width=960, height=540, num_phones=4))
     elif name == "head640":
-        render_stills(make_sample_head(out / "head"), cap,
-                      StillsConfig(rig=PhoneRigConfig(num_phones=4, width=640, height=360, arc_deg=90.0, height_jitter=0.05)))
+        cfg = StillsConfig(rig=PhoneRigConfig(num_phones=4, width=640, height=360, arc_deg=90.0, height_jitter=0.05))
     else:
         raise SystemExit(f"{name}: not a capture folder nor one of demo, spot, head640")
+    cfg = dataclasses.replace(cfg, seed=seed, rig=dataclasses.replace(cfg.rig, seed=seed))
+    mesh = REPO.parent / "shared" / "data" / "spot_cow" / "cow.obj" if name == "spot" else make_sample_head(out / "head")
+    render_stills(mesh, cap, cfg)
     return cap
 
 
@@ -119,13 +123,16 @@ def main() -> None:
     ap.add_argument("captures", nargs="+", help="capture folders, or demo / spot / head640 to render them")
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_subject"), help="workspaces and renders go here")
     ap.add_argument("--with-all", action="store_true", help="also run --subject all (the peer row: no isolation; slow)")
+    ap.add_argument("--seeds", default="0", help="render seeds of the named captures (comma-separated): other phone heights "
+                    "and sensor noise, for the spread over captures")
     ap.add_argument("--json", type=Path, help="write every figure here")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
     rows = []
-    for c in args.captures:
-        cap = Path(c) if Path(c).is_dir() else render(c, args.out)
+    seeds = [int(v) for v in args.seeds.split(",")]
+    caps = [Path(c) for c in args.captures if Path(c).is_dir()] + [render(c, args.out, sd) for c in args.captures if not Path(c).is_dir() for sd in seeds]
+    for cap in caps:
         for mode in ["auto"] + (["all"] if args.with_all else []):
             ws_dir = args.out / f"ws_{cap.name}_{mode}"
             if ws_dir.exists():
