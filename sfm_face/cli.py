@@ -318,7 +318,7 @@ def demo(
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Render and reconstruct again from scratch.")] = False,
     until: Annotated[str, typer.Option(help="Last stage to run: sparse, dense, mesh or texture.")] = "texture",
 ) -> None:
-    """Render the embedded sample (a procedural head, 4 phones), reconstruct it and print how close it came to the truth."""
+    """Render the embedded sample (a procedural cow's head in a barn, 4 phones), reconstruct it with nothing given and print how close it came to the truth."""
     import dataclasses as _dc
 
     from sfm_face import demo as demo_stage
@@ -336,7 +336,9 @@ def demo(
     with RichProgress(console) as progress:
         figures = _guard(demo_stage.run, ws, cfg, overwrite=overwrite, progress=progress)
     _print_sparse_summary(ws, ws.sparse_model_dir(0))
+    _print_subject(ws)
     _print_evaluation(figures)
+    _print_times(ws)
     console.print(f"report: {ws.root / 'report.html'}", highlight=False)
 
 
@@ -369,6 +371,10 @@ def _print_evaluation(figures: dict[str, Any]) -> None:
         f"relative rotations median {figures['relative_rotation_median_deg']:.3f} deg (max {figures['relative_rotation_max_deg']:.3f})",
         highlight=False,
     )
+    if "masks" in figures:
+        m = figures["masks"]
+        console.print(f"[bold]subject masks[/] ({m['source']}) against the GT silhouettes: IoU median {m['iou_median']:.3f} (min {m['iou_min']:.3f})",
+                      highlight=False)
     if "surface" in figures:
         s = figures["surface"]
         console.print(
@@ -401,6 +407,13 @@ def _refine_cameras(ws: Workspace, cfg: SparseConfig, *, overwrite: bool, progre
     from sfm_face.dense.refine import run as refine
 
     refine(ws, RefineConfig(), DenseConfig(), cfg.mapper, overwrite=overwrite, progress=progress)
+
+
+def _print_times(ws: Workspace) -> None:
+    stages = ws.read_report().get("stages", {})
+    parts = [(k, v["seconds"]) for k, v in stages.items() if isinstance(v, dict) and isinstance(v.get("seconds"), int | float) and v["seconds"] >= 0.05]
+    total = sum(t for _, t in parts)
+    console.print("[bold]time[/] " + ", ".join(f"{k} {t:.1f} s" for k, t in parts) + f"; {total:.0f} s in all", highlight=False)
 
 
 def _print_subject(ws: Workspace) -> None:

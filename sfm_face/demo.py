@@ -1,11 +1,12 @@
 """`sfm-face demo`: the whole pipeline on the embedded sample, with its distance to the truth.
 
-The repository ships no third-party data, so the sample is generated: a procedural head
-(:func:`sfm_face.synthetic.sample.make_sample_head`) photographed by 4 virtual phones on a 90
-degree arc (:func:`sfm_face.synthetic.stills.render_stills`), with exact ground truth. The
-render is cached in ``WS/capture/`` (reused while its config is unchanged); then every pipeline
-stage runs on it (sparse, dense, mesh, texture; ``until`` stops earlier), :mod:`sfm_face.evaluate.run`
-compares the result with the truth and ``WS/report.html`` shows it.
+The repository ships no third-party data, so the sample is generated: a procedural cow's head
+(:func:`sfm_face.synthetic.sample.make_sample_head`) in a barn (walls and a straw floor behind it)
+photographed by 4 virtual phones on a 90 degree arc (:func:`sfm_face.synthetic.stills.render_stills`),
+with exact ground truth. The render is cached in ``WS/capture/`` (reused while its config is
+unchanged); then every pipeline stage runs on the images alone, as a user's photos would (sparse,
+the subject found with ``--subject auto``, dense, mesh, texture; ``until`` stops earlier),
+:mod:`sfm_face.evaluate.run` compares the result with the truth and ``WS/report.html`` shows it.
 """
 
 from __future__ import annotations

@@ -156,5 +156,11 @@ def run(workspace: Workspace, gt_dir: str | Path, config: EvaluateConfig) -> dic
         figures["alignment"] = "camera centres + ICP" if config.icp else "camera centres"
         figures["surface"] = scores.as_dict()
         figures["gt_diagonal"] = gt.diagonal
+        if workspace.masks_dir.is_dir():
+            from sfm_face.evaluate.masks import mask_ious
+
+            ious = mask_ious(workspace, gt_path)
+            figures["masks"] = {"iou": ious, "iou_median": float(np.median(list(ious.values()))), "iou_min": float(min(ious.values())),
+                                "source": workspace.read_subject().get("masks_source", "user")}
     workspace.update_report("evaluate", figures)
     return figures
