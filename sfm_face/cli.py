@@ -107,7 +107,7 @@ SubjectOption = Annotated[
 
 
 def _threads(value: int | None) -> int | None:
-    """Check `--threads` and hand OpenCV the same count (its own parallel loops); None: the defaults."""
+    """Check `--threads` and hand OpenCV and numba (the dense stage's kernels) the same count; None: the defaults."""
     if value is None:
         return None
     if value < 1:
@@ -115,6 +115,9 @@ def _threads(value: int | None) -> int | None:
     import cv2
 
     cv2.setNumThreads(value)
+    import numba
+
+    numba.set_num_threads(min(value, numba.config.NUMBA_NUM_THREADS))
     return value
 
 

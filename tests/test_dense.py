@@ -549,3 +549,66 @@ def test_cli_dense_without_model_is_one_line_exit_2(tmp_path: Path) -> None:
     res = CliRunner().invoke(app, ["dense", str(tmp_path / "ws")])
     assert res.exit_code == 2, res.output
     assert "no sparse model" in res.output
+
+
+def test_compiled_warp_samples_many_patches_where_their_grid_points_project() -> None:
+    """The compiled warp (dense/kernels.py) on 300 random patches in 3 views: every evaluated pair holds the
+    normalised samples at the projections of the patch's grid points, and the pairs it leaves out are those whose
+    grid leaves the image."""
+    from sfm_face.dense.photo import patch_points, project, ref_grid, sample, warp_samples
+
+    views = plane_views()
+    cams = Cameras.of(views)
+    rng = np.random.default_rng(11)
+    B = 300
+    centre = PLANE_POINT + rng.normal(scale=[0.5, 0.4, 0.05], size=(B, 3))
+    normal = PLANE_NORMAL + rng.normal(scale=0.15, size=(B, 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    ref = rng.integers(0, 3, B)
+    which = rng.random((B, 3)) < 0.8
+    which[np.arange(B), ref] = True
+    g = ref_grid(views, cams, ref, centre, normal, which, mu=7, level=0)
+    X, _, ok = patch_points(cams, ref, centre, normal, 7, 0)
+    bn, slot_view = warp_samples(views, cams, g, ref, centre, normal, which, mu=7)
+    evaluated = inside_all = 0
+    for k in range(slot_view.shape[1]):
+        for j in range(3):
+            rows = np.nonzero((slot_view[:, k] == j) & which[:, j] & ok)[0]
+            if len(rows) == 0:
+                continue
+            uv, z = project(cams, j, X[rows])
+            inside = (z > 0).all(1) & (uv[..., 0].min(1) > 0.6) & (uv[..., 0].max(1) < W - 0.6) & (uv[..., 1].min(1) > 0.6) & (uv[..., 1].max(1) < H - 0.6)
+            outside = (uv[..., 0].max(1) < 0) | (uv[..., 0].min(1) > W) | (uv[..., 1].max(1) < 0) | (uv[..., 1].min(1) > H)
+            got = bn[rows, k]
+            done = ~np.isnan(got).any(1)
+            assert done[inside].all() and not done[outside].any()
+            want = sample(views[j].pyramid[0], uv[done], 0)
+            want = (want - want.mean(1, keepdims=True)) / want.std(1, keepdims=True)
+            np.testing.assert_allclose(got[done], want, atol=2e-3)
+            evaluated += int(done.sum())
+            inside_all += int(inside.sum())
+    assert evaluated >= 300 and inside_all >= 300, (evaluated, inside_all)
+
+
+def test_references_spread_over_the_directions_and_views_keep_the_most_frontal() -> None:
+    """choose_references picks k views spread around the scene (a ring of 24 cameras: 6 taken, no two within 45 deg);
+    best_views keeps the reference and the k most frontal views of each patch."""
+    from sfm_face.dense.pmvs import best_views, choose_references
+
+    ring = []
+    for a in np.radians(np.arange(24) * 15.0):
+        C = PLANE_POINT + 4.0 * np.array([np.sin(a), 0.0, -np.cos(a)])
+        R, t = look_at(C, PLANE_POINT)
+        ring.append(View(name=f"r{len(ring)}.png", K=np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]]), R=R, t=t,
+                         pyramid=[np.zeros((H, W), np.float32)], rgb=np.zeros((H, W, 3), np.uint8), mask=None))
+    cams = Cameras.of(ring)
+    pts = PLANE_POINT + np.random.default_rng(0).normal(scale=0.05, size=(50, 3))
+    assert choose_references(cams, pts, 0).all() and choose_references(cams, pts, 30).all()
+    sel = np.nonzero(choose_references(cams, pts, 6))[0]
+    assert len(sel) == 6
+    ang = np.sort(np.diff(np.sort(np.concatenate([sel, sel[:1] + 24]))) * 15)
+    assert ang[0] >= 45, ang
+    normal = np.array([[0.0, 0.0, -1.0]])  # faces camera 0
+    vis = np.ones((1, 24), bool)
+    kept = best_views(cams, vis, np.array([5]), PLANE_POINT[None], normal, 4)
+    assert set(np.nonzero(kept[0])[0]) == {5, 0, 1, 23, 2} or set(np.nonzero(kept[0])[0]) == {5, 0, 1, 23, 22}

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from sfm_face.dense.kernels import pyramid_list, warp_kernel
 from sfm_face.dense.views import View
 
 logger = logging.getLogger(__name__)
@@ -305,70 +306,23 @@ def warp_samples(
     Returns (B, K, mu^2) samples in the slot layout of ``g`` (NaN where not evaluated or out of the image)
     and slot_view (B, K), the view of each slot (-1: none).
 
-    Each view is sampled at the pyramid level whose pixel matches the footprint of one grid step there.
+    Each view is sampled at the pyramid level whose pixel matches the footprint of one grid step there
+    (the geometric mean of the two grid axes' steps; measured on Spot: accuracy 0.283% vs 0.294% with the
+    x axis alone). A pair is skipped where the plane is seen edge-on through the grid's corners
+    (|n . d| <= 0.05) or the grid leaves the image. The loop over pairs is compiled
+    (:func:`sfm_face.dense.kernels.warp_kernel`; the numpy version it replaced gave the same samples bit for
+    bit and took 60% of a 48-image rig run's dense stage).
     """
-    B, V = which.shape
-    q = np.einsum("bi,bi->b", normal, centre - g.C)
-    okq = np.abs(q) > 1e-12
-    qs = np.where(okq, q, 1.0)
-    sgn = np.sign(qs * np.einsum("bi,bi->b", normal, g.ray)).astype(np.float32)
+    B = which.shape[0]
     out = np.full((B, g.slot_view.shape[1], mu * mu), np.nan, np.float32)
-    c0 = (mu // 2) * mu + mu // 2
-    ii = grid_offsets(mu, 0)
-    ix, iy = ii[:, 0].astype(np.float32), ii[:, 1].astype(np.float32)
-    corner = ii[[0, mu - 1, mu * mu - mu, mu * mu - 1]]  # (4, 2)
-    for j in range(V):
-        sel = np.nonzero(which[:, j] & (g.slot[:, j] >= 0) & okq)[0]
-        if len(sel) == 0:
-            continue
-        k = g.slot[sel, j]
-        ax = g.axes[sel, k]  # (n, 2, 2)
-        rs = ref[sel]
-        # The patch plane must not be seen edge-on through the grid's corners (|n . d| > 0.05).
-        crn = g.uv0[sel, None, :] + corner[None, :, 0, None] * ax[:, None, :, 0] + corner[None, :, 1, None] * ax[:, None, :, 1]
-        A = cams.A[rs]
-        d = A[:, None, :, 0] * crn[..., 0, None] + A[:, None, :, 1] * crn[..., 1, None] + A[:, None, :, 2]  # (n, 4, 3)
-        nd = (normal[sel][:, None, :] * d).sum(2) / np.linalg.norm(d, axis=2)
-        edge_ok = (np.abs(nd) > 0.05).all(1)
-        sel, k, ax, rs = sel[edge_ok], k[edge_ok], ax[edge_ok], rs[edge_ok]
-        if len(sel) == 0:
-            continue
-        H = _homography(cams, j, rs, normal[sel], qs[sel])
-        a0 = H[:, :, 0] * g.uv0[sel, 0, None] + H[:, :, 1] * g.uv0[sel, 1, None] + H[:, :, 2]
-        Hg = H[:, :, 0, None] * ax[:, None, 0, :] + H[:, :, 1, None] * ax[:, None, 1, :]  # (n, 3, 2): H's columns for the grid axes
-        a0, Hg = a0.astype(np.float32), Hg.astype(np.float32)
-        xh = a0[:, 0, None] + Hg[:, 0, 0, None] * ix + Hg[:, 0, 1, None] * iy
-        yh = a0[:, 1, None] + Hg[:, 1, 0, None] * ix + Hg[:, 1, 1, None] * iy
-        zh = a0[:, 2, None] + Hg[:, 2, 0, None] * ix + Hg[:, 2, 1, None] * iy
-        # zh = z_j / s with s the depth along the reference ray: z_j > 0 where zh has the sign of s.
-        z = zh * sgn[sel, None]
-        zs = np.where(np.abs(zh) < 1e-9, np.float32(1e-9), zh)
-        u = xh / zs
-        v = yh / zs
-        w, h = cams.size[j]
-        inside = (z > 0).all(1) & (u.min(1) >= 0.5) & (u.max(1) <= w - 0.5) & (v.min(1) >= 0.5) & (v.max(1) <= h - 0.5)
-        # Footprint of one grid step in view j picks its pyramid level (Furukawa & Ponce 2010, Sec. 2.3):
-        # Geometric mean of the two grid axes (measured on Spot: accuracy 0.283% vs 0.294% with the x axis alone).
-        fx = np.hypot(u[:, c0 + 1] - u[:, c0 - 1], v[:, c0 + 1] - v[:, c0 - 1]) / 2
-        fy = np.hypot(u[:, c0 + mu] - u[:, c0 - mu], v[:, c0 + mu] - v[:, c0 - mu]) / 2
-        foot = np.sqrt(fx * fy)
-        lvl = np.clip(np.round(np.log2(np.maximum(foot, 1e-6))), 0, len(views[j].pyramid) - 1).astype(int)
-        for L in np.unique(lvl[inside]):
-            s2 = np.nonzero(inside & (lvl == L))[0]
-            sc = np.float32(1.0 / 2.0**L)
-            mx, my = u[s2] * sc - np.float32(0.5), v[s2] * sc - np.float32(0.5)
-            bn, _ = _normalise(_remap(views[j].pyramid[L], mx, my))
-            out[sel[s2], k[s2]] = bn
+    if B == 0 or g.slot_view.shape[1] == 0:
+        return out, g.slot_view
+    imgs, first, nlev = pyramid_list([v.pyramid for v in views])
+    warp_kernel(imgs, first, nlev, np.ascontiguousarray(which), np.ascontiguousarray(g.slot_view), np.ascontiguousarray(g.axes),
+                np.ascontiguousarray(g.uv0), np.ascontiguousarray(g.C), np.ascontiguousarray(g.ray), np.ascontiguousarray(ref, np.int64),
+                np.ascontiguousarray(centre, np.float64), np.ascontiguousarray(normal, np.float64), cams.A, cams.e, cams.KRA, cams.size,
+                mu, out)
     return out, g.slot_view
-
-
-def _remap(img: NDArray[np.float32], mx: NDArray[np.float32], my: NDArray[np.float32]) -> NDArray[np.float32]:
-    if mx.shape[0] <= _REMAP_ROWS:
-        return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return np.concatenate([
-        cv2.remap(img, mx[a : a + _REMAP_ROWS], my[a : a + _REMAP_ROWS], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        for a in range(0, mx.shape[0], _REMAP_ROWS)
-    ])
 
 
 def ncc_matrix(

@@ -75,9 +75,15 @@ class Stats:
 
 
 class Grid:
-    """Cells of beta1 x beta1 pixels (at `level`) in every view: occupancy and front-most depth."""
+    """Cells of beta1 x beta1 pixels (at `level`) in every view: occupancy and front-most depth.
 
-    def __init__(self, views: list[View], cfg: DenseConfig) -> None:
+    ``reference`` (V,) marks the views whose empty cells receive candidates (seeds, expansion, hole filling) and
+    which serve as patches' reference images (PMVS2's target images, :func:`choose_references`); every view
+    takes part in V(p), V*(p), the depth tests and the filters.
+    """
+
+    def __init__(self, views: list[View], cfg: DenseConfig, reference: NDArray[np.bool_] | None = None) -> None:
+        self.reference = np.ones(len(views), bool) if reference is None else np.asarray(reference, bool)
         self.cs = cfg.cell_size * (2.0**cfg.level)  # cell side in full-resolution pixels
         self.shape = [(int(np.ceil(v.height / self.cs)), int(np.ceil(v.width / self.cs))) for v in views]
         self.count = [np.zeros(s, np.int32) for s in self.shape]
@@ -224,7 +230,7 @@ def refine(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[np.floa
     need = 2 if two_view else cfg.min_images
     for a in range(0, len(ref), cfg.batch):
         c, n, r = centre[a : a + cfg.batch], normal[a : a + cfg.batch], ref[a : a + cfg.batch]
-        vis = visible(views, cams, grid, c, n, cfg, depth_test=depth_test)
+        vis = best_views(cams, visible(views, cams, grid, c, n, cfg, depth_test=depth_test), r, c, n, cfg.max_views)
         inref = vis[np.arange(len(r)), r]
         ncc0, std = ncc_matrix(views, cams, r, c, n, vis, mu=cfg.patch_size, level=cfg.level,
                              max_stretch=_stretch_cap(vis, cfg), stretch_px=cfg.stretch_px, stretch_filter=cfg.stretch_filter)
@@ -248,7 +254,7 @@ def refine(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[np.floa
         stats.optimise_seconds += time.perf_counter() - t0
         stats.optimised += len(idx)
         r2 = r[idx]
-        vis2 = visible(views, cams, grid, c2, n2, cfg, depth_test=depth_test)
+        vis2 = best_views(cams, visible(views, cams, grid, c2, n2, cfg, depth_test=depth_test), r2, c2, n2, cfg.max_views)
         ncc1, _ = ncc_matrix(views, cams, r2, c2, n2, vis2, mu=cfg.patch_size, level=cfg.level,
                              max_stretch=_stretch_cap(vis2, cfg), stretch_px=cfg.stretch_px, stretch_filter=cfg.stretch_filter)
         v1 = np.nan_to_num(ncc1, nan=-1.0)
@@ -297,13 +303,17 @@ def seed_candidates(views: list[View], cams: Cameras, rec_points: NDArray[np.flo
         centres (S, 3), normals (S, 3) facing view i, reference views (S,).
     """
     V = len(views)
-    feats = [_features(v, cfg) for v in views]
-    depth_rng = _depth_ranges(cams, rec_points, V)
     axes = cams.R[:, 2]
     cos = axes @ axes.T
+    refs = np.nonzero(grid.reference)[0]
+    partners = {int(i): [int(j) for j in np.argsort(-cos[i]) if j != i and cos[i, j] > np.cos(np.radians(80))][: cfg.seed_neighbours]
+                for i in refs}
+    used = set(partners) | {j for js in partners.values() for j in js}
+    feats = [_features(v, cfg) if k in used else np.zeros((0, 2)) for k, v in enumerate(views)]
+    depth_rng = _depth_ranges(cams, rec_points, V)
     out_c, out_n, out_r = [], [], []
-    for i in range(V):
-        order = [j for j in np.argsort(-cos[i]) if j != i and cos[i, j] > np.cos(np.radians(80))][: cfg.seed_neighbours]
+    for i in refs:
+        order = partners[int(i)]
         xi = feats[i]
         if len(xi) == 0:
             continue
@@ -367,9 +377,10 @@ def seed_candidates(views: list[View], cams: Cameras, rec_points: NDArray[np.flo
     return np.concatenate(out_c), np.concatenate(out_n), np.concatenate(out_r)
 
 
-def sparse_seed_candidates(cams: Cameras, points: NDArray[np.float64], tracks: list[NDArray[np.int64]]) -> tuple[
-        NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
-    """Seeds from the sparse model's points: normal towards the mean of the track's cameras, reference the most frontal."""
+def sparse_seed_candidates(cams: Cameras, points: NDArray[np.float64], tracks: list[NDArray[np.int64]],
+                           reference: NDArray[np.bool_] | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+    """Seeds from the sparse model's points: normal towards the mean of the track's cameras, reference the most frontal
+    of the track's images among ``reference`` (V,) (all: None); points seen by no reference image are left out."""
     if len(points) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
     V = len(cams.C)
@@ -380,8 +391,11 @@ def sparse_seed_candidates(cams: Cameras, points: NDArray[np.float64], tracks: l
     dirs /= np.linalg.norm(dirs, axis=2, keepdims=True)
     n = (dirs * member[..., None]).sum(1)
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    if reference is not None:
+        member &= reference[None]
     cosang = np.where(member, np.einsum("pi,pvi->pv", n, dirs), -2)
-    return points, n, np.argmax(cosang, axis=1).astype(np.int64)
+    keep = member.any(1)
+    return points[keep], n[keep], np.argmax(cosang[keep], axis=1).astype(np.int64)
 
 
 def expand_candidates(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig) -> tuple[
@@ -398,7 +412,7 @@ def expand_candidates(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig) -
     """
     out_c, out_n, out_r, out_p = [], [], [], []
     cos_max = np.cos(np.radians(cfg.max_view_angle_deg))
-    for j in range(len(grid.count)):
+    for j in np.nonzero(grid.reference)[0]:
         sel = np.nonzero(P.vstar[:, j])[0]
         if len(sel) == 0:
             continue
@@ -444,7 +458,7 @@ def expand_candidates(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig) -
         # (views known to see this part of the surface), the view that sees the plane most frontally.
         parent = np.concatenate(out_p)
         score = np.full((len(c), len(grid.count)), -np.inf)
-        for j in range(len(grid.count)):
+        for j in np.nonzero(grid.reference)[0]:
             to_cam = cams.C[j] - c
             cosang = np.einsum("bi,bi->b", n, to_cam) / np.linalg.norm(to_cam, axis=1)
             _, _, _, inside = grid.cells(cams, j, c)
@@ -531,7 +545,7 @@ def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray
         cfg = dataclasses.replace(cfg, level=0)
     stats = Stats()
     cams = Cameras.of(views)
-    grid = Grid(views, cfg)
+    grid = Grid(views, cfg, choose_references(cams, points, cfg.max_references))
     V = len(views)
     two_view = cfg.two_view if cfg.two_view is not None else V <= 4
     if two_view:
@@ -543,9 +557,10 @@ def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray
     fill = cfg.fill if cfg.fill is not None else two_view
     t0 = time.perf_counter()
     c, n, r = seed_candidates(views, cams, points, cfg, grid)
+    stats.counts["references"] = int(grid.reference.sum())
     stats.counts["seed_feature_candidates"] = len(r)
     if cfg.use_sparse_points and len(points):
-        c2, n2, r2 = sparse_seed_candidates(cams, points, tracks)
+        c2, n2, r2 = sparse_seed_candidates(cams, points, tracks, grid.reference)
         c, n, r = np.concatenate([c, c2]), np.concatenate([n, n2]), np.concatenate([r, r2])
         stats.counts["seed_sparse_candidates"] = len(r2)
     t1 = time.perf_counter()
@@ -657,17 +672,70 @@ def _per_block(xy: NDArray[np.float64], strength: NDArray[np.float64] | None, wi
     return xy[np.sort(o[rank < cfg.seed_per_block])]
 
 
-def _depth_ranges(cams: Cameras, points: NDArray[np.float64], V: int) -> list[tuple[float, float]]:
-    """Seed depth range per view: the sparse points' 1-99% depths widened, else around where the optical axes meet."""
-    # Least-squares meeting point of the optical axes: sum (I - a a^T) (x - C) = 0.
+def _axes_focus(cams: Cameras) -> NDArray[np.float64]:
+    """(3,) least-squares meeting point of the optical axes: sum (I - a a^T) (x - C) = 0."""
     A = np.zeros((3, 3))
     b = np.zeros(3)
-    for j in range(V):
+    for j in range(len(cams.C)):
         a = cams.R[j, 2]
         M = np.eye(3) - np.outer(a, a)
         A += M
         b += M @ cams.C[j]
-    focus = np.linalg.lstsq(A, b, rcond=None)[0]
+    return np.linalg.lstsq(A, b, rcond=None)[0]
+
+
+def choose_references(cams: Cameras, points: NDArray[np.float64], k: int) -> NDArray[np.bool_]:
+    """(V,) the views that serve as reference images: all of them when ``k`` <= 0 or >= V, else ``k`` spread evenly
+    over the directions the scene is seen from.
+
+    PMVS2 reconstructs patches in its target images and uses the other images for photo-consistency only; CMVS
+    picks them so that each part of the scene keeps enough views. Here the directions from the scene's centre (the
+    median of the sparse points, else where the optical axes meet) to the cameras are sampled farthest-point first,
+    from the most central one: in rig mode (phones x instants around a turning head) that takes the ends of each
+    phone's arc of instants first, then their middles. Every view still enters V(p) and V*(p).
+    """
+    V = len(cams.C)
+    out = np.ones(V, bool)
+    if k <= 0 or k >= V:
+        return out
+    centre = np.median(points, axis=0) if len(points) >= 10 else _axes_focus(cams)
+    d = cams.C - centre
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    chosen = [int(np.argmax(d @ d.mean(0)))]
+    near = d @ d[chosen[0]]  # cosine to the nearest chosen direction
+    for _ in range(k - 1):
+        j = int(np.argmin(near))
+        chosen.append(j)
+        near = np.maximum(near, d @ d[j])
+    out[:] = False
+    out[chosen] = True
+    return out
+
+
+def best_views(cams: Cameras, vis: NDArray[np.bool_], ref: NDArray[np.int64], centre: NDArray[np.float64],
+               normal: NDArray[np.float64], k: int) -> NDArray[np.bool_]:
+    """``vis`` (B, V) cut to the reference and the ``k`` views that see each patch most frontally (``k`` <= 0: all).
+
+    With tens of images of every point (rig mode) a patch needs a few good views, not all: the most frontal see its
+    texture at the highest resolution and least foreshortened.
+    """
+    B = len(ref)
+    if k <= 0 or B == 0 or vis.sum(1).max() <= k + 1:
+        return vis
+    cosv = _view_cosines(cams, centre, normal)
+    score = np.where(vis, cosv, -np.inf)
+    score[np.arange(B), ref] = -np.inf
+    order = np.argsort(-score, axis=1, kind="stable")[:, :k]
+    out = np.zeros_like(vis)
+    np.put_along_axis(out, order, True, axis=1)
+    out &= vis
+    out[np.arange(B), ref] = vis[np.arange(B), ref]
+    return out
+
+
+def _depth_ranges(cams: Cameras, points: NDArray[np.float64], V: int) -> list[tuple[float, float]]:
+    """Seed depth range per view: the sparse points' 1-99% depths widened, else around where the optical axes meet."""
+    focus = _axes_focus(cams)
     out = []
     for j in range(V):
         z = np.zeros(0)
@@ -795,7 +863,7 @@ def fill_candidates(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig) -> 
     out_c, out_n, out_r = [], [], []
     K = cfg.fill_neighbours
     rad = cfg.fill_radius_cells * grid.cs
-    for j in range(len(grid.count)):
+    for j in np.nonzero(grid.reference)[0]:
         sel = np.nonzero(P.vstar[:, j])[0]
         if len(sel) < cfg.fill_min_neighbours:
             continue
@@ -1045,8 +1113,8 @@ def contour_patches(views: list[View], cams: Cameras, grid: Grid, P: Patches, cf
         vis[:, j] = False
         hull = _inside_hull(cams, grid, X)
         cosv = _view_cosines(cams, X, n)
-        ref = np.argmax(np.where(vis, cosv, -np.inf), axis=1)
-        keep = vis.any(1) & hull
+        ref = np.argmax(np.where(vis & grid.reference[None], cosv, -np.inf), axis=1)
+        keep = (vis & grid.reference[None]).any(1) & hull
         count("contour_visible", int(keep.sum()))
         vstar = np.zeros((int(keep.sum()), V), bool)
         vstar[np.arange(len(vstar)), ref[keep]] = True

@@ -44,12 +44,19 @@ def _check(config: DenseConfig) -> None:
 
 
 def resolve_level(config: DenseConfig, rec: object) -> DenseConfig:
-    """``config`` with ``level`` set: when None, 0 up to ``auto_level_pixels`` registered pixels in all, else 1."""
+    """``config`` with ``level`` set: when None, 0 up to ``auto_level_pixels`` reference pixels in all, else 1.
+
+    The reference pixels are those of the registered images, or of ``max_references`` of them (their mean size) when
+    that is fewer: the patches are laid out in the reference images only.
+    """
     if config.level is not None:
         return config
-    pixels = sum(im.camera.width * im.camera.height for im in rec.images.values() if im.has_pose)  # type: ignore[attr-defined]
+    sizes = [im.camera.width * im.camera.height for im in rec.images.values() if im.has_pose]  # type: ignore[attr-defined]
+    pixels = float(sum(sizes))
+    if 0 < config.max_references < len(sizes):
+        pixels *= config.max_references / len(sizes)
     level = 0 if pixels <= config.auto_level_pixels else 1
-    logger.info("dense: %.1f MP registered, level %d", pixels / 1e6, level)
+    logger.info("dense: %.1f MP of reference images, level %d", pixels / 1e6, level)
     return dataclasses.replace(config, level=level)
 
 

@@ -86,9 +86,9 @@ def view_weights(vertices: NDArray[np.float64], triangles: NDArray[np.int64], vi
         dist = np.linalg.norm(d, axis=1)
         d /= np.maximum(dist, 1e-30)[:, None]
         cos = np.einsum("ij,ij->i", normals, d)
-        uv, depth = view.project(tri.reshape(-1, 3))
-        uv = uv.reshape(F, 3, 2)
-        depth = depth.reshape(F, 3)
+        uvv, depthv = view.project(vertices)  # each vertex once (the corners share them: 6x fewer points)
+        uv = uvv[triangles]  # (F, 3, 2)
+        depth = depthv[triangles]
         inside = np.all((uv[..., 0] >= 0.5) & (uv[..., 0] <= view.width - 0.5) & (uv[..., 1] >= 0.5)
                         & (uv[..., 1] <= view.height - 0.5) & (depth > 0), axis=1)
         ok = inside & (cos > config.min_cos)
@@ -114,6 +114,21 @@ def view_weights(vertices: NDArray[np.float64], triangles: NDArray[np.int64], vi
     return ViewWeights(visible=visible, weight=weight, cos=cosv)
 
 
+def keep_best_views(weights: ViewWeights, k: int) -> ViewWeights:
+    """``weights`` with each face's views cut to the ``k`` of the highest weight (``k`` <= 0 or >= C: unchanged).
+
+    Ties go to the lower view index (a stable sort), so the result does not depend on anything but the inputs.
+    """
+    F, C = weights.weight.shape
+    if k <= 0 or k >= C or F == 0:
+        return weights
+    order = np.argsort(-weights.weight, axis=1, kind="stable")[:, :k]
+    keep = np.zeros((F, C), bool)
+    np.put_along_axis(keep, order, True, axis=1)
+    keep &= weights.visible
+    return ViewWeights(visible=keep, weight=np.where(keep, weights.weight, 0.0), cos=weights.cos)
+
+
 def exposure_gains(face_colours: NDArray[np.float64], visible: NDArray[np.bool_], *, max_gain: float, min_shared: int = 20) -> NDArray[np.float64]:
     """Per-view, per-channel gains from co-visible faces (least squares on log ratios, see module docstring).
 
@@ -128,12 +143,15 @@ def exposure_gains(face_colours: NDArray[np.float64], visible: NDArray[np.bool_]
     F, C = visible.shape
     logc = np.log(np.clip(face_colours, 1e-3, None))
     rows, rhs, wts = [], [], []
-    for i in range(C):  # C (C - 1) / 2 view pairs; each is vectorised over the faces
-        for j in range(i + 1, C):
-            both = visible[:, i] & visible[:, j]
-            if both.sum() < min_shared:
-                continue
-            m = np.median(logc[both, j] - logc[both, i], axis=0)  # (3,): g_i c_i = g_j c_j -> log g_i - log g_j = m
+    for i in range(C):  # C (C - 1) / 2 view pairs; each is vectorised over the faces view i sees
+        fi = np.flatnonzero(visible[:, i])
+        if fi.size < min_shared:
+            continue
+        vis_i, log_i = visible[fi], logc[fi]
+        shared = vis_i[:, i + 1 :].sum(0)
+        for j in np.flatnonzero(shared >= min_shared) + i + 1:
+            both = vis_i[:, j]
+            m = np.median(log_i[both, j] - log_i[both, i], axis=0)  # (3,): g_i c_i = g_j c_j -> log g_i - log g_j = m
             r = np.zeros(C)
             r[i], r[j] = 1.0, -1.0
             rows.append(r)

@@ -30,6 +30,9 @@ class TextureConfig:
     cos_power: float = 1.0  # weight = cos(normal, ray)^p * (focal / depth)^2: p = 1 is seed 001's cosine weight;
     # cos * (f / d)^2 is the face's projected area per unit area, i.e. its resolution in that view
     min_cos: float = 0.1  # views seeing a face at more than acos(0.1) = 84 degrees are ignored (grazing, smeared)
+    max_views_per_face: int = 4  # each face is coloured from at most this many views, those of the highest weight (the
+    # sharpest, most frontal); 0: every view that sees it. Rig mode sees a face in ~30 images (48-image video run): all of
+    # them blur it and took 130 of the stage's 166 s; 4 keeps every view of a 4-phone capture
     balance_exposure: bool = True  # per-image, per-channel gains from co-visible faces (least squares in log space)
     max_gain: float = 2.0  # gains are clipped to [1 / max_gain, max_gain]: a bad solve never blows an image up
     visibility_epsilon_rel: float = 1e-3  # a ray hitting within this fraction of the mesh diagonal before the face

@@ -18,7 +18,7 @@ from sfm_face.surface.cloud import load_reconstruction
 from sfm_face.surface.poisson import Mesh, read_mesh_ply, simplify
 from sfm_face.surface.stage import latest_mesh
 from sfm_face.texture.atlas import atlas_capacity, make_atlas, plan_atlas
-from sfm_face.texture.bake import bake, raycasting_scene, view_weights
+from sfm_face.texture.bake import bake, keep_best_views, raycasting_scene, view_weights
 from sfm_face.texture.config import TextureConfig
 from sfm_face.texture.export import vertex_colours_from_atlas, write_coloured_ply, write_obj
 from sfm_face.texture.views import TexView, load_views
@@ -119,7 +119,8 @@ def texture_mesh(vertices: NDArray[np.float64], triangles: NDArray[np.int64], vi
     t0 = time.perf_counter()
     atlas = make_atlas(len(triangles), plan.size, min_cell=config.min_cell_texels)
     scene = raycasting_scene(vertices, triangles)
-    w = view_weights(vertices, triangles, views, config, scene)
+    w_all = view_weights(vertices, triangles, views, config, scene)
+    w = keep_best_views(w_all, config.max_views_per_face)
     t1 = time.perf_counter()
     baked = bake(vertices, triangles, views, atlas, w, config)
     t2 = time.perf_counter()
@@ -133,7 +134,8 @@ def texture_mesh(vertices: NDArray[np.float64], triangles: NDArray[np.int64], vi
         "views": len(views),
         "faces_seen": int(baked.seen_faces.sum()),
         "faces_unseen_share": float(1.0 - baked.seen_faces.mean()),
-        "mean_views_per_seen_face": float(w.visible[baked.seen_faces].sum(1).mean()),
+        "mean_views_per_seen_face": float(w_all.visible[baked.seen_faces].sum(1).mean()),
+        "mean_views_blended_per_face": float(w.visible[baked.seen_faces].sum(1).mean()),
         "best_view_share": {v.name: float(np.mean(baked.best_view[baked.seen_faces] == k)) for k, v in enumerate(views)},
         "gains": {v.name: baked.gains[k].round(4).tolist() for k, v in enumerate(views)},
         "texture_size": plan.size,
