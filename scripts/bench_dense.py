@@ -29,6 +29,7 @@ import pycolmap
 from sfm_face import dense, sparse
 from sfm_face.config import SparseConfig
 from sfm_face.dense.ply import read_points_ply
+from sfm_face.evaluate.masks import write_gt_masks
 from sfm_face.evaluate.poses import poses_from_reconstruction, umeyama
 from sfm_face.evaluate.surface import apply_similarity, distances_to_mesh, load_surface_gt
 from sfm_face.workspace import Workspace
@@ -55,16 +56,6 @@ def render_capture(mesh: Path, ws: Workspace, size: str, phones: int, *, gt_pose
     return cap
 
 
-def write_gt_masks(ws: Workspace, cap: Path) -> None:
-    """Silhouettes of the GT mesh in every GT camera as COLMAP-layout masks (the dense stage grows them by
-    DenseConfig.mask_margin_px)."""
-    from sfm_face.evaluate.masks import gt_silhouettes
-
-    for name, hit in gt_silhouettes(cap / "gt").items():
-        ws.mask_path(name).parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(ws.mask_path(name)), hit.astype(np.uint8) * 255)
-
-
 def score(ws: Workspace, cap: Path, ply: Path) -> dict[str, float]:
     """`sfm-face evaluate` figures (camera-centre similarity, crop to the subject box), plus per-support distances and normal errors."""
     from scipy.spatial import cKDTree
@@ -80,7 +71,7 @@ def score(ws: Workspace, cap: Path, ply: Path) -> dict[str, float]:
     est = poses_from_reconstruction(pycolmap.Reconstruction(str(ws.sparse_model_dir(0))))
     gt = poses_from_reconstruction(pycolmap.Reconstruction(str(cap / "gt")))
     names = sorted(set(est) & set(gt))
-    s, R, t = umeyama(np.array([est[n].center for n in names]), np.array([gt[n].center for n in names]))
+    s, R, t = umeyama(np.array([est[n].centre for n in names]), np.array([gt[n].centre for n in names]))
     g = load_surface_gt(cap / "gt")
     Xa = apply_similarity(X, s, R, t)
     margin = 0.05 * g.diagonal

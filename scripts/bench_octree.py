@@ -125,7 +125,7 @@ def _score(mesh_ply: Path, gt: Path, ws: object | None) -> dict[str, float]:
         est = poses_from_reconstruction(rec)
         gtp = {Path(k).name: p for k, p in read_gt_poses(gt).items()}
         names = sorted(n for n in est if Path(n).name in gtp)
-        s, R, t = umeyama(np.array([est[n].center for n in names]), np.array([gtp[Path(n).name].center for n in names]))
+        s, R, t = umeyama(np.array([est[n].centre for n in names]), np.array([gtp[Path(n).name].centre for n in names]))
         v = apply_similarity(v, s, R, t)
     diag = float(np.linalg.norm(gv.max(0) - gv.min(0)))
     om = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(m.triangles.astype(np.int32)))

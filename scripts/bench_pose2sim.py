@@ -36,6 +36,7 @@ from sfm_face import sparse
 from sfm_face.capture.decode import iter_frames
 from sfm_face.capture.masks import background_model, subject_mask
 from sfm_face.config import FeatureConfig, MapperConfig, SparseConfig
+from sfm_face.evaluate.pose2sim import video_from_still
 from sfm_face.evaluate.poses import (
     CameraPose,
     poses_from_reconstruction,
@@ -76,18 +77,6 @@ def prepare_images(data: Path, out: Path) -> dict[str, tuple[int, int]]:
             cv2.imwrite(str(out / sub / (f"{cam}.png.png" if sub.startswith("masks") else f"{cam}.png")), img)
         sizes[cam] = (frames.shape[2], frames.shape[1])
     return sizes
-
-
-def video_from_still(median: np.ndarray, still: np.ndarray) -> np.ndarray:
-    """(2, 3) affine x_still = A [x_video, 1] (OpenCV pixels), SIFT + RANSAC."""
-    sift = cv2.SIFT_create(4000)
-    ka, da = sift.detectAndCompute(cv2.cvtColor(median, cv2.COLOR_BGR2GRAY), None)
-    kb, db = sift.detectAndCompute(cv2.cvtColor(still, cv2.COLOR_BGR2GRAY), None)
-    good = [m for m, n in cv2.BFMatcher().knnMatch(da, db, k=2) if m.distance < 0.7 * n.distance]
-    pa = np.float32([ka[m.queryIdx].pt for m in good])
-    pb = np.float32([kb[m.trainIdx].pt for m in good])
-    A, _ = cv2.estimateAffine2D(pa, pb, ransacReprojThreshold=1.5)
-    return np.asarray(A, np.float64)
 
 
 def video_intrinsics(data: Path, out: Path, sizes: dict[str, tuple[int, int]]) -> tuple[Path, dict[str, Any]]:
@@ -136,12 +125,12 @@ def evaluate(rec: pycolmap.Reconstruction | None, gt: dict[str, CameraPose]) -> 
     est = {Path(n).stem: p for n, p in poses_from_reconstruction(rec).items()} if rec is not None else {}
     names = sorted(n for n in est if n in gt)
     row: dict[str, Any] = {"registered": names}
-    gt_c = np.array([gt[n].center for n in CAMS])
+    gt_c = np.array([gt[n].centre for n in CAMS])
     spread = max(np.linalg.norm(a - b) for a in gt_c for b in gt_c)
     row["spread_m"] = spread
     if len(names) >= 3:
-        src = np.array([est[n].center for n in names])
-        dst = np.array([gt[n].center for n in names])
+        src = np.array([est[n].centre for n in names])
+        dst = np.array([gt[n].centre for n in names])
         s, R, t = umeyama(src, dst)
         err = np.linalg.norm((s * (R @ src.T)).T + t - dst, axis=1)
         rot = [float(rotation_angle_deg(est[n].R @ R.T @ gt[n].R.T)) for n in names]
@@ -149,8 +138,8 @@ def evaluate(rec: pycolmap.Reconstruction | None, gt: dict[str, CameraPose]) -> 
     elif len(names) == 2:
         a, b = names
         rel_est, rel_gt = est[b].R @ est[a].R.T, gt[b].R @ gt[a].R.T
-        d_est = est[a].R @ (est[b].center - est[a].center)
-        d_gt = gt[a].R @ (gt[b].center - gt[a].center)
+        d_est = est[a].R @ (est[b].centre - est[a].centre)
+        d_gt = gt[a].R @ (gt[b].centre - gt[a].centre)
         cosang = d_est @ d_gt / np.linalg.norm(d_est) / np.linalg.norm(d_gt)
         row.update(rel_rot_err_deg=float(rotation_angle_deg(rel_est @ rel_gt.T)), baseline_dir_err_deg=float(np.degrees(np.arccos(np.clip(cosang, -1, 1)))))
     if rec is not None:

@@ -76,7 +76,7 @@ def on_subject_share(ws: Workspace, gt_dir: Path, within_rel: float = 0.02) -> f
     est = poses_from_reconstruction(pycolmap.Reconstruction(str(ws.sparse_model_dir(0))))
     gt = poses_from_reconstruction(pycolmap.Reconstruction(str(gt_dir)))
     names = sorted(set(est) & set(gt))
-    s, R, t = umeyama(np.array([est[n].center for n in names]), np.array([gt[n].center for n in names]))
+    s, R, t = umeyama(np.array([est[n].centre for n in names]), np.array([gt[n].centre for n in names]))
     pts = np.asarray(o3d.io.read_point_cloud(str(ws.root / "dense" / "points.ply")).points, np.float64)
     if len(pts) == 0:
         return 0.0

@@ -14,77 +14,20 @@ offsets in frames, their errors, confidences and seconds.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import logging
 import time
-from fractions import Fraction
 from pathlib import Path
-from types import ModuleType
 
-import av
-import cv2
 import numpy as np
 
 from sfm_face.capture import sync
 from sfm_face.capture.config import SyncConfig, SyncMethod
-from sfm_face.capture.decode import iter_frames
+from sfm_face.evaluate.pose2sim import qualisys_cameras_json, trim_copy
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data" / "pose2sim_demo_singleperson"
 CAMS = ("cam01", "cam02", "cam03", "cam04")
-
-
-def trim_copy(src: Path, dst: Path, skip: int) -> None:
-    """Re-encode ``src`` without its first ``skip`` frames, PTS restarting at 0 (60 fps, H.264)."""
-    tb = Fraction(1, 15360)
-    with av.open(str(src)) as ci, av.open(str(dst), "w") as co:
-        vi = ci.streams.video[0]
-        vo = co.add_stream("libx264", rate=60)
-        vo.width, vo.height = vi.codec_context.width, vi.codec_context.height
-        vo.pix_fmt = "yuv420p"
-        vo.options = {"crf": "23", "preset": "ultrafast"}
-        vo.time_base = tb
-        vo.codec_context.time_base = tb
-        for j, f in enumerate(ci.decode(vi)):
-            if j < skip:
-                continue
-            g = f.reformat(format="yuv420p")
-            g.pts = (j - skip) * 256
-            g.time_base = tb
-            for p in vo.encode(g):
-                co.mux(p)
-        for p in vo.encode():
-            co.mux(p)
-
-
-def _bench_pose2sim() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("bench_pose2sim", Path(__file__).resolve().parent / "bench_pose2sim.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def qualisys_cameras_json(data: Path, out: Path) -> Path:
-    """The Qualisys calibration as a cameras JSON (docs/capture_sync.md) for the videos' own pixels, keys phone1..phone4."""
-    src = json.loads((data / "calibration" / "cameras_opencv_derived.json").read_text())
-    cams = {}
-    for k, cam in enumerate(CAMS):
-        frames = [f.image for f in iter_frames(data / "videos" / f"{cam}.mp4") if f.index % 5 == 0]
-        median = np.median(np.stack(frames), axis=0).astype(np.uint8)
-        h, w = median.shape[:2]
-        K = np.array(src[cam]["K"], dtype=np.float64)
-        still = cv2.imread(str(data / "calibration" / "extrinsics" / f"{cam}_ext.png"))
-        if still.shape[:2] != (h, w):
-            A = _bench_pose2sim().video_from_still(median, still)  # x_still = a x_video + b  =>  K_video = diag(1/a) (K_still - b)
-            K[0] = [K[0, 0] / A[0, 0], 0.0, (K[0, 2] - A[0, 2]) / A[0, 0]]
-            K[1] = [0.0, K[1, 1] / A[1, 1], (K[1, 2] - A[1, 2]) / A[1, 1]]
-        cams[f"phone{k + 1}"] = {"K": K.tolist(), "dist": [*src[cam]["dist_k1k2p1p2_as_pose2sim"], 0.0], "image_size": [w, h],
-                                 "R": src[cam]["R_world_to_cam"], "t": src[cam]["t_world_to_cam_m"]}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"cameras": cams}, indent=1))
-    return out
 
 
 def main() -> None:

@@ -19,8 +19,9 @@ from sfm_face.capture.signals import (
     masked_ncc_multi,
     solve_offsets,
 )
+from sfm_face.evaluate.pose2sim import qualisys_cameras_json, trim_copy
 from sfm_face.workspace import Workspace
-from tests.conftest import load_script, shared_dataset
+from tests.conftest import shared_dataset
 
 
 def _head_videos(root: Path, **overrides: object) -> Path:
@@ -193,7 +194,7 @@ def test_keyframes_rig_layout(synthetic_videos: Path, tmp_path: Path) -> None:
 
 def _trim_copy(src: Path, dst: Path, skip: int) -> None:
     """Re-encode ``src`` without its first ``skip`` frames, PTS restarting at 0 (60 fps): scripts/bench_sync_pose2sim.py."""
-    load_script("bench_sync_pose2sim").trim_copy(src, dst, skip)
+    trim_copy(src, dst, skip)
 
 
 def test_pose2sim_decode_mixed_codecs() -> None:
@@ -235,13 +236,12 @@ def test_pose2sim_trims_silhouette_sync_exact(tmp_path: Path) -> None:
     camera within 0.22 frame on 5 trim sets (docs/capture_sync.md).
     """
     data_dir = shared_dataset("pose2sim_demo_singleperson")
-    bench = load_script("bench_sync_pose2sim")
-    cams = bench.qualisys_cameras_json(data_dir, tmp_path / "cameras.json")
+    cams = qualisys_cameras_json(data_dir, tmp_path / "cameras.json")
     trims = [0, 7, 3, 12]
     copies = []
     for v, s in zip(sorted((data_dir / "videos").glob("cam0*.mp4")), trims, strict=True):
         copies.append(tmp_path / v.name)
-        bench.trim_copy(v, copies[-1], s)
+        trim_copy(v, copies[-1], s)
     data = sync.measure_offsets(copies, SyncConfig(method=SyncMethod.VISUAL, cameras=str(cams)))
     got = np.asarray([p["offset_s"] * 60 for p in data["phones"].values()])
     true = np.asarray([t - trims[0] for t in trims], dtype=np.float64)

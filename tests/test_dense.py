@@ -455,9 +455,9 @@ def head_capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
     ws.sparse_model_dir(0).mkdir(parents=True)
     pycolmap.Reconstruction(str(cap / "gt")).write(str(ws.sparse_model_dir(0)))
     ws.images_dir.symlink_to(cap / "images")
-    from tests.conftest import load_script
+    from sfm_face.evaluate.masks import write_gt_masks
 
-    load_script("bench_dense").write_gt_masks(ws, cap)  # subject masks, as a segmentation stage would give
+    write_gt_masks(ws, cap)  # subject masks, as a segmentation stage would give
     return root
 
 

@@ -77,15 +77,15 @@ def test_front_pair_registers_with_the_qualisys_geometry(tmp_path: Path) -> None
     gt = {k: CameraPose(R=np.array(v["R_world_to_cam"]), t=np.array(v["t_world_to_cam_m"]), K=np.array(v["K"])) for k, v in qual.items()}
     a, b = est["cam01"], est["cam02"]
     rel_err = float(rotation_angle_deg((b.R @ a.R.T) @ (gt["cam02"].R @ gt["cam01"].R.T).T))
-    d_est = a.R @ (b.center - a.center)
-    d_gt = gt["cam01"].R @ (gt["cam02"].center - gt["cam01"].center)
+    d_est = a.R @ (b.centre - a.centre)
+    d_gt = gt["cam01"].R @ (gt["cam02"].centre - gt["cam01"].centre)
     dir_err = float(np.degrees(np.arccos(np.clip(d_est @ d_gt / np.linalg.norm(d_est) / np.linalg.norm(d_gt), -1, 1))))
     # Measured: 0.70 deg and 0.27 deg (plain SIFT: 14.7 and 24.8).
     assert rel_err < 2.0 and dir_err < 2.0, (rel_err, dir_err)
     if len(est) >= 3:  # a back camera registered: it must then be right too
         names = sorted(est)
-        src = np.array([est[n].center for n in names])
-        dst = np.array([gt[n].center for n in names])
+        src = np.array([est[n].centre for n in names])
+        dst = np.array([gt[n].centre for n in names])
         s, R, t = umeyama(src, dst)
         err = np.linalg.norm((s * (R @ src.T)).T + t - dst, axis=1)
         assert err.max() < 0.1 * np.linalg.norm(dst[:, None] - dst[None], axis=2).max(), dict(zip(names, err, strict=True))

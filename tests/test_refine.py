@@ -57,7 +57,7 @@ def _plane_views() -> tuple[list[View], np.ndarray, np.ndarray]:
     # Patches: points of the plane seen in the middle view, with a wrong depth (0.5%: ~0.9 px in the side views) and a wrong normal (12 deg).
     uv = np.stack(np.meshgrid(np.linspace(120, 360, 9), np.linspace(100, 260, 7)), -1).reshape(-1, 2)
     d = (views[1].R.T @ np.linalg.inv(K) @ np.c_[uv, np.ones(len(uv))].T).T
-    C1 = views[1].center
+    C1 = views[1].centre
     true = C1 + ((5.0 - C1[2]) / d[:, 2])[:, None] * d
     centre = C1 + (true - C1) * 1.005
     normal = np.tile(_rot_y(12.0) @ np.array([0.0, 0.0, -1.0]), (len(uv), 1))
@@ -89,7 +89,7 @@ def test_tracks_find_the_true_correspondence_in_2d() -> None:
             continue
         rv = views[ref_view[t]]
         d = rv.R.T @ np.linalg.inv(K) @ np.r_[ref_px[t], 1.0]
-        X = rv.center + (5.0 - rv.center[2]) / d[2] * d
+        X = rv.centre + (5.0 - rv.centre[2]) / d[2] * d
         x = K @ (views[tracks.view[o]].R @ X + views[tracks.view[o]].t)
         errs.append(np.linalg.norm(x[:2] / x[2] - tracks.xy[o]))
     err = np.array(errs)

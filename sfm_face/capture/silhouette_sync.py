@@ -37,15 +37,12 @@ from numpy.typing import NDArray
 
 from sfm_face.capture.config import MaskConfig, SyncConfig
 from sfm_face.capture.decode import VideoInfo, iter_frames
+from sfm_face.capture.motion import background_model, subject_mask
 from sfm_face.errors import InputError
+from sfm_face.geometry.camera import opencv_from_colmap
 from sfm_face.progress import Progress
 
 logger = logging.getLogger(__name__)
-
-_COLMAP_DIST = {  # COLMAP camera model -> indices of (k1, k2, p1, p2) in its params after f/fx, fy, cx, cy
-    "SIMPLE_PINHOLE": (), "PINHOLE": (), "SIMPLE_RADIAL": (3,), "RADIAL": (3, 4), "OPENCV": (4, 5, 6, 7),
-}
-
 
 @dataclass(frozen=True, kw_only=True)
 class RigCamera:
@@ -53,7 +50,7 @@ class RigCamera:
 
     Attributes:
         K: (3, 3) intrinsics.
-        dist: (5,) OpenCV distortion k1, k2, p1, p2, k3.
+        dist: (5,) OpenCV distortion k1, k2, p1, p2, k3 (or (8,) with k4..k6; geometry.opencv_from_colmap).
         R: (3, 3) rotation cam_from_world.
         t: (3,) translation cam_from_world.
         size: (width, height) of the video in pixels.
@@ -124,16 +121,7 @@ def read_rig_cameras(path: Path, videos: list[Path], infos: list[VideoInfo]) -> 
             if im is None:
                 raise InputError(f"{path}: no registered image of {names[k]} ({v.name}); register that phone first (sfm-face sparse) or give a cameras JSON file")
             cam = im.camera
-            model = cam.model.name
-            if model not in _COLMAP_DIST:
-                raise InputError(f"{path}: camera model {model} of {im.name} is not supported here; use PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV")
-            K = np.array(cam.calibration_matrix(), dtype=np.float64)
-            K[0, 2] -= 0.5  # COLMAP puts the first pixel's centre at 0.5
-            K[1, 2] -= 0.5
-            dist = np.zeros(5)
-            params = np.asarray(cam.params, dtype=np.float64)
-            for slot, i in enumerate(_COLMAP_DIST[model]):
-                dist[slot] = params[i]
+            K, dist = opencv_from_colmap(cam.model.name, cam.params, f"{path} ({im.name})")
             m = np.array(im.cam_from_world().matrix(), dtype=np.float64)
             out.append(RigCamera(K=K, dist=dist, R=m[:, :3], t=m[:, 3], size=(int(cam.width), int(cam.height))))
     else:
@@ -183,11 +171,6 @@ def silhouettes(video: Path, info: VideoInfo, start_s: float, end_s: float, conf
     Returns:
         local times (T,), masks (T, h, w) bool, scale (analysis pixels per video pixel).
     """
-    from sfm_face.capture.masks import (  # masks -> keyframes -> sync -> here
-        background_model,
-        subject_mask,
-    )
-
     frames, times = [], []
     for f in iter_frames(video, max_size=2 * config.silhouette_max_size):
         if f.time_s < start_s - 1e-6 or f.time_s > end_s + 1e-6:

@@ -46,7 +46,7 @@ class Cameras:
     def of(views: list[View]) -> Cameras:
         K = np.stack([v.K for v in views])
         Kinv, R, t = np.linalg.inv(K), np.stack([v.R for v in views]), np.stack([v.t for v in views])
-        C = np.stack([v.center for v in views])
+        C = np.stack([v.centre for v in views])
         A = np.einsum("vji,vjk->vik", R, Kinv)
         KR = K @ R
         return Cameras(

@@ -54,7 +54,7 @@ class View:
         return int(self.rgb.shape[0])
 
     @property
-    def center(self) -> NDArray[np.float64]:
+    def centre(self) -> NDArray[np.float64]:
         """(3,) camera centre in the world frame, C = -R^T t."""
         return -self.R.T @ self.t
 

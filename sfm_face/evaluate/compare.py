@@ -226,8 +226,8 @@ def align_by_cameras(cloud_cameras: dict[str, CameraPose], reference_cameras: di
     names = sorted(set(cloud_cameras) & set(reference_cameras))
     if len(names) < 3:
         raise InputError(f"--align cameras: {len(names)} images shared by both camera sets, need >= 3; check the image names")
-    src = np.array([cloud_cameras[n].center for n in names])
-    dst = np.array([reference_cameras[n].center for n in names])
+    src = np.array([cloud_cameras[n].centre for n in names])
+    dst = np.array([reference_cameras[n].centre for n in names])
     return umeyama(src, dst)
 
 

@@ -53,3 +53,11 @@ def mask_ious(workspace: Workspace, gt_dir: str | Path) -> dict[str, float]:
         m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) if path.exists() else None
         out[name] = iou(m > 0, g) if m is not None and m.shape == g.shape else 0.0
     return out
+
+
+def write_gt_masks(ws: Workspace, cap: Path) -> None:
+    """Silhouettes of the GT mesh in every GT camera of ``cap/gt`` (a `sfm-face synth` capture) written as ``ws``'s
+    COLMAP-layout masks (the dense stage grows them by DenseConfig.mask_margin_px): "GT masks given" benchmark rows."""
+    for name, hit in gt_silhouettes(cap / "gt").items():
+        ws.mask_path(name).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(ws.mask_path(name)), hit.astype(np.uint8) * 255)

@@ -14,22 +14,13 @@ from pathlib import Path
 import numpy as np
 
 from sfm_face.errors import InputError
+from sfm_face.geometry.camera import CameraPose
+from sfm_face.geometry.transforms import rotation_angle_deg, umeyama
+
+__all__ = ["CameraPose", "PoseErrors", "pose_errors", "poses_from_reconstruction", "read_gt_poses", "read_middlebury_par", "relative_rotation_errors_deg",
+           "rotation_angle_deg", "umeyama"]
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True, kw_only=True)
-class CameraPose:
-    """One camera's ``cam_from_world`` pose (and optional intrinsics matrix)."""
-
-    R: np.ndarray  # (3, 3) rotation cam_from_world
-    t: np.ndarray  # (3,) translation cam_from_world
-    K: np.ndarray | None = None  # (3, 3) intrinsics, when known
-
-    @property
-    def center(self) -> np.ndarray:
-        """(3,) camera centre in world coordinates."""
-        return -self.R.T @ self.t
 
 
 def read_middlebury_par(path: str | Path) -> dict[str, CameraPose]:
@@ -61,31 +52,6 @@ def poses_from_reconstruction(rec: object) -> dict[str, CameraPose]:
         m = pose.matrix()
         out[img.name] = CameraPose(R=np.array(m[:, :3]), t=np.array(m[:, 3]), K=np.array(img.camera.calibration_matrix()))
     return out
-
-
-def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Similarity (s, R, t) minimising sum |dst - (s R src + t)|^2 (Umeyama 1991).
-
-    Args:
-        src: (N, 3) points, N >= 3 not collinear.
-        dst: (N, 3) points.
-    Returns:
-        scale s, rotation R (3, 3), translation t (3,).
-    """
-    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or src.shape[0] < 3:
-        raise InputError(f"umeyama needs two (N, 3) arrays with N >= 3, got {src.shape} and {dst.shape}")
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    cov = b.T @ a / len(src)
-    U, S, Vt = np.linalg.svd(cov)
-    D = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        D[2, 2] = -1
-    R = U @ D @ Vt
-    var_s = (a**2).sum() / len(src)
-    s = float(np.trace(np.diag(S) @ D) / var_s) if var_s > 0 else 1.0
-    t = mu_d - s * R @ mu_s
-    return s, R, t
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -126,12 +92,6 @@ class PoseErrors:
         }
 
 
-def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
-    """Angle of rotation matrices (..., 3, 3) in degrees."""
-    tr = np.trace(R, axis1=-2, axis2=-1)
-    return np.degrees(np.arccos(np.clip((tr - 1) / 2, -1.0, 1.0)))
-
-
 def _by_name(gt: dict[str, CameraPose], exact: bool) -> dict[str, CameraPose]:
     return dict(gt) if exact else {Path(k).name: v for k, v in gt.items()}
 
@@ -148,12 +108,12 @@ def pose_errors(est: dict[str, CameraPose], gt: dict[str, CameraPose], *, exact_
     """
     gt_by_base = _by_name(gt, exact_names)
     names = sorted(n for n in est if _key(n, exact_names) in gt_by_base)
-    radius_all = np.array([p.center for p in gt.values()])
+    radius_all = np.array([p.centre for p in gt.values()])
     radius = float(np.median(np.linalg.norm(radius_all - radius_all.mean(0), axis=1)))
     if len(names) < 3:
         return PoseErrors(names=names, rotation_deg=np.zeros(0), center_error=np.zeros(0), scene_radius=radius, registered=len(est), total=len(gt))
-    c_est = np.array([est[n].center for n in names])
-    c_gt = np.array([gt_by_base[_key(n, exact_names)].center for n in names])
+    c_est = np.array([est[n].centre for n in names])
+    c_gt = np.array([gt_by_base[_key(n, exact_names)].centre for n in names])
     s, R_al, t_al = umeyama(c_est, c_gt)
     c_aligned = (s * (R_al @ c_est.T)).T + t_al
     # est world -> gt world: x_gt = s R_al x_est + t_al, so R_cam_from_gtworld = R_est R_al^T.

@@ -245,10 +245,10 @@ def evaluate(
     common = [n for n in names if n in est]
     if len(common) < 3:
         raise InputError(f"only {len(common)} of the {len(names)} keyframe images are registered; need 3 to align the model")
-    s, r, t = umeyama(np.array([est[n].center for n in common]), np.array([gt.cameras[n].center for n in common]))
+    s, r, t = umeyama(np.array([est[n].centre for n in common]), np.array([gt.cameras[n].centre for n in common]))
     pts = apply_similarity(np.asarray(points, np.float64).reshape(-1, 3), s, r, t)
-    centres = np.array([s * (r @ est[n].center) + t for n in common])
-    centre_err = np.linalg.norm(centres - np.array([gt.cameras[n].center for n in common]), axis=1)
+    centres = np.array([s * (r @ est[n].centre) + t for n in common])
+    centre_err = np.linalg.norm(centres - np.array([gt.cameras[n].centre for n in common]), axis=1)
     # As `sfm-face evaluate`: only points in the subject's box (grown by crop_margin_rel of its
     # diagonal) and inside its GT silhouettes count; the masks' margin lets some backdrop in.
     margin = crop_margin_rel * gt.surface.diagonal

@@ -130,9 +130,9 @@ def run(workspace: Workspace, gt_dir: str | Path, config: EvaluateConfig) -> dic
     gt_path = Path(gt_dir)
     if gt_path.is_dir() and (gt_path / "mesh_world.ply").exists() and len(errs.names) >= 3:
         gt = load_surface_gt(gt_path)
-        c_est = np.array([est[n].center for n in errs.names])
+        c_est = np.array([est[n].centre for n in errs.names])
         gt_by_base = {Path(k).name: v for k, v in gt_poses.items()}
-        c_gt = np.array([gt_by_base[Path(n).name].center for n in errs.names])
+        c_gt = np.array([gt_by_base[Path(n).name].centre for n in errs.names])
         s, R, t = umeyama(c_est, c_gt)
         kind, pts = _geometry_points(workspace, config.geometry, rec)
         pts = apply_similarity(pts, s, R, t)

@@ -39,6 +39,7 @@ from sfm_face.errors import InputError
 from sfm_face.features import acransac
 from sfm_face.features.extract import STAGE as FEATURES_STAGE
 from sfm_face.features.extract import ImageFeatures, _stamp, load_features
+from sfm_face.geometry.intrinsics import image_intrinsics  # the mapping stage's matching rule
 from sfm_face.progress import Progress
 from sfm_face.workspace import Workspace
 
@@ -411,7 +412,6 @@ def run(
     pairs = select_pairs(names, feats, config)
     calib = None
     if intrinsics:
-        from sfm_face.sfm.database import image_intrinsics  # the mapping stage's matching rule
 
         calib = image_intrinsics(names, {n: f.image_size for n, f in zip(names, feats, strict=True)}, intrinsics)
     e_iters = verify.essential_iterations if len(pairs) <= verify.essential_max_pairs else verify.max_iterations

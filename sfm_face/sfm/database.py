@@ -14,11 +14,8 @@ calibration at one size share a camera, ``camera_mode`` and ``camera_params`` do
 
 from __future__ import annotations
 
-import json
 import logging
-import re
 from collections import defaultdict
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +24,19 @@ import pycolmap
 from sfm_face.config import CameraMode, MapperConfig
 from sfm_face.errors import ConfigError, InputError
 from sfm_face.features.extract import load_features
+from sfm_face.geometry.camera import colmap_from_opencv
+from sfm_face.geometry.intrinsics import (
+    KnownIntrinsics,
+    image_intrinsics,
+    image_key,
+    match_intrinsics,
+    read_intrinsics,
+    scaled_calibration,
+)
 from sfm_face.workspace import Workspace, atomic_path
+
+__all__ = ["KnownIntrinsics", "image_intrinsics", "image_key", "known_camera", "match_intrinsics", "read_intrinsics", "scaled_calibration",
+           "write_database"]
 
 logger = logging.getLogger(__name__)
 
@@ -84,115 +93,15 @@ def _make_camera(path: Path, config: MapperConfig) -> pycolmap.Camera:
 # ----------------------------------------------------------------------------- known intrinsics
 
 
-@dataclass(frozen=True, kw_only=True)
-class KnownIntrinsics:
-    """One camera of an intrinsics file written by `sfm-face calibrate` (OpenCV conventions)."""
-
-    name: str  # camera name in the file (the folder of its board photos, e.g. int_cam01_img)
-    K: np.ndarray  # (3, 3) OpenCV camera matrix (pixel centres at integer coordinates)
-    dist: np.ndarray  # (8,) OpenCV k1 k2 p1 p2 k3 k4 k5 k6, missing trailing terms 0
-    image_size: tuple[int, int]  # (width, height) of the board photos, pixels
-
-
-def read_intrinsics(path: str | Path) -> dict[str, KnownIntrinsics]:
-    """Cameras of an intrinsics JSON (``{"cameras": {name: {K, dist, image_size, ...}}}``, `sfm-face calibrate`)."""
-    path = Path(path).expanduser()
-    if not path.is_file():
-        raise InputError(f"{path}: no such intrinsics file; write it with `sfm-face calibrate PHOTOS... -o intrinsics.json` or fix mapper.intrinsics")
-    try:
-        cams = json.loads(path.read_text(encoding="utf-8"))["cameras"]
-        out: dict[str, KnownIntrinsics] = {}
-        for name, cam in cams.items():
-            K = np.asarray(cam["K"], dtype=np.float64)
-            dist = np.asarray(cam.get("dist", []), dtype=np.float64).ravel()
-            w, h = (int(v) for v in cam["image_size"])
-            if K.shape != (3, 3) or dist.size > 8 or w <= 0 or h <= 0:
-                raise ValueError(f"camera {name!r}: K {K.shape}, {dist.size} distortion terms, size {w}x{h}")
-            out[str(name)] = KnownIntrinsics(name=str(name), K=K, dist=np.pad(dist, (0, 8 - dist.size)), image_size=(w, h))
-    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise InputError(f"{path}: not an intrinsics file of `sfm-face calibrate` ({exc}); write it with `sfm-face calibrate PHOTOS... -o intrinsics.json`") from None
-    if not out:
-        raise InputError(f"{path}: the intrinsics file holds no camera; calibrate with `sfm-face calibrate PHOTOS... -o intrinsics.json`")
-    return out
-
-
-def image_key(name: str) -> str:
-    """What an image is matched on: its first folder (``cam01/frame_0001.png``), else its file stem (``cam01.png``)."""
-    return name.split("/")[0] if "/" in name else Path(name).stem
-
-
-def match_intrinsics(names: list[str], cameras: dict[str, KnownIntrinsics], *, where: str = "intrinsics") -> dict[str, str]:
-    """Image name -> calibration name.
-
-    Rule (case-insensitive): the image's key (:func:`image_key`) equals the calibration name or one
-    of its parts split at ``_``, ``-``, ``.`` or spaces, so ``cam01.png`` and ``cam01/x.png`` match
-    ``int_cam01_img`` or ``cam01`` (but not ``cam011``). Exactly one calibration must match.
-
-    Raises:
-        InputError: an image matches no calibration. ConfigError: it matches several.
-    """
-    parts = {c: {c.lower(), *(p for p in re.split(r"[_\-. ]+", c.lower()) if p)} for c in cameras}
-    out: dict[str, str] = {}
-    for name in names:
-        key = image_key(name).lower()
-        hits = sorted(c for c, ps in parts.items() if key in ps)
-        if not hits:
-            raise InputError(
-                f"{name}: no camera of {where} matches this image (key {key!r}, cameras {', '.join(sorted(cameras))}); "
-                "name the image or its folder after its calibration (cam01.png or cam01/ for int_cam01_img)"
-            )
-        if len(hits) > 1:
-            raise ConfigError(f"{name}: several cameras of {where} match this image ({', '.join(hits)}); give the calibrations distinct names")
-        out[name] = hits[0]
-    return out
-
-
-def scaled_calibration(cal: KnownIntrinsics, width: int, height: int, *, where: str = "image") -> np.ndarray:
-    """(3, 3) OpenCV K of a calibration at an image size (the same size, or the same aspect ratio scaled).
-
-    A scaled image scales K about the image corner in COLMAP's pixel convention (x + 0.5).
-
-    Raises:
-        InputError: another aspect ratio.
-    """
-    cw, ch = cal.image_size
-    sx, sy = width / cw, height / ch
-    if abs(sx / sy - 1) > 1e-3:
-        raise InputError(
-            f"{where}: size {width}x{height} is not the size of calibration {cal.name!r} ({cw}x{ch}) nor that size scaled; "
-            "calibrate at the image size, or write K for the crop into the file (docs/rig.md)"
-        )
-    K = cal.K
-    return np.array([[sx * K[0, 0], 0.0, sx * (K[0, 2] + 0.5) - 0.5], [0.0, sy * K[1, 1], sy * (K[1, 2] + 0.5) - 0.5], [0.0, 0.0, 1.0]])
-
-
 def known_camera(cal: KnownIntrinsics, width: int, height: int, *, where: str = "image") -> pycolmap.Camera:
     """A COLMAP camera from a calibration, at the image size (see :func:`scaled_calibration`).
 
     The principal point moves by +0.5 px into COLMAP's pixel convention (docs/conventions.md).
     """
-    K = scaled_calibration(cal, width, height, where=where)
-    params = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]
-    d = cal.dist
-    model = "OPENCV" if not np.any(d[4:]) else "FULL_OPENCV"
-    params += list(d[:4]) if model == "OPENCV" else list(d)
+    model, params = colmap_from_opencv(scaled_calibration(cal, width, height, where=where), cal.dist)
     camera = pycolmap.Camera(model=model, width=width, height=height, params=params)
     camera.has_prior_focal_length = True
     return camera
-
-
-def image_intrinsics(names: list[str], sizes: dict[str, tuple[int, int]], path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Per image, its calibrated (3, 3) K (OpenCV pixels, scaled to the image size) and (8,) distortion.
-
-    The matching rule of :func:`match_intrinsics` and the scaling of :func:`scaled_calibration`,
-    as for the database's cameras; used to verify pairs with an essential matrix.
-    """
-    cals = read_intrinsics(path)
-    which = match_intrinsics(names, cals, where=str(path))
-    return {
-        name: (scaled_calibration(cals[which[name]], *sizes[name], where=name), cals[which[name]].dist.copy())
-        for name in names
-    }
 
 
 def known_camera_groups(workspace: Workspace, names: list[str], config: MapperConfig) -> tuple[list[list[str]], list[pycolmap.Camera]]:

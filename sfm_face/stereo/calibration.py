@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from sfm_face.errors import ConfigError, InputError
-from sfm_face.evaluate.poses import CameraPose
+from sfm_face.geometry.camera import CameraPose, opencv_from_colmap
 from sfm_face.workspace import atomic_path
 
 logger = logging.getLogger(__name__)
@@ -116,26 +116,6 @@ def calibration_from_poses(left: CameraPose, right: CameraPose, *, dist1: np.nda
     )
 
 
-def _colmap_distortion(model: str, params: np.ndarray, where: str) -> tuple[np.ndarray, np.ndarray]:
-    """(K, OpenCV distortion) of a COLMAP camera model."""
-    p = np.asarray(params, float)
-    if model == "SIMPLE_PINHOLE":
-        f, cx, cy = p
-        return np.array([[f, 0, cx], [0, f, cy], [0, 0, 1]]), np.zeros(0)
-    if model == "PINHOLE":
-        fx, fy, cx, cy = p
-        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), np.zeros(0)
-    if model in ("SIMPLE_RADIAL", "RADIAL"):
-        f, cx, cy = p[:3]
-        k = np.zeros(4)
-        k[: len(p) - 3] = p[3:]
-        return np.array([[f, 0, cx], [0, f, cy], [0, 0, 1]]), k
-    if model in ("OPENCV", "FULL_OPENCV"):
-        fx, fy, cx, cy = p[:4]
-        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), p[4:].copy()
-    raise InputError(f"{where}: COLMAP camera model {model} is not supported; undistort or use PINHOLE/SIMPLE_RADIAL/RADIAL/OPENCV")
-
-
 def read_colmap_calibration(model_dir: str | Path, left_name: str, right_name: str) -> StereoCalibration:
     """Stereo calibration from a COLMAP model folder (text or binary), images found by file name."""
     import pycolmap
@@ -151,7 +131,7 @@ def read_colmap_calibration(model_dir: str | Path, left_name: str, right_name: s
         img = by_name.get(Path(name).name)
         if img is None or not img.has_pose:
             raise InputError(f"{model_dir}: image {Path(name).name!r} is not a registered image of the model; name LEFT/RIGHT as in images.txt")
-        K, dist = _colmap_distortion(img.camera.model.name, img.camera.params, str(model_dir))
+        K, dist = opencv_from_colmap(img.camera.model.name, img.camera.params, str(model_dir))
         m = np.asarray(img.cam_from_world().matrix())
         poses.append((CameraPose(R=m[:, :3], t=m[:, 3], K=K), dist))
     return calibration_from_poses(poses[0][0], poses[1][0], dist1=poses[0][1], dist2=poses[1][1])

@@ -80,7 +80,7 @@ def stereo_pair_cloud(
     Returns:
         :class:`StereoResult`; ``points_in_left`` (N, 3), ``colors`` (N, 3) in [0, 1].
     """
-    from sfm_face.evaluate.poses import CameraPose
+    from sfm_face.geometry.camera import CameraPose
 
     config = config or StereoConfig()
     for name, arr, shape in (("K1", K1, (3, 3)), ("K2", K2, (3, 3)), ("R", R, (3, 3)), ("t", np.ravel(t), (3,))):

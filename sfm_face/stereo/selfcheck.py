@@ -16,7 +16,7 @@ import numpy as np
 from scipy.ndimage import map_coordinates
 from scipy.spatial import cKDTree
 
-from sfm_face.evaluate.poses import CameraPose
+from sfm_face.geometry.camera import CameraPose
 from sfm_face.stereo.calibration import StereoCalibration
 from sfm_face.stereo.cloud import StereoResult
 

@@ -46,7 +46,7 @@ class PinholeCamera:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     @property
-    def center_in_world(self) -> NDArray[np.float64]:
+    def centre_in_world(self) -> NDArray[np.float64]:
         """(3,) camera centre in the world frame."""
         r = self.cam_from_world[:3, :3]
         return -r.T @ self.cam_from_world[:3, 3]
@@ -84,14 +84,14 @@ class PhoneRigConfig:
 
 
 def look_at(
-    center_in_world: NDArray[np.float64],
+    centre_in_world: NDArray[np.float64],
     target_in_world: NDArray[np.float64],
     up_in_world: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
-    """`cam_from_world` of a camera at `center_in_world` looking at `target_in_world`.
+    """`cam_from_world` of a camera at `centre_in_world` looking at `target_in_world`.
 
     Args:
-        center_in_world: (3,) camera centre.
+        centre_in_world: (3,) camera centre.
         target_in_world: (3,) point on the optical axis.
         up_in_world: (3,) world direction that should appear up in the image; +y if None.
 
@@ -99,7 +99,7 @@ def look_at(
         (4, 4) cam_from_world with the camera's y axis pointing down in the image.
     """
     up = np.array([0.0, 1.0, 0.0]) if up_in_world is None else np.asarray(up_in_world, float)
-    z = np.asarray(target_in_world, float) - np.asarray(center_in_world, float)
+    z = np.asarray(target_in_world, float) - np.asarray(centre_in_world, float)
     z /= np.linalg.norm(z)
     x = np.cross(z, up)
     if np.linalg.norm(x) < 1e-9:
@@ -109,7 +109,7 @@ def look_at(
     r = np.stack([x, y, z], axis=0)
     out = np.eye(4)
     out[:3, :3] = r
-    out[:3, 3] = -r @ np.asarray(center_in_world, float)
+    out[:3, 3] = -r @ np.asarray(centre_in_world, float)
     return out
 
 

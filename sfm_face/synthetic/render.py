@@ -161,7 +161,7 @@ def pixel_rays(camera: PinholeCamera) -> NDArray[np.float32]:
     d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
     r = camera.cam_from_world[:3, :3]
     rays = np.empty((h * w, 6), np.float32)
-    rays[:, :3] = camera.center_in_world
+    rays[:, :3] = camera.centre_in_world
     rays[:, 3:] = d_cam @ r  # world_from_cam rotation is R^T: d_world = R^T d_cam
     return rays
 
@@ -360,7 +360,7 @@ def visibility(
             & (uv[:, 1] >= 0)
             & (uv[:, 1] < cam.height)
         )
-        c = cam.center_in_world
+        c = cam.centre_in_world
         to_cam = c[None, :] - points_in_world
         dist = np.linalg.norm(to_cam, axis=1)
         front = np.einsum("ij,ij->i", normals_in_world, to_cam) > 0

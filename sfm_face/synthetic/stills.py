@@ -139,14 +139,14 @@ def prepare_subject(
     if height <= 0:
         raise InputError(f"{mesh_path}: the mesh has no vertical extent; check its up axis (+y)")
     cameras = make_phone_arc(rig, subject_height=height)
-    distance = float(np.linalg.norm(cameras[0].center_in_world))
+    distance = float(np.linalg.norm(cameras[0].centre_in_world))
     if distance <= radius:
         raise ConfigError(
             f"camera distance {distance:.3g} is inside the subject (radius {radius:.3g}); "
             "lower fill_fraction or raise distance"
         )
     floor_y = float(in_world[:, 1].min())
-    low = min(float(c.center_in_world[1]) for c in cameras)
+    low = min(float(c.centre_in_world[1]) for c in cameras)
     if render.backdrop and low <= floor_y:
         raise ConfigError(
             f"a phone stands at height {low:.3g}, below the backdrop floor {floor_y:.3g}; "

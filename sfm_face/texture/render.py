@@ -2,7 +2,7 @@
 
 Used to check the texture: rendered from each input camera, the textured mesh should reproduce
 the input image on the subject. One ray per pixel centre, lens distortion undone with the COLMAP
-camera (``cam_from_img``); bilinear texture lookup (:func:`sfm_face.synthetic.mesh.sample_texture`).
+camera (``cam_from_img``); bilinear texture lookup (:func:`sfm_face.geometry.sample_texture`).
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from sfm_face.synthetic.mesh import sample_texture
+from sfm_face.geometry.sampling import sample_texture
 from sfm_face.texture.bake import raycasting_scene
 from sfm_face.texture.views import TexView
 
