@@ -168,6 +168,10 @@ class MapperConfig:
     # parts (image cam01.png or cam01/x.png <-> int_cam01_img); "" = intrinsics from EXIF/prior (docs/rig.md)
     num_threads: int = -1  # pycolmap threads (-1: all cores)
     seed: int = 0  # pycolmap random seed, for repeatable runs
+    single_threaded_adjustment: bool = True  # bundle adjustments solve on one thread: Ceres' multi-threaded Schur
+    # elimination adds the cameras' blocks in the order the threads reach them, so two runs differ in the last bits and
+    # then in the model (a 48-image rig run gave different images.bin twice; pycolmap goes multi-threaded above 50,000
+    # residuals, so captures of 4 phones never did); False: faster on many cores, not repeatable (docs/sparse.md)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -166,3 +166,25 @@ def test_largest_components_drops_small_islands() -> None:
                        triangles=np.vstack([big.triangles, small.triangles + len(big.vertices)]))
     out = largest_components(merged, 0.5)
     assert len(out.triangles) == len(big.triangles) and out.vertices.max() < 2.0
+
+
+def test_canonical_order_is_the_same_for_any_numbering_and_keeps_the_orientation() -> None:
+    """The Poisson mesh comes out numbered in thread order: the canonical order of two numberings of one mesh is one
+    array, and every triangle keeps its outward normal."""
+    from sfm_face.surface.poisson import Mesh, canonical_order, poisson
+
+    rng = np.random.default_rng(4)
+    p = rng.normal(size=(3000, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    mesh = poisson(p, p, depth=5)
+    perm = rng.permutation(len(mesh.vertices))
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(len(perm))
+    tri = inv[mesh.triangles][rng.permutation(len(mesh.triangles))]
+    tri = np.roll(tri, 1, axis=1)  # another starting corner, same orientation
+    shuffled = Mesh(vertices=mesh.vertices[perm], triangles=tri, densities=mesh.densities[perm])
+    a, b = canonical_order(mesh), canonical_order(shuffled)
+    assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.triangles, b.triangles)
+    v = a.vertices[a.triangles]
+    normal = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    assert (np.einsum("ij,ij->i", normal, v.mean(1)) > 0).mean() > 0.99  # outward on the unit sphere, as Poisson made it

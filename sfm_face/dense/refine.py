@@ -270,7 +270,8 @@ def augmented_bundle_adjustment(rec: Any, views: list[View], tracks: Tracks, ima
     only the adjusted poses, intrinsics and sparse points are copied back, after a similarity that puts
     the camera centres back where they were.
     """
-    from sfm_face.evaluate.poses import umeyama
+    from sfm_face.geometry.transforms import umeyama
+    from sfm_face.sfm.adjust import adjustment_options
     from sfm_face.sfm.mapping import pipeline_options
     from sfm_face.sfm.rig import _stderr_to
 
@@ -307,7 +308,7 @@ def augmented_bundle_adjustment(rec: Any, views: list[View], tracks: Tracks, ima
             track.add_element(iid, int(first_new[iid] + rank[o]))
         aug.add_point3D(tracks.xyz[t], track, np.zeros(3, np.uint8))
     popts = pipeline_options(mapper, len(image_ids))
-    opts = pycolmap.BundleAdjustmentOptions()
+    opts = adjustment_options(mapper)
     opts.refine_focal_length = popts.ba_refine_focal_length
     opts.refine_principal_point = popts.ba_refine_principal_point
     opts.refine_extra_params = popts.ba_refine_extra_params

@@ -22,6 +22,7 @@ from sfm_face.config import MapperConfig, config_hash
 from sfm_face.errors import InputError, ReconstructionError
 from sfm_face.features.match import STAGE as MATCHING_STAGE
 from sfm_face.progress import Progress
+from sfm_face.sfm.adjust import NEVER_MULTI_THREADED, adjustment_options
 from sfm_face.sfm.database import write_database
 from sfm_face.sfm.rig import _LOSS, _stderr_to, apply_rig
 from sfm_face.workspace import Workspace, atomic_dir
@@ -47,6 +48,8 @@ def pipeline_options(config: MapperConfig, num_images: int = 0) -> pycolmap.Incr
         opts.mapper.abs_pose_refine_focal_length = False
     opts.mapper.abs_pose_refine_extra_params = opts.ba_refine_extra_params
     opts.num_threads = config.num_threads
+    if config.single_threaded_adjustment:
+        opts.ba_min_num_residuals_for_cpu_multi_threading = NEVER_MULTI_THREADED
     opts.random_seed = config.seed
     opts.mapper.init_min_num_inliers = config.init_min_num_inliers
     opts.mapper.init_min_tri_angle = config.init_min_tri_angle
@@ -171,7 +174,7 @@ def refine_robust(rec: pycolmap.Reconstruction, config: MapperConfig, num_images
     if config.final_filter_px <= 0 or rec.num_points3D() == 0:
         return {}
     popts = pipeline_options(config, num_images)
-    opts = pycolmap.BundleAdjustmentOptions()
+    opts = adjustment_options(config)
     opts.refine_focal_length = popts.ba_refine_focal_length
     opts.refine_principal_point = popts.ba_refine_principal_point
     opts.refine_extra_params = popts.ba_refine_extra_params

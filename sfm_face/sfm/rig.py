@@ -40,7 +40,8 @@ import pycolmap
 
 from sfm_face.config import MapperConfig, RobustLoss
 from sfm_face.errors import ConfigError
-from sfm_face.evaluate.poses import rotation_angle_deg
+from sfm_face.geometry.transforms import rotation_angle_deg
+from sfm_face.sfm.adjust import adjustment_options
 
 logger = logging.getLogger(__name__)
 
@@ -316,7 +317,7 @@ def apply_rig(
         db.close()
     calibrated = bool(config.intrinsics)  # intrinsics from a file are kept as they are
     shared = share_focal_lengths(rec) if config.rig_shared_focal and not calibrated else {}
-    opts = pycolmap.BundleAdjustmentOptions()
+    opts = adjustment_options(config)
     opts.refine_focal_length = config.ba_refine_focal_length and not shared and not calibrated
     opts.refine_principal_point = config.ba_refine_principal_point and not calibrated
     opts.refine_extra_params = config.ba_refine_extra_params and config.rig_refine_distortion and not calibrated

@@ -95,7 +95,8 @@ def poisson(
         threads: worker threads (-1 all).
         min_points: smallest accepted cloud.
     Returns:
-        The closed (untrimmed) mesh with per-vertex densities (Open3D) or None (pymeshlab).
+        The closed (untrimmed) mesh with per-vertex densities (Open3D) or None (pymeshlab), in
+        :func:`canonical_order` (the same cloud gives the same arrays whatever the threads did).
     Raises:
         ConfigError: depth outside 1..16.
         InputError: see :func:`check_cloud`.
@@ -110,7 +111,7 @@ def poisson(
         mesh = _poisson_pymeshlab(points, n, colours, depth=depth, scale=scale, point_weight=point_weight, threads=threads)
     if len(mesh.triangles) == 0:
         raise ReconstructionError(f"Poisson at depth {depth} returned no surface from {len(points)} points; check the normals' orientation")
-    return mesh
+    return canonical_order(mesh)
 
 
 def thin_voxel_size(points: NDArray[np.float64], *, depth: int, scale: float, cells: float) -> float:
@@ -159,6 +160,33 @@ def voxel_thin(points: NDArray[np.float64], normals: NDArray[np.float64], colour
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     col = None if colours is None else _sum(colours) / counts[:, None]
     return pts, nrm, col
+
+
+def canonical_order(mesh: Mesh) -> Mesh:
+    """The same mesh with its vertices sorted (by x, then y, z, colour, density) and its triangles sorted, each
+    rotated to start at its lowest vertex (orientation kept).
+
+    Open3D's Poisson emits the vertices in the order its threads finish them: the same surface comes out
+    numbered differently from run to run (a 48-image rig run: two meshes with the same vertices, 1.8 units
+    apart at the same index). Sorted, the mesh file is the same bytes for the same cloud.
+    """
+    V = mesh.vertices
+    keys: list[NDArray[np.float64]] = []
+    if mesh.densities is not None:
+        keys.append(mesh.densities)
+    if mesh.colours is not None:
+        keys.extend(mesh.colours[:, k] for k in (2, 1, 0))
+    keys.extend((V[:, 2], V[:, 1], V[:, 0]))
+    order = np.lexsort(keys)
+    rank = np.empty(len(order), np.int64)
+    rank[order] = np.arange(len(order))
+    T = rank[mesh.triangles]
+    if len(T):
+        first = np.argmin(T, axis=1)
+        T = np.take_along_axis(T, (first[:, None] + np.arange(3)) % 3, axis=1)
+        T = T[np.lexsort((T[:, 2], T[:, 1], T[:, 0]))]
+    return Mesh(vertices=V[order], triangles=T, colours=None if mesh.colours is None else mesh.colours[order],
+                densities=None if mesh.densities is None else mesh.densities[order])
 
 
 def _poisson_open3d(points: NDArray[np.float64], normals: NDArray[np.float64], colours: NDArray[np.float64] | None, *,
