@@ -70,7 +70,7 @@ def write_coloured_ply(path: Path, vertices: NDArray[np.float64], triangles: NDA
 def vertex_colours_from_atlas(triangles: NDArray[np.int64], corner_uvs: NDArray[np.float64], texture: NDArray[np.float32],
                               num_vertices: int, seen: NDArray[np.bool_]) -> NDArray[np.float64]:
     """(V, 3) vertex colours: mean of the texel colours at the vertex's corners in its seen faces."""
-    from sfm_face.synthetic.mesh import sample_texture
+    from sfm_face.geometry.sampling import sample_texture
 
     col = sample_texture(texture, corner_uvs.reshape(-1, 2)).astype(np.float64).reshape(-1, 3, 3)
     w = np.repeat(seen.astype(np.float64), 3)
