@@ -27,7 +27,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
 	$(PY) -m pip install -q -e '.[test]' 2>&1 | grep -v "^WARNING: Location" || true
-	$(PY) -c "import sfm_face, pycolmap, cv2, open3d, typer, pytest"
+	$(PY) -c "import sfm_face, pycolmap, cv2, open3d, numba, typer, pytest"
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -40,7 +40,7 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(MAKE) system EXTRA_SYSTEM_PACKAGES="$(TEST_SYSTEM_PACKAGES)"
 	$(VENV)/bin/ruff check sfm_face tests scripts
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=15
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check sfm_face tests scripts

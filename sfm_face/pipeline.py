@@ -91,10 +91,14 @@ class PipelineConfig:
     # round (DenseConfig.ncc_after, PMVS2's 0.7 otherwise; lowered by ncc_relax_per_round each round); 0 = config.dense's
     rig_dense_max_optimise_views: int = 8  # rig mode: a patch is optimised over at most this many of its best views
     # besides the reference (DenseConfig.max_optimise_views, 4 otherwise; all views: slower and no better); -1 = config.dense's
-    rig_dense_max_references: int = 16  # rig mode: patches are laid out in at most this many of the images, spread over the
-    # viewing directions (DenseConfig.max_references, pmvs.choose_references; the others are views only); 0 = config.dense's
+    rig_dense_max_references: int = 12  # rig mode: patches are laid out in at most this many of the images, spread over the
+    # viewing directions (DenseConfig.max_references, pmvs.choose_references; the others are views only); 0 = config.dense's.
+    # 48-image videos (head / Spot): all 48 2,265 s (issue); 16: 114 s, mesh 0.16% / 92% on the head; 12: 87-88 s,
+    # mesh 0.15% / 91% (head), 0.25% / 83% (Spot) (docs/rig.md "Many views")
     rig_dense_max_views: int = 12  # rig mode: V(p) holds the reference and at most this many more views, the most frontal
     # (DenseConfig.max_views, pmvs.best_views); 0 = config.dense's
+    rig_dense_cell_size: int = 0  # rig mode: one patch per cell of this many pixels (DenseConfig.cell_size); 0 = config.dense's
+    # (2). 3 halves the dense stage (head 114 -> 61 s) but the sparser cloud loses mesh completeness on Spot (83% -> 70%)
     rig_orb: bool = False  # rig mode: ORB keypoints too (FeatureConfig.orb, which turns them on up to orb_max_images
     # images: rig runs of <= 6 instants x 4 phones). Rig mode has tens of views per point and ORB's corners are less
     # precise: procedural head, 6 instants, with ORB 0.64 px, focal 4.6% long, images 0.41 deg off, mesh 0.97% / 32%;
@@ -244,6 +248,8 @@ def rig_dense_config(config: PipelineConfig, max_image_side: int) -> DenseConfig
         dense = dataclasses.replace(dense, ncc_after=config.rig_dense_ncc_after)
     if config.rig_dense_max_optimise_views >= 0:
         dense = dataclasses.replace(dense, max_optimise_views=config.rig_dense_max_optimise_views)
+    if config.rig_dense_cell_size > 0:
+        dense = dataclasses.replace(dense, cell_size=config.rig_dense_cell_size)
     if config.rig_dense_max_references > 0:
         dense = dataclasses.replace(dense, max_references=config.rig_dense_max_references)
     if config.rig_dense_max_views > 0:

@@ -125,12 +125,12 @@ def test_rig_dense_config_applies_the_rig_overrides() -> None:
 
     cfg = pipeline.rig_dense_config(pipeline.PipelineConfig(), 640)
     assert (cfg.level, cfg.min_images, cfg.ncc_after, cfg.max_optimise_views) == (0, 5, 0.85, 8)
-    assert (cfg.max_references, cfg.max_views) == (16, 12)
+    assert (cfg.max_references, cfg.max_views, cfg.cell_size) == (12, 12, 2)
     big = pipeline.rig_dense_config(pipeline.PipelineConfig(), 4000)
     assert big.level is None  # large images keep the automatic level
     given = DenseConfig(level=1, min_images=3, ncc_after=0.7, max_optimise_views=4)
     off = pipeline.PipelineConfig(dense=given, rig_dense_min_images=0, rig_dense_ncc_after=0.0, rig_dense_max_optimise_views=-1,
-                                 rig_dense_max_references=0, rig_dense_max_views=0)
+                                 rig_dense_max_references=0, rig_dense_max_views=0, rig_dense_cell_size=0)
     assert pipeline.rig_dense_config(off, 640) == given
 
 

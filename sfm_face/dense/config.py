@@ -78,8 +78,8 @@ class DenseConfig:
     contour_normal_deg: float = 20.0  # ... and its normal this close to the visual cone's
     max_references: int = 0  # patches are reconstructed in at most this many images (their reference images), spread over the
     # viewing directions (pmvs.choose_references; PMVS2's target images), the others take part as views only; 0: every image
-    # (PMVS2's default). Rig mode sets it (pipeline.rig_dense_config; docs/dense.md "Many views (rig mode)")
+    # (PMVS2's default). Rig mode sets it (pipeline.rig_dense_config; docs/rig.md "Many views")
     max_views: int = 0  # V(p) holds the reference and at most this many other views, those that see the patch most frontally
-    # (pmvs.best_views); 0: every view that sees it (PMVS2). Rig mode sets it (docs/dense.md "Many views (rig mode)")
+    # (pmvs.best_views); 0: every view that sees it (PMVS2). Rig mode sets it (docs/rig.md "Many views")
     max_patches: int = 2_000_000  # stop expanding beyond this many patches (memory guard, ~0.2 GiB)
     batch: int = 4096  # patches optimised together (bounds memory: batch x 9 x images x mu^2 floats)
