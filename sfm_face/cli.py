@@ -213,7 +213,7 @@ def run_cmd(
     mode: Annotated[str, typer.Option(help="Videos: auto (rig when the phones stood still), static (the phones at one instant), rig (every instant as one pose of the phone rig around the moving subject; docs/rig.md), all.")] = "auto",
     mask_mode: Annotated[str, typer.Option(help="Videos: subject masks: auto (motion in rig mode, none in static mode), none, motion, file.")] = "auto",
     mask_folder: Annotated[Path | None, typer.Option(help="--mask-mode file: folder holding phoneK/frame_NNNN.png.png.")] = None,
-    rig_instants: Annotated[int | None, typer.Option(help="Rig mode: at most this many keyframe instants, evenly spread, are reconstructed (default 12; 0: all).")] = None,
+    rig_instants: Annotated[int | None, typer.Option(help="Rig mode: at most this many keyframe instants, evenly spread, are reconstructed (default 10; 0: all).")] = None,
     subject: SubjectOption = "auto",
     threads: Annotated[int | None, typer.Option(help="Threads of every step (see `sfm-face sparse --threads`); results do not depend on it.")] = None,
 ) -> None:

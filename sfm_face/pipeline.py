@@ -83,8 +83,10 @@ class PipelineConfig:
     texture: TextureConfig = field(default_factory=TextureConfig)  # texture atlas
     until: Stage = Stage.TEXTURE  # last stage to run
     video_mode: VideoMode = VideoMode.AUTO  # videos: which keyframes the sparse stage uses, and how
-    rig_max_instants: int = 12  # rig mode: at most this many keyframe instants, evenly spread, are reconstructed
-    # (8-10 hold the rig as well as more, and the dense stage's time grows with the images; docs/rig.md); 0 = all
+    rig_max_instants: int = 10  # rig mode: at most this many keyframe instants, evenly spread, are reconstructed
+    # (8-10 hold the rig as well as more; every stage's time grows with the images: 4 videos of 3 s, 12 instants
+    # 273-293 s in all, mesh 0.15% / 91%; 10 instants 236 s, 0.18% / 90%; Spot 232 -> 189 s, 0.25% / 83% both;
+    # docs/rig.md "Many views"); 0 = all
     rig_dense_min_images: int = 5  # rig mode: images a dense patch needs (DenseConfig.min_images, PMVS2's 3 otherwise):
     # the patches of 3-4 images are the least accurate (Spot 640x360: 90% distance 2.7%); 0 = config.dense's
     rig_dense_ncc_after: float = 0.85  # rig mode: NCC an image needs to support a patch after optimisation, in the first
