@@ -27,7 +27,6 @@ from __future__ import annotations
 import itertools
 import json
 import logging
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -186,10 +185,7 @@ def silhouettes(video: Path, info: VideoInfo, start_s: float, end_s: float, conf
     kernel = np.ones((15, 15), np.uint8)
     for _ in range(config.silhouette_background_passes):
         away = np.stack([cv2.dilate(subject_mask(f, bg, cfg), kernel) == 0 for f in sub])
-        vals = np.where(away[..., None], sub.astype(np.float32), np.nan)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels: the subject never left them
-            med = np.nanmedian(vals, axis=0)
+        med = _median_where(sub, away)
         med = np.where(away.any(0)[..., None], med, np.median(sub, axis=0))
         bg = cv2.GaussianBlur(med.astype(np.float32), (0, 0), cfg.blur_sigma)
     masks = np.stack([subject_mask(f, bg, cfg) > 0 for f in frames])
@@ -197,12 +193,27 @@ def silhouettes(video: Path, info: VideoInfo, start_s: float, end_s: float, conf
 
 
 # -- hull --------------------------------------------------------------------------------------------
+def _median_where(frames: NDArray[np.uint8], valid: NDArray[np.bool_]) -> NDArray[np.float32]:
+    """Per-pixel median over the frames where ``valid`` (N, H, W) of uint8 ``frames`` (N, H, W, 3): (H, W, 3) float32,
+    NaN where no frame is valid. The value of ``np.nanmedian`` (mean of the two middle values), by one sort of uint16
+    with the invalid samples as 256 (numpy's nanmedian goes through masked arrays here: 26 of the sync's 163 s)."""
+    v = np.where(valid[..., None], frames.astype(np.uint16), np.uint16(256))
+    v.sort(axis=0)
+    n = valid.sum(0)[None, ..., None]  # (1, H, W, 1)
+    lo = np.take_along_axis(v, np.maximum((n - 1) // 2, 0), axis=0)[0].astype(np.float32)
+    hi = np.take_along_axis(v, np.minimum(n // 2, len(v) - 1), axis=0)[0].astype(np.float32)
+    out = (lo + hi) / np.float32(2)
+    out[(n[0, ..., 0] == 0)] = np.nan
+    return out
+
+
 class _Hull:
     """Voxels of the region every view's silhouettes meet in, projected once into each view's analysis image."""
 
     def __init__(self, cams: list[RigCamera], masks: list[NDArray[np.bool_]], scales: list[float], config: SyncConfig,
                  names: list[str], source: Path) -> None:
         self.masks = [m.reshape(len(m), -1) for m in masks]
+        self.counts = [np.count_nonzero(m, axis=1) for m in self.masks]  # (T,) silhouette pixels per frame
         self.hw = [m.shape[1:] for m in masks]
         union = [m.any(0) for m in masks]
         self.union = [u.reshape(-1) for u in union]  # (h w,) where each view's subject ever is
@@ -256,7 +267,7 @@ class _Hull:
 
     def uncovered(self, frames: list[int], views: tuple[int, ...], carvers: tuple[int, ...]) -> NDArray[np.float64]:
         """(V, 2) [silhouette pixels of view k the hull of the other carvers leaves uncovered, silhouette pixels] at one instant."""
-        occ = [self.masks[k][frames[k]][self.idx[k]] for k in range(len(self.masks))]
+        occ = {j: self.masks[j][frames[j]][self.idx[j]] for j in carvers}  # only the views that carve
         out = np.zeros((len(self.masks), 2))
         for k in views:
             hull = np.ones(len(self.idx[k]), bool)
@@ -268,7 +279,7 @@ class _Hull:
             img[self.idx[k][hull]] = 255
             img = cv2.morphologyEx(img.reshape(h, w), cv2.MORPH_CLOSE, self.kernel).reshape(-1)
             sil = self.masks[k][frames[k]]
-            out[k] = ((sil & (img == 0)).sum(), sil.sum())
+            out[k] = (np.count_nonzero(sil & (img == 0)), self.counts[k][frames[k]])
         return out
 
 

@@ -199,7 +199,8 @@ _LISTS: dict[tuple[int, ...], tuple[list[NDArray[np.float32]], List, NDArray[np.
 def pyramid_list(pyramids: list[list[NDArray[np.float32]]]) -> tuple[List, NDArray[np.int64], NDArray[np.int64]]:  # type: ignore[type-arg]
     """The views' pyramid images as a numba typed list (view j's level L at ``first[j] + L``), with ``first`` and ``nlev``.
 
-    Built once per set of pyramids (the last few are kept, keyed by the images' identity).
+    Built once per set of pyramids: the last set is kept (keyed by the images' identity, holding them), so the
+    dense stage's thousands of calls share one list and at most one stage's images outlive it.
     """
     flat = [p for pyr in pyramids for p in pyr]
     key = tuple(id(p) for p in flat)
@@ -211,7 +212,6 @@ def pyramid_list(pyramids: list[list[NDArray[np.float32]]]) -> tuple[List, NDArr
         lst.append(np.ascontiguousarray(p, np.float32))
     nlev = np.array([len(pyr) for pyr in pyramids], np.int64)
     first = np.concatenate([[0], np.cumsum(nlev)[:-1]]).astype(np.int64)
-    if len(_LISTS) >= 4:
-        _LISTS.pop(next(iter(_LISTS)))
+    _LISTS.clear()
     _LISTS[key] = (flat, lst, first, nlev)
     return lst, first, nlev
