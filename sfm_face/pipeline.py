@@ -281,6 +281,34 @@ def run_after_sparse(workspace: Workspace, config: PipelineConfig, *, overwrite:
     return out
 
 
+def check_config(config: PipelineConfig) -> None:
+    """Every option the stages of ``config.until`` will check, checked before the first stage runs (the validators
+    are the stages' own): a bad ``--octree-depth`` or ``--texture-size`` used to fail only after sparse and dense.
+
+    Raises:
+        ConfigError: the first bad option, named as the stage names it.
+    """
+    from sfm_face.capture.masks import _validate as check_masks
+    from sfm_face.dense.stage import _check as check_dense
+    from sfm_face.surface.poisson import check_depth
+    from sfm_face.texture.atlas import check_min_cell, check_texture_size
+
+    if config.until not in _ORDER:
+        raise ConfigError(f"--until {config.until!r}: choose one of {', '.join(s.value for s in _ORDER)}")
+    if config.masks is not None:
+        check_masks(config.masks)
+    stop = _ORDER.index(config.until)
+    if stop >= _ORDER.index(Stage.DENSE):
+        check_dense(config.dense)
+    if stop >= _ORDER.index(Stage.MESH):
+        check_depth(config.mesh.octree_depth)
+    if stop >= _ORDER.index(Stage.TEXTURE):
+        check_texture_size(config.texture.texture_size)
+        check_texture_size(config.texture.max_texture_size, option="max_texture_size",
+                           fix="use 4096 (default), or the texture size to keep it fixed")
+        check_min_cell(config.texture.min_cell_texels)
+
+
 def run(
     inputs: list[str | os.PathLike[str]],
     workspace: Workspace,
@@ -294,8 +322,7 @@ def run(
     from sfm_face.capture import keyframes, masks, sync
 
     progress = progress or Progress()
-    if config.until not in _ORDER:
-        raise ConfigError(f"--until {config.until!r}: choose one of {', '.join(s.value for s in _ORDER)}")
+    check_config(config)
     paths = [Path(p).expanduser() for p in inputs]
     kind, files = classify_inputs(paths)
     workspace.create()

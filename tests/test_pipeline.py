@@ -86,3 +86,12 @@ def test_run_bad_until(tmp_path: Path) -> None:
     result = CliRunner().invoke(app, ["run", str(tmp_path), "-o", str(tmp_path / "ws"), "--until", "paint"])
     assert result.exit_code == 3
     assert "--until 'paint'" in result.output
+
+
+def test_run_checks_every_option_before_the_first_stage(tmp_path: Path, temple_sparse_ring: Path) -> None:
+    """`run --octree-depth 0` used to fail only after sparse and dense had run: now at once, exit 3, nothing written."""
+    ws = tmp_path / "ws"
+    result = CliRunner().invoke(app, ["run", str(temple_sparse_ring), "-o", str(ws), "--octree-depth", "0"])
+    assert result.exit_code == 3, result.output
+    assert "--octree-depth 0" in result.output
+    assert not (ws / "sparse").exists() and not (ws / "database.db").exists()
