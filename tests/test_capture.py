@@ -192,11 +192,6 @@ def test_keyframes_rig_layout(synthetic_videos: Path, tmp_path: Path) -> None:
     assert fig["keyframes"] == 5
 
 
-def _trim_copy(src: Path, dst: Path, skip: int) -> None:
-    """Re-encode ``src`` without its first ``skip`` frames, PTS restarting at 0 (60 fps): scripts/bench_sync_pose2sim.py."""
-    trim_copy(src, dst, skip)
-
-
 def test_pose2sim_decode_mixed_codecs() -> None:
     videos = sorted((shared_dataset("pose2sim_demo_singleperson") / "videos").glob("cam0*.mp4"))
     infos = [probe(v) for v in videos]
@@ -219,7 +214,7 @@ def test_pose2sim_trims_motion_sync(tmp_path: Path) -> None:
     copies = []
     for v, s in zip(videos, trims, strict=True):
         copies.append(tmp_path / v.name)
-        _trim_copy(v, copies[-1], s)
+        trim_copy(v, copies[-1], s)
     data = sync.measure_offsets(copies, SyncConfig(method=SyncMethod.VISUAL))
     got = np.asarray([p["offset_s"] * 60 for p in data["phones"].values()])
     err = got - np.asarray([t - trims[0] for t in trims])

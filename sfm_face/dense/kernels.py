@@ -24,8 +24,6 @@ import numpy as np
 from numba.typed import List
 from numpy.typing import NDArray
 
-_F32 = np.float32
-
 if "NUMBA_THREADING_LAYER" not in os.environ:
     # numba's own thread pool: always there, and no warning about a system TBB too old for it. Each patch is one
     # iteration writing its own rows, so the result does not depend on the threads or their order.
