@@ -7,8 +7,10 @@ no traceback unless ``--verbose``.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 from typing import Annotated, Any
@@ -16,6 +18,7 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 from rich.logging import RichHandler
+from rich.markup import escape
 
 from sfm_face import __version__
 from sfm_face.capture.config import MaskConfig, MaskMode
@@ -29,7 +32,7 @@ from sfm_face.config import (
     VerifyConfig,
     config_from_dict,
 )
-from sfm_face.errors import ConfigError, InputError, SfmFaceError
+from sfm_face.errors import ConfigError, SfmFaceError
 from sfm_face.progress import RichProgress
 from sfm_face.workspace import Workspace
 
@@ -47,6 +50,7 @@ _state: dict[str, bool] = {"verbose": False}
 
 
 def _setup_logging(verbose: bool, workspace: Workspace | None = None) -> None:
+    logging.raiseExceptions = False  # a log write that fails (a full disk) is not the user's error: no traceback
     root = logging.getLogger("sfm_face")
     root.handlers.clear()
     root.setLevel(logging.DEBUG)
@@ -54,18 +58,52 @@ def _setup_logging(verbose: bool, workspace: Workspace | None = None) -> None:
     handler.setLevel(logging.DEBUG if verbose else logging.WARNING)
     root.addHandler(handler)
     if workspace is not None and workspace.root.is_dir():
-        workspace.logs_dir.mkdir(exist_ok=True)
-        fh = logging.FileHandler(workspace.logs_dir / "sfm-face.log", encoding="utf-8")
+        try:
+            workspace.logs_dir.mkdir(exist_ok=True)
+            fh = logging.FileHandler(workspace.logs_dir / "sfm-face.log", encoding="utf-8")
+        except OSError as exc:  # a read-only workspace: commands that only read it still work
+            root.debug("no log file in %s (%s)", workspace.logs_dir, exc.strerror)
+            return
         fh.setLevel(logging.DEBUG)
         fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
         root.addHandler(fh)
 
 
+def _open(path: Path, *, create: bool = True, lock: bool = True) -> Workspace:
+    """The setup every workspace command repeats: create (or require) the folder, hold it, log into it.
+
+    ``lock``: hold the workspace for this process (a second run on it fails in one line, exit 6)
+    and clear what an interrupted run left (hidden temporaries).
+    """
+    ws = Workspace(path)
+    if not create:
+        _guard(ws.require)
+    _guard(ws.acquire if lock else ws.create) if (lock or create) else None
+    _setup_logging(_state["verbose"], ws)
+    return ws
+
+
+#: errno -> the fix of an OSError that reaches the CLI (a full disk, a read-only folder).
+_OS_FIXES = {
+    errno.ENOSPC: "the disk is full: free space and run the same command again (finished stages are kept)",
+    errno.EDQUOT: "the disk quota is exhausted: free space and run the same command again (finished stages are kept)",
+    errno.EROFS: "the file system is read-only: give a writable workspace folder",
+    errno.EACCES: "no permission: give a folder you can write, or fix its permissions",
+    errno.EPERM: "no permission: give a folder you can write, or fix its permissions",
+    errno.EFBIG: "a file grew larger than the system allows (a file-size limit, `ulimit -f`): raise it and run the same command again",
+}
+
+
 def _fail(exc: BaseException, code: int) -> None:
     if _state["verbose"]:
         console.print_exception()
-    console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+    console.print(f"[bold red]error:[/] {_e(exc)}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
+
+
+def _e(value: Any) -> str:
+    """``value`` as text that rich prints as it is (a path with ``[`` ``]`` is not markup)."""
+    return escape(str(value))
 
 
 def _guard(fn: Any, *args: Any, **kwargs: Any) -> Any:
@@ -79,6 +117,17 @@ def _guard(fn: Any, *args: Any, **kwargs: Any) -> Any:
         raise typer.Exit(130) from None
     except MemoryError:
         _fail(MemoryError("out of memory; lower --max-image-size or the feature counts"), 5)
+    except OSError as exc:
+        where = exc.filename or "sfm-face"
+        fix = _OS_FIXES.get(exc.errno or 0, "check the path and the disk")
+        _fail(OSError(f"{where}: {exc.strerror or exc}; {fix}"), 6)
+    except Exception as exc:  # a library's own wording of a refused write (pycolmap's SQLite, Open3D)
+        text = str(exc)
+        for words, code in (("disk is full", errno.ENOSPC), ("No space left", errno.ENOSPC), ("Read-only file system", errno.EROFS),
+                            ("readonly database", errno.EROFS)):
+            if words in text:
+                _fail(OSError(f"{text.splitlines()[0][:300]}; {_OS_FIXES[code]}"), 6)
+        raise
 
 
 def _load_config_file(path: Path | None) -> dict[str, Any]:
@@ -122,14 +171,14 @@ def _threads(value: int | None) -> int | None:
 
 
 def _with_threads(cfg: SparseConfig, threads: int | None) -> SparseConfig:
-    """``cfg`` with every thread count of the sparse stages set to ``threads`` (None: unchanged)."""
+    """``cfg`` with the thread counts of features and matching set to ``threads`` (None: unchanged); pycolmap's mapping
+    stays on ``MapperConfig.num_threads`` (1: its threaded initial-pair search is not repeatable)."""
     if threads is None:
         return cfg
     return dataclasses.replace(
         cfg,
         features=dataclasses.replace(cfg.features, num_threads=threads),
         matching=dataclasses.replace(cfg.matching, num_threads=threads),
-        mapper=dataclasses.replace(cfg.mapper, num_threads=threads),
     )
 
 
@@ -138,16 +187,19 @@ def _override(cfg: Any, **values: Any) -> Any:
     return dataclasses.replace(cfg, **changes) if changes else cfg
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(__version__)
+        raise typer.Exit()
+
+
 @app.callback()
 def _main(
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Show every step's log and full tracebacks.")] = False,
-    version: Annotated[bool, typer.Option("--version", help="Print the version and exit.")] = False,
+    version: Annotated[bool, typer.Option("--version", help="Print the version and exit.", is_eager=True, callback=_print_version)] = False,
 ) -> None:
     """sfm-face: phone videos or photos of a face to a textured 3D mesh."""
     _state["verbose"] = verbose
-    if version:
-        typer.echo(__version__)
-        raise typer.Exit()
 
 
 @app.command()
@@ -167,13 +219,10 @@ def sparse(
     intrinsics: Annotated[Path | None, typer.Option(help="Calibrated intrinsics (the JSON of `sfm-face calibrate`), held fixed; an image gets the camera named like its folder or file stem (cam01 <-> int_cam01_img).")] = None,
     init_min_inliers: Annotated[int | None, typer.Option(help="Inliers the first image pair needs (default 50; COLMAP 100).")] = None,
     init_min_tri_angle: Annotated[float | None, typer.Option(help="Triangulation angle in degrees the first pair needs (default 8; COLMAP 16).")] = None,
-    threads: Annotated[int | None, typer.Option(help="Threads of every step (features, matching, pycolmap, OpenCV); default: 2 for features and matching, all cores for pycolmap and OpenCV. Results do not depend on it.")] = None,
+    threads: Annotated[int | None, typer.Option(help="Threads of features, matching, OpenCV and the dense kernels; default: 2 for features and matching, all cores for OpenCV and numba. Results do not depend on it (pycolmap's mapping runs on 1 thread: `mapper.num_threads` in --config).")] = None,
     subject: SubjectOption = "auto",
 ) -> None:
     """Photos to a COLMAP sparse model: features, matching, AC-RANSAC verification, pycolmap mapping; then the subject's box and masks."""
-    ws = Workspace(output)
-    _guard(ws.create)
-    _setup_logging(_state["verbose"], ws)
 
     def build() -> SparseConfig:
         data = _load_config_file(config_file)
@@ -192,6 +241,7 @@ def sparse(
     from sfm_face import subject as subject_stage
 
     subject_cfg = _guard(subject_stage.parse_subject, subject)
+    ws = _open(output)
     with RichProgress(console) as progress:
         model = _guard(sparse_stage.run, images, ws, cfg, overwrite=overwrite, progress=progress, masks_folder=masks)
         _guard(subject_stage.run, ws, subject_cfg, overwrite=overwrite, progress=progress)
@@ -221,9 +271,6 @@ def run_cmd(
     from sfm_face import pipeline
     from sfm_face.capture.config import SyncMethod
 
-    ws = Workspace(output)
-    _guard(ws.create)
-    _setup_logging(_state["verbose"], ws)
 
     def build() -> pipeline.PipelineConfig:
         from sfm_face.subject import parse_subject
@@ -256,6 +303,7 @@ def run_cmd(
         )
 
     cfg = _guard(build)
+    ws = _open(output)
     with RichProgress(console) as progress:
         outputs = _guard(pipeline.run, inputs, ws, cfg, overwrite=overwrite, progress=progress)
     from sfm_face.report import write_report
@@ -263,7 +311,7 @@ def run_cmd(
     html = _guard(write_report, ws)
     for line in pipeline.summary(ws, outputs):
         console.print(line, highlight=False)
-    console.print(f"figures: {ws.report_path}; report: {html}", highlight=False)
+    console.print(f"figures: {_e(ws.report_path)}; report: {_e(html)}", highlight=False)
 
 
 @app.command()
@@ -312,7 +360,7 @@ def synth(
 
     with console.status("rendering"):
         out = _guard(build_and_render)
-    console.print(f"[bold green]capture[/] {out}: {'videos/' if videos else 'images/'} and gt/ (ground truth)", highlight=False)
+    console.print(f"[bold green]capture[/] {_e(out)}: {'videos/' if videos else 'images/'} and gt/ (ground truth)", highlight=False)
 
 
 @app.command()
@@ -327,22 +375,20 @@ def demo(
     from sfm_face import demo as demo_stage
     from sfm_face import pipeline
 
-    ws = Workspace(output)
-    _guard(ws.create)
-    _setup_logging(_state["verbose"], ws)
     try:
         stage = pipeline.Stage(until)
     except ValueError:
         _fail(ConfigError(f"--until {until!r}: choose sparse, dense, mesh or texture"), 3)
     cfg = demo_stage.DemoConfig()
     cfg = _dc.replace(cfg, pipeline=_dc.replace(cfg.pipeline, until=stage))
+    ws = _open(output)
     with RichProgress(console) as progress:
         figures = _guard(demo_stage.run, ws, cfg, overwrite=overwrite, progress=progress)
     _print_sparse_summary(ws, ws.sparse_model_dir(0))
     _print_subject(ws)
     _print_evaluation(figures)
     _print_times(ws)
-    console.print(f"report: {ws.root / 'report.html'}", highlight=False)
+    console.print(f"report: {_e(ws.root / 'report.html')}", highlight=False)
 
 
 @app.command()
@@ -393,14 +439,14 @@ def _print_sparse_summary(ws: Workspace, model: Path) -> None:
     m = report.get("mapping", {})
     mt = report.get("matching", {})
     console.print(
-        f"[bold green]sparse model[/] {model}: {m.get('registered_images', '?')}/{m.get('images', '?')} images registered, "
+        f"[bold green]sparse model[/] {_e(model)}: {m.get('registered_images', '?')}/{m.get('images', '?')} images registered, "
         f"{m.get('points', '?')} points, reprojection error {m.get('mean_reprojection_error_px', float('nan')):.2f} px; "
         f"{mt.get('pairs_verified', '?')}/{mt.get('pairs_tried', '?')} pairs verified",
         highlight=False,
     )
     if m.get("unregistered"):
-        console.print(f"[yellow]warning:[/] {m['unregistered']}", highlight=False)
-    console.print(f"figures: {ws.report_path}", highlight=False)
+        console.print(f"[yellow]warning:[/] {_e(m['unregistered'])}", highlight=False)
+    console.print(f"figures: {_e(ws.report_path)}", highlight=False)
 
 
 def _refine_cameras(ws: Workspace, cfg: SparseConfig, *, overwrite: bool, progress: RichProgress) -> None:
@@ -414,9 +460,12 @@ def _refine_cameras(ws: Workspace, cfg: SparseConfig, *, overwrite: bool, progre
 
 def _print_times(ws: Workspace) -> None:
     stages = ws.read_report().get("stages", {})
-    parts = [(k, v["seconds"]) for k, v in stages.items() if isinstance(v, dict) and isinstance(v.get("seconds"), int | float) and v["seconds"] >= 0.05]
+    timed = {k: v for k, v in stages.items() if isinstance(v, dict) and isinstance(v.get("seconds"), int | float) and v["seconds"] >= 0.05}
+    parts = [(k, v["seconds"]) for k, v in timed.items() if not v.get("up_to_date")]
+    current = [k for k, v in timed.items() if v.get("up_to_date")]
     total = sum(t for _, t in parts)
-    console.print("[bold]time[/] " + ", ".join(f"{k} {t:.1f} s" for k, t in parts) + f"; {total:.0f} s in all", highlight=False)
+    ran = ", ".join(f"{k} {t:.1f} s" for k, t in parts) + f"; {total:.0f} s in all" if parts else "nothing to redo"
+    console.print("[bold]time[/] " + ran + (f" (up to date, not rerun: {', '.join(current)})" if current else ""), highlight=False)
 
 
 def _print_subject(ws: Workspace) -> None:
@@ -429,7 +478,7 @@ def _print_subject(ws: Workspace) -> None:
         return
     console.print(
         f"[bold green]subject[/] {fig.get('method')}: {fig.get('subject_points', '?')} of {fig.get('points', '?')} sparse points, "
-        f"masks ({fig.get('masks_source')}) cover {100 * fig.get('coverage_mean', 0):.0f}% of the images; {ws.subject_path}",
+        f"masks ({fig.get('masks_source')}) cover {100 * fig.get('coverage_mean', 0):.0f}% of the images; {_e(ws.subject_path)}",
         highlight=False,
     )
 
@@ -458,9 +507,6 @@ def sync_cmd(
     from sfm_face.capture import sync as sync_stage
     from sfm_face.capture.config import SyncConfig, SyncMethod
 
-    ws = Workspace(output)
-    _guard(ws.create)
-    _setup_logging(_state["verbose"], ws)
 
     def build() -> SyncConfig:
         try:
@@ -471,15 +517,16 @@ def sync_cmd(
                           cameras=str(cameras) if cameras is not None else "")
 
     cfg = _guard(build)
+    ws = _open(output)
     with RichProgress(console) as progress:
         path = _guard(sync_stage.run, videos, ws, cfg, overwrite=overwrite, progress=progress)
     data = ws.read_json(path) or {}
     for name, p in data.get("phones", {}).items():
         c = p.get("confidence")
-        console.print(f"{name}: offset {p['offset_s']:+.5f} s ({p['method']}, confidence {'-' if c is None else f'{c:.2f}'})  {p['video']}", highlight=False)
+        console.print(f"{name}: offset {p['offset_s']:+.5f} s ({p['method']}, confidence {'-' if c is None else f'{c:.2f}'})  {_e(p['video'])}", highlight=False)
     for w in data.get("warnings", []):
-        console.print(f"[yellow]warning:[/] {w}", highlight=False)
-    console.print(f"[bold green]sync[/] {path}", highlight=False)
+        console.print(f"[yellow]warning:[/] {_e(w)}", highlight=False)
+    console.print(f"[bold green]sync[/] {_e(path)}", highlight=False)
 
 
 @app.command("keyframes")
@@ -497,24 +544,22 @@ def keyframes_cmd(
     from sfm_face.capture import keyframes as kf_stage
     from sfm_face.capture.config import KeyframeConfig, SyncConfig
 
-    ws = Workspace(output)
-    _guard(ws.create)
-    _setup_logging(_state["verbose"], ws)
-    cfg = KeyframeConfig(num_keyframes=num_keyframes, every_s=every, analysis_max_size=analysis_size, resample=resample)
+    cfg = _guard(lambda: KeyframeConfig(num_keyframes=num_keyframes, every_s=every, analysis_max_size=analysis_size, resample=resample))
     scfg = _guard(lambda: SyncConfig(offsets_s=_parse_offsets(offsets))) if offsets else None
+    ws = _open(output)
     with RichProgress(console) as progress:
         path = _guard(kf_stage.run, videos, ws, cfg, sync_config=scfg, overwrite=overwrite, progress=progress)
     fig = ws.read_report().get("stages", {}).get("keyframes", {})
     console.print(
-        f"[bold green]keyframes[/] {fig.get('keyframes', '?')} instants x {len(videos)} phones in {ws.images_dir} "
-        f"(max residual {fig.get('max_residual_ms', float('nan')):.1f} ms); {path}",
+        f"[bold green]keyframes[/] {fig.get('keyframes', '?')} instants x {len(videos)} phones in {_e(ws.images_dir)} "
+        f"(max residual {fig.get('max_residual_ms', float('nan')):.1f} ms); {_e(path)}",
         highlight=False,
     )
 
 
 @app.command("masks")
 def masks_cmd(
-    output: Annotated[Path, typer.Argument(help="Workspace with keyframes (`sfm-face keyframes`); writes WS/masks/phoneK/frame_NNNN.png.png.")],
+    workspace: Annotated[Path, typer.Argument(help="Workspace with keyframes (`sfm-face keyframes`); writes WS/masks/phoneK/frame_NNNN.png.png.")],
     mask_mode: Annotated[str, typer.Option(help="motion (static phones: the subject against the clip's median background), file (from --mask-folder) or none (remove the masks).")] = "motion",
     mask_folder: Annotated[Path | None, typer.Option(help="--mask-mode file: folder holding phoneK/frame_NNNN.png.png (COLMAP mask layout).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo even if the masks are current.")] = False,
@@ -522,14 +567,13 @@ def masks_cmd(
     """Subject masks of the keyframes, used by features and densification (see docs/masks.md)."""
     from sfm_face.capture import masks as masks_stage
 
-    ws = Workspace(output)
-    _setup_logging(_state["verbose"], ws)
     cfg = _guard(_mask_config, mask_mode, mask_folder)
+    ws = _open(workspace, create=False)
     with RichProgress(console) as progress:
         path = _guard(masks_stage.run, ws, cfg, overwrite=overwrite, progress=progress)
     fig = ws.read_report().get("stages", {}).get("masks", {})
     cover = ", ".join(f"{k} {100 * v['mean_coverage']:.0f}%" for k, v in fig.get("phones", {}).items())
-    console.print(f"[bold green]masks[/] {fig.get('masks', 0)} masks in {path} (mean coverage {cover or '-'}; suspect {fig.get('suspect', 0)})", highlight=False)
+    console.print(f"[bold green]masks[/] {fig.get('masks', 0)} masks in {_e(path)} (mean coverage {cover or '-'}; suspect {fig.get('suspect', 0)})", highlight=False)
 
 
 def _mask_config(mode: str, folder: Path | None) -> MaskConfig:
@@ -575,7 +619,7 @@ def stereo_cmd(
     console.print(
         f"[bold green]stereo[/] {rep['points']} points ({rep['method']}, window {rep['window']}, disparity "
         f"{rep['disparity_range_px'][0]:.0f}-{rep['disparity_range_px'][1]:.0f} px, {rep['seconds_matching']:.2f} s); "
-        f"median depth {rep['depth_median']:.4g}; {output}",
+        f"median depth {rep['depth_median']:.4g}; {_e(output)}",
         highlight=False,
     )
 
@@ -600,7 +644,7 @@ def calibrate_cmd(
             f"RMS reprojection {c.rms_px:.3f} px from {len(c.images_used)} photos ({len(c.images_rejected)} rejected)",
             highlight=False,
         )
-    console.print(f"intrinsics: {output}", highlight=False)
+    console.print(f"intrinsics: {_e(output)}", highlight=False)
 
 
 @app.command("compare")
@@ -637,7 +681,7 @@ def compare_cmd(
         highlight=False,
     )
     if output is not None:
-        console.print(f"figures: {output / 'compare.json'}, {output / 'profile.png'}", highlight=False)
+        console.print(f"figures: {_e(output / 'compare.json')}, {_e(output / 'profile.png')}", highlight=False)
 
 
 @app.command("dense")
@@ -655,8 +699,6 @@ def dense_cmd(
     from sfm_face import dense as dense_stage
     from sfm_face import subject as subject_stage
 
-    ws = Workspace(workspace)
-    _setup_logging(_state["verbose"], ws)
 
     def build() -> dense_stage.DenseConfig:
         data = _load_config_file(config_file)
@@ -665,13 +707,16 @@ def dense_cmd(
 
     cfg = _guard(build)
     subject_cfg = _guard(subject_stage.parse_subject, subject)
+    ws = _open(workspace, create=False)
     with RichProgress(console) as progress:
-        _guard(subject_stage.run, ws, subject_cfg, overwrite=overwrite, progress=progress)
+        # --overwrite redoes the dense stage only: the subject reruns when it is out of date (run on the refined
+        # model, it would give other masks, and the refinement made from the first ones would be stale)
+        _guard(subject_stage.run, ws, subject_cfg, overwrite=False, progress=progress)
         out = _guard(dense_stage.run, ws, cfg, overwrite=overwrite, progress=progress)
     _print_subject(ws)
     fig = ws.read_report().get("stages", {}).get("dense", {})
     console.print(
-        f"[bold green]dense cloud[/] {out}: {fig.get('points', '?')} points from {fig.get('images', '?')} images, "
+        f"[bold green]dense cloud[/] {_e(out)}: {fig.get('points', '?')} points from {fig.get('images', '?')} images, "
         f"mean NCC {fig.get('mean_confidence', float('nan')):.2f}, {fig.get('seconds', float('nan')):.1f} s",
         highlight=False,
     )
@@ -690,8 +735,6 @@ def mesh_cmd(
     """Oriented cloud to a trimmed screened-Poisson mesh WS/mesh/poisson_d{D}.ply (Kazhdan & Hoppe 2013)."""
     from sfm_face import surface
 
-    ws = Workspace(workspace)
-    _setup_logging(_state["verbose"], ws)
 
     def build() -> surface.MeshConfig:
         choices = {"backend": (backend, surface.PoissonBackend), "source": (source, surface.CloudSource)}
@@ -704,11 +747,12 @@ def mesh_cmd(
         return _override(surface.MeshConfig(octree_depth=octree_depth, target_faces=target_faces, **vals), density_quantile=density_quantile)  # type: ignore[no-any-return]
 
     cfg = _guard(build)
+    ws = _open(workspace, create=False)
     with RichProgress(console) as progress:
         out = _guard(surface.run, ws, cfg, overwrite=overwrite, progress=progress)
     fig = ws.read_report().get("stages", {}).get("mesh", {})
     console.print(
-        f"[bold green]mesh[/] {out}: {fig.get('triangles', '?')} triangles from {fig.get('points_in_subject_box', '?')} "
+        f"[bold green]mesh[/] {_e(out)}: {fig.get('triangles', '?')} triangles from {fig.get('points_in_subject_box', '?')} "
         f"{fig.get('source', '?')} points, {fig.get('seconds', float('nan')):.1f} s",
         highlight=False,
     )
@@ -726,8 +770,6 @@ def texture_cmd(
     """Mesh + registered images to WS/texture/model.obj/.mtl/.png and model.ply (vertex colours)."""
     from sfm_face import texture
 
-    ws = Workspace(workspace)
-    _setup_logging(_state["verbose"], ws)
 
     def build() -> texture.TextureConfig:
         try:
@@ -737,11 +779,12 @@ def texture_cmd(
         return texture.TextureConfig(mesh=str(mesh) if mesh else "", texture_size=texture_size, mode=blend, balance_exposure=balance_exposure)
 
     cfg = _guard(build)
+    ws = _open(workspace, create=False)
     with RichProgress(console) as progress:
         out = _guard(texture.run, ws, cfg, overwrite=overwrite, progress=progress)
     fig = ws.read_report().get("stages", {}).get("texture", {})
     console.print(
-        f"[bold green]texture[/] {out}: {fig.get('faces_seen', '?')}/{fig.get('faces', '?')} faces seen by "
+        f"[bold green]texture[/] {_e(out)}: {fig.get('faces_seen', '?')}/{fig.get('faces', '?')} faces seen by "
         f"{fig.get('views', '?')} views, {fig.get('seconds', float('nan')):.1f} s",
         highlight=False,
     )
@@ -756,22 +799,50 @@ def report_cmd(
     """Write WS/report.html: one self-contained page (images embedded) with plots and renders of every stage."""
     from sfm_face.report import write_report
 
-    ws = Workspace(workspace)
-    _setup_logging(_state["verbose"], ws)
+    ws = _open(workspace, create=False, lock=False)
     if render_size < 64:
         _fail(ConfigError(f"--render-size {render_size}: give at least 64 pixels"), 3)
     with console.status("writing the report"):
         out = _guard(write_report, ws, output=output, render_size=render_size)
-    console.print(f"[bold green]report[/] {out} (open it in a browser; it needs no network)", highlight=False)
+    console.print(f"[bold green]report[/] {_e(out)} (open it in a browser; it needs no network)", highlight=False)
+
+
+#: click's usage error and its base (typer >= 0.2x vendors click; reached through typer's public BadParameter either way).
+_USAGE_ERROR: type[Any] = typer.BadParameter.__mro__[1]
+_CLICK_ERROR: type[Any] = typer.BadParameter.__mro__[2]
+
+
+def _terminated(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt  # SIGTERM ends a run like Ctrl-C: one line, the finished stages kept
 
 
 def main() -> None:
     """Console-script entry point."""
+    import cv2  # noqa: F401  (before pycolmap: docs/troubleshooting.md)
+    import pycolmap  # noqa: F401  (its glog installs a SIGTERM handler that prints a native stack: ours replaces it)
+
+    signal.signal(signal.SIGTERM, _terminated)
     try:
-        app()
-    except (InputError, ConfigError) as exc:  # pragma: no cover - raised outside _guard
-        console.print(f"[bold red]error:[/] {exc}")
+        code = app(standalone_mode=False)
+    except typer.Abort:
+        console.print("[yellow]interrupted[/]: finished stages are kept; run the same command again to resume")
+        sys.exit(130)
+    except typer.Exit as exc:
         sys.exit(exc.exit_code)
+    except _USAGE_ERROR as exc:  # a bad or missing option: one line, exit 3 (docs/troubleshooting.md)
+        if type(exc).__name__ == "NoArgsIsHelpError" or exc.ctx is None:
+            if exc.ctx is not None:
+                console.print(exc.ctx.get_help(), highlight=False)
+            sys.exit(0 if type(exc).__name__ == "NoArgsIsHelpError" else ConfigError.exit_code)
+        console.print(f"[bold red]error:[/] {_e(exc.format_message())} (see `{exc.ctx.command_path} --help`)", highlight=False, soft_wrap=True)
+        sys.exit(ConfigError.exit_code)
+    except _CLICK_ERROR as exc:
+        console.print(f"[bold red]error:[/] {_e(exc.format_message())}", highlight=False, soft_wrap=True)
+        sys.exit(exc.exit_code)
+    except SfmFaceError as exc:  # pragma: no cover - raised outside _guard
+        console.print(f"[bold red]error:[/] {_e(exc)}")
+        sys.exit(exc.exit_code)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 # Re-exported so `docs/cli.md` generation and tests can list the configs the CLI builds.

@@ -12,12 +12,41 @@ import dataclasses
 import enum
 import hashlib
 import json
+import math
 import types
 import typing
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 from sfm_face.errors import ConfigError
+
+
+def check_value(config: Any, name: str, *, lo: float | None = None, hi: float | None = None, integer: bool = False,
+                flag: str = "", why: str = "") -> None:
+    """Raise :class:`ConfigError` unless ``config.name`` is a finite number in [lo, hi] (an int when ``integer``).
+
+    The message names the option (``flag``, e.g. ``--max-sift``, else ``Config.field``), the value, the range and ``why``.
+    """
+    value = getattr(config, name)
+    label = flag or f"{type(config).__name__}.{name}"
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    ok = ok and (not integer or float(value).is_integer())
+    ok = ok and (lo is None or value >= lo) and (hi is None or value <= hi)
+    if not ok:
+        if lo is not None and hi is not None:
+            span = f"from {lo:g} to {hi:g}"
+        elif lo is not None:
+            span = f"{lo:g} or more"
+        else:
+            span = f"up to {hi:g}"
+        kind = "a whole number" if integer else "a number"
+        raise ConfigError(f"{label} {value!r}: give {kind} {span}" + (f" ({why})" if why else ""))
+
+
+#: Parameters of each COLMAP camera model (COLMAP's src/colmap/sensor/models.h).
+CAMERA_MODEL_PARAMS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8, "OPENCV_FISHEYE": 8,
+                       "FULL_OPENCV": 12, "FOV": 5, "SIMPLE_RADIAL_FISHEYE": 4, "RADIAL_FISHEYE": 5, "THIN_PRISM_FISHEYE": 12}
+
 
 T = TypeVar("T")
 
@@ -69,6 +98,19 @@ class FeatureConfig:
     num_threads: int = 2  # images whose features are detected at once (OpenCV releases the GIL); results do not depend on it
     affine_merge_px: float = 2.0  # ASIFT keypoints within one cell of this many px are one (the strongest kept): repeats of one corner would vote as many inliers
 
+    def __post_init__(self) -> None:
+        check_value(self, "max_sift_features", lo=1 if self.sift else 0, integer=True, flag="--max-sift",
+                    why="0 leaves an image without SIFT features")
+        check_value(self, "max_orb_features", lo=0, integer=True, flag="--max-orb", why="0 disables ORB")
+        check_value(self, "max_image_size", lo=0, integer=True, flag="--max-image-size", why="0 = full size")
+        check_value(self, "affine_max_tilt", lo=0, hi=8, integer=True, flag="--affine-tilt",
+                    why="0 = off; 3-5 for cameras far apart; each step adds views and time")
+        check_value(self, "num_threads", lo=1, integer=True, flag="--threads")
+        check_value(self, "sift_contrast_threshold", lo=0, hi=1)
+        check_value(self, "affine_max_features", lo=1, integer=True)
+        check_value(self, "affine_merge_px", lo=0)
+        check_value(self, "orb_max_images", lo=0, integer=True)
+
 
 @dataclass(frozen=True, kw_only=True)
 class MatchConfig:
@@ -89,6 +131,15 @@ class MatchConfig:
     min_matches: int = 15  # pairs with fewer putative matches are not verified (COLMAP min_num_matches)
     num_threads: int = 2  # worker threads for matching/verification (OpenCV releases the GIL)
 
+    def __post_init__(self) -> None:
+        check_value(self, "ratio", lo=0.1, hi=1.0, why="Lowe's ratio test; 0.8-0.9 usual")
+        check_value(self, "num_threads", lo=1, integer=True, flag="--threads")
+        for name in ("max_exhaustive_images", "sequential_window", "retrieval_top_k", "flann_trees", "flann_checks", "lsh_tables",
+                     "lsh_key_size", "min_matches"):
+            check_value(self, name, lo=1, integer=True)
+        check_value(self, "lsh_multi_probe", lo=0, integer=True)
+        check_value(self, "orb_max_hamming", lo=0, hi=256, integer=True)
+
 
 @dataclass(frozen=True, kw_only=True)
 class VerifyConfig:
@@ -106,6 +157,15 @@ class VerifyConfig:
     # essential_max_pairs pairs; pose2sim front pair over 3 seeds: 0.8-1.1 deg at 16384, 1.0-5.1 deg at 4096; ~4 s on a pair with no model
     essential_max_pairs: int = 28  # above this many pairs (8 images) E gets max_iterations like F: the cost grows with the pairs
     seed: int = 0  # random seed of the sampling
+
+    def __post_init__(self) -> None:
+        for name in ("max_iterations", "min_inliers", "essential_iterations"):
+            check_value(self, name, lo=1, integer=True)
+        check_value(self, "essential_max_pairs", lo=0, integer=True)
+        check_value(self, "max_threshold_px", lo=0.01)
+        check_value(self, "strict_ratio", lo=0, hi=1)
+        check_value(self, "planar_ratio", lo=0, hi=1)
+        check_value(self, "seed", lo=0, integer=True)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -166,12 +226,44 @@ class MapperConfig:
     intrinsics: str = ""  # known intrinsics: path of the JSON written by `sfm-face calibrate`; each image gets the camera
     # whose name equals its folder (or, for images not in a folder, its file stem) or one of its `_`/`-`/`.`-separated
     # parts (image cam01.png or cam01/x.png <-> int_cam01_img); "" = intrinsics from EXIF/prior (docs/rig.md)
-    num_threads: int = -1  # pycolmap threads (-1: all cores)
+    num_threads: int = 1  # pycolmap threads (-1: all cores). One: with more, pycolmap estimates the candidate initial pairs on a
+    # thread pool whose threads draw their own RANSAC samples, so the model depended on thread timing (the 480x270 sample:
+    # 3 of 4 runs 384 points, one 593, from one database.db; with 1 thread 5 of 5 runs the same model; docs/sparse.md)
     seed: int = 0  # pycolmap random seed, for repeatable runs
     single_threaded_adjustment: bool = True  # bundle adjustments solve on one thread: Ceres' multi-threaded Schur
     # elimination adds the cameras' blocks in the order the threads reach them, so two runs differ in the last bits and
     # then in the model (a 48-image rig run gave different images.bin twice; pycolmap goes multi-threaded above 50,000
     # residuals, so captures of 4 phones never did); False: faster on many cores, not repeatable (docs/sparse.md)
+
+    def __post_init__(self) -> None:
+        check_value(self, "init_min_num_inliers", lo=5, integer=True, flag="--init-min-inliers", why="inliers of the first pair")
+        check_value(self, "init_min_tri_angle", lo=0, hi=90, flag="--init-min-tri-angle", why="degrees")
+        for name in ("init_num_trials", "abs_pose_min_num_inliers", "relaxed_abs_pose_min_num_inliers", "relaxed_init_min_num_inliers",
+                     "min_model_size", "two_view_tracks_max_images"):
+            check_value(self, name, lo=1, integer=True)
+        for name in ("abs_pose_min_inlier_ratio", "relaxed_abs_pose_min_inlier_ratio"):
+            check_value(self, name, lo=0, hi=1)
+        check_value(self, "focal_length_factor", lo=0.05, hi=20)
+        for name in ("max_init_retries", "extra_params_min_images", "seed"):
+            check_value(self, name, lo=0, integer=True)
+        for name in ("rig_loss_scale_px", "final_loss_scale_px"):
+            check_value(self, name, lo=1e-6)
+        check_value(self, "final_filter_px", lo=0)
+        check_value(self, "rig_min_motion_deg", lo=0)
+        if self.num_threads != -1:
+            check_value(self, "num_threads", lo=1, integer=True, flag="--threads", why="or -1 for all cores")
+        if self.camera_model not in CAMERA_MODEL_PARAMS:
+            raise ConfigError(f"camera model {self.camera_model!r}: choose one of {', '.join(CAMERA_MODEL_PARAMS)}")
+        if self.camera_params:
+            parts = [p.strip() for p in self.camera_params.split(",")]
+            want = CAMERA_MODEL_PARAMS[self.camera_model]
+            try:
+                values = [float(p) for p in parts]
+            except ValueError:
+                values = []
+            if len(values) != want or not all(math.isfinite(v) for v in values):
+                raise ConfigError(f"--camera-params {self.camera_params!r}: {self.camera_model} takes {want} numbers in COLMAP's order "
+                                  f"(e.g. '1520,480,270,0' for SIMPLE_RADIAL: f, cx, cy, k)")
 
 
 @dataclass(frozen=True, kw_only=True)

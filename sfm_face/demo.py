@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sfm_face.config import config_hash
 from sfm_face.evaluate.run import EvaluateConfig
 from sfm_face.evaluate.run import run as evaluate
 from sfm_face.pipeline import PipelineConfig
@@ -48,17 +47,15 @@ def capture(workspace: Workspace, config: DemoConfig, *, overwrite: bool = False
     """Render (or reuse) the sample capture in ``WS/capture``; returns that folder."""
     progress = progress or Progress()
     out = workspace.root / "capture"
-    digest = config_hash(config.stills)
-    outputs = [out / "images", out / "gt" / "images.txt", out / "gt" / "visibility.npz"]
-    if not overwrite and workspace.stage_is_current(STAGE, digest, outputs):
-        logger.info("demo: capture up to date, reused")
+    st = workspace.stage(STAGE, config.stills, outputs=[out], overwrite=overwrite)
+    if st.current:
         return out
     with progress.task("demo: rendering the sample capture", total=2) as task:
         mesh = make_sample_head(out / "subject")
         task.advance()
         render_stills(mesh, out, config.stills)
         task.advance()
-    workspace.mark_stage_done(STAGE, digest)
+    st.done()
     return out
 
 

@@ -289,7 +289,6 @@ def check_config(config: PipelineConfig) -> None:
         ConfigError: the first bad option, named as the stage names it.
     """
     from sfm_face.capture.masks import _validate as check_masks
-    from sfm_face.dense.stage import _check as check_dense
     from sfm_face.surface.poisson import check_depth
     from sfm_face.texture.atlas import check_min_cell, check_texture_size
 
@@ -298,8 +297,6 @@ def check_config(config: PipelineConfig) -> None:
     if config.masks is not None:
         check_masks(config.masks)
     stop = _ORDER.index(config.until)
-    if stop >= _ORDER.index(Stage.DENSE):
-        check_dense(config.dense)
     if stop >= _ORDER.index(Stage.MESH):
         check_depth(config.mesh.octree_depth)
     if stop >= _ORDER.index(Stage.TEXTURE):
@@ -374,6 +371,9 @@ def summary(workspace: Workspace, outputs: dict[str, Path]) -> list[str]:
         if key in outputs:
             figs = stages.get(key, {})
             secs = figs.get("seconds")
-            extra = f" ({secs:.1f} s)" if isinstance(secs, int | float) else ""
+            extra = " (up to date, not rerun)" if figs.get("up_to_date") else (f" ({secs:.1f} s)" if isinstance(secs, int | float) else "")
             lines.append(f"{key:<8} {outputs[key]}{extra}")
+    ran = [k for k, v in stages.items() if isinstance(v, dict) and v.get("up_to_date") is False]
+    if stages and not ran:
+        lines.append("nothing to redo: every stage was up to date")
     return lines

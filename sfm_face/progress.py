@@ -81,7 +81,10 @@ class RichProgress(Progress):
         task_id = self._progress.add_task(description, total=total)
         try:
             yield _RichTask(self._progress, task_id)
-        finally:
-            t = self._progress.tasks[[x.id for x in self._progress.tasks].index(task_id)]
-            if t.total is not None:
-                self._progress.update(task_id, completed=t.total)
+        except BaseException as exc:  # a failed or interrupted stage: its bar stays where it stopped, and says so
+            word = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
+            self._progress.update(task_id, description=f"{description} [red]({word})[/]")
+            raise
+        t = self._progress.tasks[[x.id for x in self._progress.tasks].index(task_id)]
+        if t.total is not None:
+            self._progress.update(task_id, completed=t.total)

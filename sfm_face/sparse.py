@@ -49,7 +49,10 @@ def stage_images(images_folder: str | os.PathLike[str], workspace: Workspace, *,
     for name, im in wanted.items():
         dst = workspace.images_dir / name
         dst.parent.mkdir(parents=True, exist_ok=True)
-        if dst.is_symlink() and Path(os.readlink(dst)) == im.path:
+        # a link into the workspace itself (the demo's capture) is relative: a copied or moved workspace reads its own files
+        inside = im.path.absolute().is_relative_to(workspace.root)
+        target = Path(os.path.relpath(im.path.absolute(), dst.parent.absolute())) if inside else im.path
+        if dst.is_symlink() and Path(os.readlink(dst)) == target:
             continue
         if dst.exists() and not dst.is_symlink():
             if dst.stat().st_size == im.path.stat().st_size:
@@ -58,7 +61,7 @@ def stage_images(images_folder: str | os.PathLike[str], workspace: Workspace, *,
         if dst.is_symlink():
             dst.unlink()
         try:
-            dst.symlink_to(im.path)
+            dst.symlink_to(target)
         except OSError:
             shutil.copy2(im.path, dst)
     if masks_folder is not None:

@@ -9,24 +9,27 @@ version, outputs) and the per-stage figures in ``report.json``.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import hashlib
 import json
 import logging
 import os
 import shutil
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from sfm_face.errors import InputError
+from sfm_face.config import config_hash
+from sfm_face.errors import InputError, WorkspaceBusyError
 
 logger = logging.getLogger(__name__)
 
 #: Bumped when the layout or a file format changes; a mismatch reruns the stage.
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 
 class Workspace:
@@ -122,6 +125,77 @@ class Workspace:
     def manifest_path(self, stage: str) -> Path:
         return self.manifests_dir / f"{stage}.json"
 
+    # -- one run at a time ----------------------------------------------------------------------
+    @property
+    def lock_path(self) -> Path:
+        return self.root / ".sfm-face.lock"
+
+    def acquire(self) -> Workspace:
+        """Hold the workspace for this process (re-entrant) until :meth:`release` or the process ends.
+
+        Then removes what an interrupted run left: hidden ``.*.tmp*`` files and folders of
+        :func:`atomic_path` / :func:`atomic_dir` (nobody else can be writing them now).
+
+        Raises:
+            WorkspaceBusyError: another process holds it.
+        """
+        key = str(self.root)
+        held = _LOCKS.get(key)
+        if held is not None:
+            _LOCKS[key] = (held[0], held[1] + 1)
+            return self
+        self.create()
+        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o666)
+        if not _try_lock(fd):
+            try:
+                other = os.read(fd, 200).decode(errors="replace").strip() or "another process"
+            finally:
+                os.close(fd)
+            raise WorkspaceBusyError(f"{self.root}: the workspace is in use by {other}; wait for it to finish, or give another folder")
+        os.ftruncate(fd, 0)
+        os.write(fd, f"sfm-face (pid {os.getpid()})".encode())
+        _LOCKS[key] = (fd, 1)
+        self.remove_leftovers()
+        return self
+
+    def release(self) -> None:
+        key = str(self.root)
+        held = _LOCKS.get(key)
+        if held is None:
+            return
+        if held[1] > 1:
+            _LOCKS[key] = (held[0], held[1] - 1)
+            return
+        del _LOCKS[key]
+        os.close(held[0])  # closing the descriptor drops the lock
+
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[Workspace]:
+        """``with workspace.lock():`` hold the workspace for the block (see :meth:`acquire`)."""
+        self.acquire()
+        try:
+            yield self
+        finally:
+            self.release()
+
+    def remove_leftovers(self) -> list[Path]:
+        """Delete the temporaries an interrupted run left in the workspace (hidden ``.*.tmp*`` and ``.*.old``); returns them."""
+        gone: list[Path] = []
+        for dirpath, dirnames, filenames in os.walk(self.root):
+            for name in list(dirnames) + filenames:
+                if name.startswith(".") and (".tmp" in name or name.endswith(".old")):
+                    p = Path(dirpath) / name
+                    if p.is_dir() and not p.is_symlink():
+                        shutil.rmtree(p, ignore_errors=True)
+                        dirnames.remove(name) if name in dirnames else None
+                    else:
+                        with contextlib.suppress(FileNotFoundError):
+                            p.unlink()
+                    gone.append(p)
+        if gone:
+            logger.info("removed %d leftover(s) of an interrupted run: %s", len(gone), ", ".join(self.rel(p) for p in gone[:5]))
+        return gone
+
     # -- creation ------------------------------------------------------------------------------
     def create(self) -> Workspace:
         """Create the root folder (and parents); refuse a path that is a file."""
@@ -176,26 +250,133 @@ class Workspace:
         with contextlib.suppress(FileNotFoundError):
             self.image_list_path.unlink()
 
-    # -- stage manifests -----------------------------------------------------------------------
-    def stage_is_current(self, stage: str, config_digest: str, outputs: list[Path]) -> bool:
-        """True when ``stage`` ran with the same config hash and format version and its outputs exist."""
-        manifest = self.read_json(self.manifest_path(stage))
-        if not manifest:
-            return False
-        if manifest.get("config_hash") != config_digest or manifest.get("format_version") != FORMAT_VERSION:
-            return False
-        return all(p.exists() for p in outputs)
+    # -- stages: lineage, resume, records -------------------------------------------------------
+    def rel(self, path: Path) -> str:
+        """``path`` relative to the workspace (POSIX) when inside it, else its absolute path: the key of a manifest entry."""
+        path = Path(path).absolute()
+        try:
+            return path.relative_to(self.root).as_posix()
+        except ValueError:
+            return str(path)
 
-    def mark_stage_done(self, stage: str, config_digest: str, extra: dict[str, Any] | None = None) -> None:
-        manifest = {
-            "stage": stage,
-            "config_hash": config_digest,
-            "format_version": FORMAT_VERSION,
-            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    def resolve(self, key: str) -> Path:
+        """The path of a manifest key (the inverse of :meth:`rel`)."""
+        p = Path(key)
+        return p if p.is_absolute() else self.root / p
+
+    def read_manifest(self, stage: str) -> dict[str, Any]:
+        """``manifests/<stage>.json`` ({} when absent or of another format version)."""
+        data = self.read_json(self.manifest_path(stage)) or {}
+        return data if data.get("format_version") == FORMAT_VERSION else {}
+
+    def stage(self, name: str, *config: Any, inputs: Sequence[Path] = (), after: Sequence[str] = (), outputs: Sequence[Path] = (),
+              updates: Sequence[Path] = (), overwrite: bool = False) -> StageRun:
+        """Open a run of stage ``name``: is it current, and the record it leaves when it finishes (docs/workspace.md).
+
+        The stage is current, and its body can be skipped, when its manifest holds the same config hash
+        (of ``config``: configs, format numbers, anything that changes the result), every output is
+        the file it wrote (content digest) and its lineage holds: every path in ``inputs`` has the
+        content it had, and every stage in ``after`` is itself current in lineage and produced the
+        outputs this stage was made from.
+
+        Args:
+            inputs: files or folders whose content the stage reads (inside or outside the workspace).
+            after: upstream stages whose outputs it reads; a stage of them that never ran is recorded
+                as absent; one whose own inputs changed since raises (run it first).
+            outputs: what it writes.
+            updates: paths of an upstream stage that it rewrites in place (refine: ``sparse/0``); the
+                upstream stays current while the rewrite is this stage's.
+        Raises:
+            InputError: an upstream stage in ``after`` is out of date or its outputs were changed.
+        """
+        for up in after:
+            problem = self.lineage_problem(up) if self.read_manifest(up) else None
+            if problem is not None:
+                raise InputError(f"{self.root}: `{name}` needs `{up}`, but {problem}; run `{stage_command(up, self.root)}` first "
+                                 f"(or `sfm-face run`, which reruns what is out of date)")
+        record = {
+            "inputs": {self.rel(p): self.digest(p) for p in inputs},
+            "after": {up: self.read_manifest(up).get("outputs") for up in after},
         }
-        if extra:
-            manifest.update(extra)
-        self.write_json(self.manifest_path(stage), manifest)
+        digest = _hash_parts(config)
+        manifest = self.read_manifest(name)
+        before: dict[str, str | None] = {}
+        for p in updates:  # a rerun rewrites what it rewrote before: the chain keeps its first link
+            key, now = self.rel(p), self.digest(p)
+            previous = manifest.get("updates", {}).get(key)
+            before[key] = previous[0] if previous and previous[1] == now else now
+        current = False
+        if not overwrite:
+            current = (manifest.get("config_hash") == digest and manifest.get("inputs") == record["inputs"]
+                       and manifest.get("after") == record["after"] and self.lineage_problem(name) is None
+                       and all(self.rel(p) in manifest.get("outputs", {}) for p in outputs))
+        run = StageRun(workspace=self, name=name, config_hash=digest, record=record, outputs=list(outputs),
+                       updates=before, current=current)
+        if current:
+            logger.info("%s: up to date, skipped", name)
+            report = self.read_report()
+            if name in report.get("stages", {}):
+                report["stages"][name]["up_to_date"] = True
+                self.write_json(self.report_path, report)
+        return run
+
+    def lineage_problem(self, stage: str, _seen: frozenset[str] = frozenset()) -> str | None:
+        """Why ``stage``'s outputs cannot be trusted (never ran, changed, made from inputs since replaced), or None."""
+        manifest = self.read_manifest(stage)
+        if not manifest:
+            return f"`{stage}` has not run in this workspace"
+        for key, recorded in manifest.get("outputs", {}).items():
+            if not self._output_intact(key, recorded):
+                return f"{key} is not the file `{stage}` wrote (missing, truncated or replaced)"
+        for key, recorded in manifest.get("inputs", {}).items():
+            if self.digest(self.resolve(key)) != recorded:
+                return f"{key} changed since `{stage}` ran"
+        for up, outs in manifest.get("after", {}).items():
+            if up in _seen:
+                continue
+            if outs is None:
+                if self.read_manifest(up):
+                    return f"`{up}` ran after `{stage}`"
+                continue
+            if self.read_manifest(up).get("outputs") != outs:
+                return f"`{up}` was run again after `{stage}`"
+            problem = self.lineage_problem(up, _seen | {stage})
+            if problem is not None:
+                return problem
+        return None
+
+    def _output_intact(self, key: str, recorded: str | None) -> bool:
+        """``key`` holds what was recorded, or what a later stage that rewrote it in place (``updates``) left there."""
+        current = self.digest(self.resolve(key))
+        if current is None:
+            return False
+        seen = {recorded}
+        while current not in seen:
+            nxt = None
+            for m in self.manifests_dir.glob("*.json"):
+                before_after = (self.read_json(m) or {}).get("updates", {}).get(key)
+                if before_after and before_after[0] in seen and before_after[1] not in seen:
+                    nxt = before_after[1]
+                    break
+            if nxt is None:
+                return False
+            seen.add(nxt)
+        return True
+
+    def digest(self, path: Path) -> str | None:
+        """Content digest (SHA-256) of a file, or of a folder's files (hidden temporaries left out); None when absent."""
+        path = Path(path)
+        if path.is_file():
+            return _file_digest(path)
+        if not path.is_dir():
+            return None
+        h = hashlib.sha256()
+        for p in sorted(path.rglob("*")):
+            rel = p.relative_to(path)
+            if any(part.startswith(".") for part in rel.parts) or not p.is_file():
+                continue
+            h.update(rel.as_posix().encode() + b"\0" + _file_digest(p).encode() + b"\0")
+        return h.hexdigest()
 
     def invalidate_stage(self, stage: str) -> None:
         with contextlib.suppress(FileNotFoundError):
@@ -242,6 +423,113 @@ class Workspace:
             return {k: data[k] for k in data.files}
 
 
+#: Workspaces this process holds: root -> (lock file descriptor, depth).
+_LOCKS: dict[str, tuple[int, int]] = {}
+
+
+def _try_lock(fd: int) -> bool:
+    """An exclusive, non-blocking lock on an open file (flock; msvcrt on Windows)."""
+    try:
+        import fcntl
+    except ImportError:  # Windows
+        import msvcrt
+
+        try:
+            msvcrt.locking(fd, msvcrt.LK_NBLCK, 1)  # type: ignore[attr-defined]
+        except OSError:
+            return False
+        return True
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return False
+    return True
+
+
+#: The process's umask: our temporaries (mkstemp: 0600, mkdtemp: 0700) get the modes a plain open would.
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
+#: The command that (re)makes a stage's outputs, for the messages of :meth:`Workspace.stage`.
+_STAGE_COMMANDS = {
+    "sync": "sfm-face sync VIDEOS -o WS", "keyframes": "sfm-face keyframes VIDEOS -o WS", "masks": "sfm-face masks WS",
+    "features": "sfm-face sparse IMAGES -o WS", "matching": "sfm-face sparse IMAGES -o WS", "mapping": "sfm-face sparse IMAGES -o WS",
+    "subject": "sfm-face sparse IMAGES -o WS", "refine": "sfm-face sparse IMAGES -o WS", "dense": "sfm-face dense WS",
+    "mesh": "sfm-face mesh WS", "texture": "sfm-face texture WS",
+}
+
+
+def stage_command(stage: str, root: Path | None = None) -> str:
+    """The command a user runs to redo ``stage`` (IMAGES, VIDEOS are placeholders; WS is ``root`` when given)."""
+    command = _STAGE_COMMANDS.get(stage, f"sfm-face {stage} WS")
+    return command.replace("WS", str(root)) if root is not None else command
+
+
+def _hash_parts(parts: Sequence[Any]) -> str:
+    return config_hash(*parts)
+
+
+#: (path, size, mtime_ns, inode) -> SHA-256 of the content: a file is read once per process while unchanged.
+_DIGESTS: dict[tuple[str, int, int, int], str] = {}
+
+
+def _file_digest(path: Path) -> str:
+    st = path.stat()
+    key = (str(path.absolute()), st.st_size, st.st_mtime_ns, st.st_ino)
+    cached = _DIGESTS.get(key)
+    if cached is None:
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        cached = _DIGESTS[key] = h.hexdigest()
+    return cached
+
+
+@dataclasses.dataclass(kw_only=True)
+class StageRun:
+    """One run of a stage, from :meth:`Workspace.stage`: ``current`` says to skip; :meth:`done` records a finished run."""
+
+    workspace: Workspace  # the workspace the stage writes
+    name: str  # the stage's name (manifests/<name>.json, report.json's key)
+    config_hash: str  # hash of the config and format numbers the stage runs with
+    record: dict[str, Any]  # the lineage: digests of the inputs and the upstream stages' outputs
+    outputs: list[Path]  # what the stage writes
+    updates: dict[str, str | None]  # upstream outputs it rewrites in place: key -> digest before the run
+    current: bool  # outputs are current: the caller skips its work
+    started: float = dataclasses.field(default_factory=time.perf_counter)  # perf_counter at the start
+
+    def done(self, figures: dict[str, Any] | None = None, *, extra: dict[str, Any] | None = None) -> None:
+        """Record the finished run: figures (``seconds`` added when absent) into report.json, then the manifest.
+
+        Raises:
+            InputError: an output is missing (a write that failed without saying so).
+        """
+        ws = self.workspace
+        outputs: dict[str, str | None] = {}
+        for p in self.outputs:
+            d = ws.digest(p)
+            if d is None:
+                raise InputError(f"{p}: `{self.name}` finished but its output is missing; check free disk space and rerun")
+            outputs[ws.rel(p)] = d
+        if figures is not None:
+            figures = {"seconds": round(time.perf_counter() - self.started, 3), **figures, "up_to_date": False}
+            ws.update_report(self.name, figures)
+        manifest: dict[str, Any] = {
+            "stage": self.name,
+            "config_hash": self.config_hash,
+            "format_version": FORMAT_VERSION,
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            **self.record,
+            "outputs": outputs,
+            "updates": {k: [before, ws.digest(ws.resolve(k))] for k, before in self.updates.items()},
+        }
+        if extra:
+            manifest.update(extra)
+        ws.write_json(ws.manifest_path(self.name), manifest)
+
+
 def _json_default(value: Any) -> Any:
     if isinstance(value, np.integer):
         return int(value)
@@ -265,7 +553,15 @@ def atomic_path(path: Path, *, suffix: str = "") -> Iterator[Path]:
     os.close(fd)
     tmp = Path(tmp_name)
     try:
-        yield tmp
+        try:
+            yield tmp
+        except OSError as exc:  # name the file the user knows, not our temporary
+            if exc.filename is None or str(exc.filename) == str(tmp):
+                raise OSError(exc.errno, exc.strerror, str(path)) from None
+            raise
+        if not tmp.exists():
+            raise InputError(f"{path}: the write left no file; check free disk space and rerun")
+        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     finally:
         with contextlib.suppress(FileNotFoundError):
@@ -279,6 +575,7 @@ def atomic_dir(path: Path) -> Iterator[Path]:
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
         yield tmp
+        os.chmod(tmp, 0o777 & ~_UMASK)
         old = None
         if path.exists():
             old = path.with_name(f".{path.name}.old")

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-ERRORS = {"InputError", "ConfigError", "ReconstructionError"}
+ERRORS = {"InputError", "ConfigError", "ReconstructionError", "StorageError", "WorkspaceBusyError"}
 PLACEHOLDER = "{…}"
 
 

@@ -186,5 +186,5 @@ def test_cli_bad_subject_values_lose_nothing(head_workspace: Workspace, tmp_path
         assert result.exit_code == code, result.output
         out = result.output.replace("\n", "")
         assert "Traceback" not in out and "error:" in out and fragment in out, out
-    after = sorted(p.relative_to(ws.root).as_posix() for p in ws.root.rglob("*") if "logs" not in p.parts)
+    after = sorted(p.relative_to(ws.root).as_posix() for p in ws.root.rglob("*") if "logs" not in p.parts and p.name != ".sfm-face.lock")
     assert [p for p in after if "logs" not in p] == [p for p in before if "logs" not in p]

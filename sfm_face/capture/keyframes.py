@@ -26,8 +26,8 @@ from numpy.typing import NDArray
 from sfm_face.capture import sync as sync_stage
 from sfm_face.capture.config import KeyframeConfig, SyncConfig
 from sfm_face.capture.decode import iter_frames
-from sfm_face.config import config_hash, config_to_dict
-from sfm_face.errors import ConfigError, InputError
+from sfm_face.config import config_to_dict
+from sfm_face.errors import ConfigError, InputError, write_failed
 from sfm_face.progress import Progress
 from sfm_face.workspace import FORMAT_VERSION, Workspace, atomic_dir
 
@@ -350,9 +350,9 @@ def run(
         )
     offsets = np.asarray([sync["phones"][nm]["offset_s"] for nm in names])
     out = keyframes_path(workspace)
-    digest = config_hash(config, sync_stage.video_signature(videos), offsets.tolist())
-    if not overwrite and workspace.stage_is_current(STAGE, digest, [out, workspace.images_dir]):
-        logger.info("keyframes: current, skipped (%s)", out)
+    st = workspace.stage(STAGE, config, sync_stage.video_signature(videos), offsets.tolist(), after=["sync"],
+                         outputs=[out, workspace.images_dir], overwrite=overwrite)
+    if st.current:
         return out
     t0 = time.perf_counter()
     sel = select_keyframes(videos, offsets, config, progress=progress)
@@ -382,7 +382,7 @@ def run(
                 for i, j, o, al in done:
                     img = cache[j] if o == j else interpolate_frame(cache[j], cache[o], al)
                     if not cv2.imwrite(str(d / frame_names[i]), img):
-                        raise InputError(f"{d / frame_names[i]}: cannot write the image; check the disk")
+                        raise write_failed(d / frame_names[i], "the keyframe")
                     pending.remove((i, j, o, al))
                     for f in {j, o}:
                         refs[f] -= 1
@@ -423,10 +423,8 @@ def run(
         "seconds": time.perf_counter() - t0,
     }
     workspace.write_json(out, result)
-    workspace.mark_stage_done(STAGE, digest, {"outputs": [str(out), str(workspace.images_dir)]})
     res = np.abs(sel["residual_s"]) if len(frame_names) else np.zeros(1)
-    workspace.update_report(
-        STAGE,
+    st.done(
         {
             "seconds": result["seconds"],
             "analysis_seconds": t_sel,
@@ -437,6 +435,6 @@ def run(
             "resampled_images": int(resampled.sum()),
             "max_image_residual_ms": float((np.where(resampled, 0.0, res) if len(frame_names) else res).max() * 1000.0),
             "mean_residual_ms": float(res.mean() * 1000.0),
-        },
+        }
     )
     return out

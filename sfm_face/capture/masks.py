@@ -34,8 +34,8 @@ from sfm_face.capture.motion import (
     sample_indices,
     subject_mask,
 )
-from sfm_face.config import config_hash, config_to_dict
-from sfm_face.errors import ConfigError, InputError
+from sfm_face.config import config_to_dict
+from sfm_face.errors import ConfigError, InputError, write_failed
 from sfm_face.progress import Progress
 from sfm_face.workspace import Workspace, atomic_dir
 
@@ -141,7 +141,7 @@ def run(workspace: Workspace, config: MaskConfig | None = None, *, overwrite: bo
     out = workspace.masks_dir
     if config.mode == MaskMode.NONE:
         # Only this stage's own masks are removed: the subject stage's (subject.json) stay theirs.
-        own = (workspace.read_json(workspace.manifest_path(STAGE)) or {}).get("config", {}).get("mode") in ("motion", "file")
+        own = workspace.read_manifest(STAGE).get("config", {}).get("mode") in ("motion", "file")
         if out.exists() and own:
             shutil.rmtree(out)
             logger.info("masks: mode none, removed %s", out)
@@ -153,9 +153,8 @@ def run(workspace: Workspace, config: MaskConfig | None = None, *, overwrite: bo
     names = [f"{nm}/{f}" for nm in phones for f, _ in frames]
     folder = Path(config.folder).expanduser().absolute() if config.folder else None
     extra = _source_signature(folder, names) if folder is not None and config.mode == MaskMode.FILE else None
-    digest = config_hash(config, phones, frames, extra)
-    if not overwrite and workspace.stage_is_current(STAGE, digest, [out]):
-        logger.info("masks: current, skipped (%s)", out)
+    st = workspace.stage(STAGE, config, phones, frames, extra, after=["keyframes"], outputs=[out], overwrite=overwrite)
+    if st.current:
         return out
     t0 = time.perf_counter()
     sizes = {}
@@ -196,7 +195,7 @@ def run(workspace: Workspace, config: MaskConfig | None = None, *, overwrite: bo
                     )
                 dst = tmp / f"{name}.png"
                 if not cv2.imwrite(str(dst), m):
-                    raise InputError(f"{dst}: cannot write the mask; check the disk")
+                    raise write_failed(dst, "the mask")
             figures["phones"][nm] = {
                 "mean_coverage": float(np.mean(cover)) if cover else 0.0,
                 "coverage": cover,
@@ -206,6 +205,5 @@ def run(workspace: Workspace, config: MaskConfig | None = None, *, overwrite: bo
     figures["masks"] = len(names)
     figures["suspect"] = suspect
     figures["seconds"] = time.perf_counter() - t0
-    workspace.mark_stage_done(STAGE, digest, {"outputs": [str(out)], "config": config_to_dict(config)})
-    workspace.update_report(STAGE, figures)
+    st.done(figures, extra={"config": config_to_dict(config)})
     return out

@@ -50,7 +50,7 @@ from sfm_face.capture.silhouette_sync import (
     read_rig_cameras,
     refine_offsets,
 )
-from sfm_face.config import config_hash, config_to_dict
+from sfm_face.config import config_to_dict
 from sfm_face.errors import ConfigError, InputError
 from sfm_face.progress import Progress
 from sfm_face.workspace import FORMAT_VERSION, Workspace
@@ -547,17 +547,14 @@ def run(
         cam = Path(config.cameras)
         files = sorted(cam.iterdir()) if cam.is_dir() else [cam]
         signature = [*signature, [[str(f), f.stat().st_size, f.stat().st_mtime_ns] for f in files if f.is_file()]]
-    digest = config_hash(config, signature)
-    if not overwrite and workspace.stage_is_current(STAGE, digest, [out]):
-        logger.info("sync: current, skipped (%s)", out)
+    st = workspace.stage(STAGE, config, signature, outputs=[out], overwrite=overwrite)
+    if st.current:
         return out
     t0 = time.perf_counter()
     result = measure_offsets(videos, config, progress=progress)
     result["seconds"] = time.perf_counter() - t0
     workspace.write_json(out, result)
-    workspace.mark_stage_done(STAGE, digest, {"outputs": [str(out)]})
-    workspace.update_report(
-        STAGE,
+    st.done(
         {
             "seconds": result["seconds"],
             "method": result["method"],

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from sfm_face.errors import ConfigError
+
 
 @dataclass(frozen=True, kw_only=True)
 class DenseConfig:
@@ -83,3 +85,17 @@ class DenseConfig:
     # (pmvs.best_views); 0: every view that sees it (PMVS2). Rig mode sets it (docs/rig.md "Many views")
     max_patches: int = 2_000_000  # stop expanding beyond this many patches (memory guard, ~0.2 GiB)
     batch: int = 4096  # patches optimised together (bounds memory: batch x 9 x images x mu^2 floats)
+
+    def __post_init__(self) -> None:
+        if self.patch_size < 3 or self.patch_size % 2 == 0:
+            raise ConfigError(f"patch_size={self.patch_size}: must be odd and >= 3; use 5, 7 or 9")
+        if self.level is not None and (self.level < 0 or self.level > 4):
+            raise ConfigError(f"--level {self.level}: must be in 0..4; use 0 (full size) or 1 (half)")
+        if self.min_images < 2:
+            raise ConfigError(f"--min-images {self.min_images}: must be >= 2; use 3 (PMVS2) or 2 with --two-view")
+        if self.mask_margin_px < 0:
+            raise ConfigError(f"mask_margin_px={self.mask_margin_px}: must be >= 0; use 3")
+        if self.rounds < 1:
+            raise ConfigError(f"--rounds {self.rounds}: must be >= 1; use 3")
+        if self.cell_size < 1 or self.optimise_iterations < 1:
+            raise ConfigError("cell_size and optimise_iterations must be >= 1; use the defaults 2 and 5")

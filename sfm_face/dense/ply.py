@@ -8,6 +8,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sfm_face.errors import InputError
+from sfm_face.geometry.ply import check_ply
 from sfm_face.workspace import atomic_path
 
 POINT_DTYPE = np.dtype([
@@ -49,6 +50,7 @@ def write_points_ply(path: Path, points: NDArray[np.float64], normals: NDArray[n
         with open(tmp, "wb") as f:
             f.write(("\n".join(header) + "\n").encode("ascii"))
             f.write(data.tobytes())
+        check_ply(tmp, shown=path, fix="free disk space and rerun `sfm-face dense`", written=True)
     return path
 
 
@@ -60,4 +62,8 @@ def read_points_ply(path: Path) -> NDArray[np.void]:
         raise InputError(f"{path}: not a PLY file; rerun `sfm-face dense`")
     header = raw[:end].decode("ascii").split("\n")
     n = next(int(h.split()[2]) for h in header if h.startswith("element vertex"))
+    body = len(raw) - end - len(b"end_header\n")
+    if body != n * POINT_DTYPE.itemsize:
+        raise InputError(f"{path}: truncated cloud ({body} of the {n * POINT_DTYPE.itemsize} bytes of its {n} points; a full disk?); "
+                         "rerun `sfm-face dense WS --overwrite`")
     return np.frombuffer(raw[end + len(b"end_header\n"):], POINT_DTYPE, count=n)

@@ -36,7 +36,7 @@ import numpy as np
 import pycolmap
 from numpy.typing import NDArray
 
-from sfm_face.config import MapperConfig, config_hash
+from sfm_face.config import MapperConfig
 from sfm_face.dense.config import DenseConfig
 from sfm_face.dense.photo import Cameras, sample
 from sfm_face.dense.pmvs import densify
@@ -331,11 +331,6 @@ def augmented_bundle_adjustment(rec: Any, views: list[View], tracks: Tracks, ima
     return {"tracks": len(tracks.xyz), "observations": len(tracks.view), "centre_moved_max": max(moved)}
 
 
-def _model_stamp(workspace: Workspace) -> list[object]:
-    model = workspace.sparse_model_dir(0)
-    return [[f, (model / f).stat().st_size, (model / f).stat().st_mtime_ns] for f in ("cameras.bin", "images.bin", "points3D.bin")]
-
-
 def run(workspace: Workspace, config: RefineConfig, dense: DenseConfig, mapper: MapperConfig, *, overwrite: bool = False,
         progress: Progress | None = None) -> Path:
     """Refine the cameras of ``sparse/0`` from patch tracks on the subject (see the module docstring).
@@ -351,12 +346,8 @@ def run(workspace: Workspace, config: RefineConfig, dense: DenseConfig, mapper: 
     model_dir = workspace.sparse_model_dir(0)
     rec = load_model(workspace)
     image_ids = sorted((i for i, im in rec.images.items() if im.has_pose), key=lambda i: rec.images[i].name)
-    mapping = workspace.read_json(workspace.manifest_path("mapping")) or {}
-    subj = workspace.read_json(workspace.manifest_path("subject")) or {}
-    digest = config_hash(config, dense, mapper, mapping.get("config_hash"), mapping.get("finished"), subj.get("config_hash"), FORMAT)
-    manifest = workspace.read_json(workspace.manifest_path(STAGE)) or {}
-    if not overwrite and manifest.get("config_hash") == digest and manifest.get("model_after") == _model_stamp(workspace):
-        logger.info("refine: up to date, skipped")
+    st = workspace.stage(STAGE, config, dense, mapper, FORMAT, after=["mapping", "subject"], updates=[model_dir], overwrite=overwrite)
+    if st.current:
         return model_dir
     why = None
     if not config.enabled:
@@ -394,7 +385,6 @@ def run(workspace: Workspace, config: RefineConfig, dense: DenseConfig, mapper: 
     with atomic_dir(model_dir) as tmp:
         rec.write(str(tmp))
     figs["seconds"] = round(time.perf_counter() - t0, 3)
-    workspace.update_report(STAGE, figs)
-    workspace.mark_stage_done(STAGE, digest, {"model_after": _model_stamp(workspace)})
+    st.done(figs)
     logger.info("refine: %s tracks, %.1f s", [r.get("tracks") for r in figs["rounds"]], figs["seconds"])
     return model_dir

@@ -10,12 +10,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sfm_face.config import config_hash
 from sfm_face.dense.config import DenseConfig
 from sfm_face.dense.ply import write_points_ply
 from sfm_face.dense.pmvs import densify
 from sfm_face.dense.views import View, load_model, load_views
-from sfm_face.errors import ConfigError
 from sfm_face.progress import Progress
 from sfm_face.workspace import Workspace
 
@@ -28,19 +26,6 @@ FORMAT = 2  # bumped when points.ply changes meaning (2: confidence 0 marks cont
 def points_path(workspace: Workspace) -> Path:
     """``dense/points.ply`` of the workspace."""
     return workspace.root / "dense" / "points.ply"
-
-
-def _check(config: DenseConfig) -> None:
-    if config.patch_size < 3 or config.patch_size % 2 == 0:
-        raise ConfigError(f"patch_size={config.patch_size}: must be odd and >= 3; use 5, 7 or 9")
-    if config.level is not None and (config.level < 0 or config.level > 4):
-        raise ConfigError(f"level={config.level}: must be in 0..4; use 0 (full size) or 1 (half)")
-    if config.min_images < 2:
-        raise ConfigError(f"min_images={config.min_images}: must be >= 2; use 3 (PMVS2) or 2 with two_view")
-    if config.mask_margin_px < 0:
-        raise ConfigError(f"mask_margin_px={config.mask_margin_px}: must be >= 0; use 3")
-    if config.cell_size < 1 or config.rounds < 1 or config.optimise_iterations < 1:
-        raise ConfigError("cell_size, rounds and optimise_iterations must be >= 1; use the defaults 2, 3 and 5")
 
 
 def resolve_level(config: DenseConfig, rec: object) -> DenseConfig:
@@ -60,13 +45,11 @@ def resolve_level(config: DenseConfig, rec: object) -> DenseConfig:
     return dataclasses.replace(config, level=level)
 
 
-def _fingerprint(workspace: Workspace) -> list[object]:
-    """Sizes and modification times of the sparse model and of the masks, for the resume hash."""
+def stage_inputs(workspace: Workspace) -> list[Path]:
+    """What the cloud is made from besides the images: the model's files, the masks and ``subject.json`` (those present)."""
     model = workspace.sparse_model_dir(0)
-    out: list[object] = [[f, (model / f).stat().st_size, (model / f).stat().st_mtime_ns] for f in ("cameras.bin", "images.bin", "points3D.bin")]
-    if workspace.masks_dir.is_dir():
-        out += sorted([str(p.relative_to(workspace.masks_dir)), p.stat().st_mtime_ns] for p in workspace.masks_dir.rglob("*.png"))
-    return out
+    paths = [model / f for f in ("cameras.bin", "images.bin", "points3D.bin")]
+    return paths + [p for p in (workspace.masks_dir, workspace.subject_path) if p.exists()]
 
 
 #: Below this median share of the subject's mask cells holding a dense point the report warns.
@@ -125,12 +108,11 @@ def run(workspace: Workspace, config: DenseConfig, *, overwrite: bool = False, p
         ReconstructionError: fewer than 2 registered images.
     """
     progress = progress or Progress()
-    _check(config)
     rec = load_model(workspace)
     out = points_path(workspace)
-    digest = config_hash(config, _fingerprint(workspace), FORMAT)
-    if not overwrite and workspace.stage_is_current(STAGE, digest, [out]):
-        logger.info("dense: %s is current, skipped", out)
+    st = workspace.stage(STAGE, config, FORMAT, inputs=stage_inputs(workspace), after=["mapping", "subject", "refine"], outputs=[out],
+                         overwrite=overwrite)
+    if st.current:
         return out
     t0 = time.perf_counter()
     config = resolve_level(config, rec)
@@ -188,7 +170,6 @@ def run(workspace: Workspace, config: DenseConfig, *, overwrite: bool = False, p
         "patches_per_second": round(stats.optimised / max(stats.optimise_seconds, 1e-9), 1),
         **stats.counts,
     }
-    workspace.update_report(STAGE, figures)
-    workspace.mark_stage_done(STAGE, digest, {"outputs": [str(out)]})
+    st.done(figures)
     logger.info("dense: %d points in %.1f s -> %s", len(P), t3 - t0, out)
     return out

@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sfm_face.config import FeatureConfig, config_hash
+from sfm_face.config import FeatureConfig
 from sfm_face.errors import InputError
 from sfm_face.images import read_image
 from sfm_face.progress import Progress
@@ -197,13 +197,11 @@ def run(workspace: Workspace, config: FeatureConfig, *, overwrite: bool = False,
         raise InputError(f"{workspace.images_dir}: fewer than 2 images in the workspace; run `sfm-face sparse IMAGES -o {workspace.root}`")
     # Masks restrict the features: a changed mask makes the features stale too.
     mask_paths = {n: workspace.feature_mask_path(n) for n in names}
-    image_stamps = {n: [_stamp(workspace.images_dir / n), _stamp(m) if m is not None else None] for n, m in mask_paths.items()}
-    digest = config_hash(config, image_stamps)
+    inputs = [workspace.images_dir / n for n in names] + [m for m in mask_paths.values() if m is not None]
     outputs = [workspace.features_path(n) for n in names]
-    if not overwrite and workspace.stage_is_current(STAGE, digest, outputs):
-        logger.info("features: up to date, skipped")
+    st = workspace.stage(STAGE, config, names, inputs=inputs, outputs=outputs, overwrite=overwrite)
+    if st.current:
         return workspace.features_dir
-    workspace.invalidate_stage(STAGE)
     t0 = time.perf_counter()
     if config.orb and config.orb_max_images and len(names) > config.orb_max_images:
         logger.info("features: %d images > orb_max_images=%d, SIFT only", len(names), config.orb_max_images)
@@ -228,8 +226,7 @@ def run(workspace: Workspace, config: FeatureConfig, *, overwrite: bool = False,
     seconds = time.perf_counter() - t0
     sift_counts = np.array([c[0] for c in counts.values()])
     orb_counts = np.array([c[1] for c in counts.values()])
-    workspace.update_report(
-        STAGE,
+    st.done(
         {
             "seconds": round(seconds, 3),
             "images": len(names),
@@ -238,13 +235,9 @@ def run(workspace: Workspace, config: FeatureConfig, *, overwrite: bool = False,
             "features_per_image_min": int((sift_counts + orb_counts).min()),
             "images_without_features": empty,
             "orb_used": config.orb,
-        },
+        }
     )
-    workspace.mark_stage_done(STAGE, digest)
     logger.info("features: %d images in %.1f s (mean %d SIFT + %d ORB)", len(names), seconds, sift_counts.mean(), orb_counts.mean())
     return workspace.features_dir
 
 
-def _stamp(path: Path) -> list[float | int]:
-    st = path.stat()
-    return [st.st_size, round(st.st_mtime, 3)]

@@ -34,11 +34,11 @@ import cv2
 import numpy as np
 import pycolmap
 
-from sfm_face.config import FeatureConfig, MatchConfig, PairMode, VerifyConfig, config_hash
+from sfm_face.config import FeatureConfig, MatchConfig, PairMode, VerifyConfig
 from sfm_face.errors import InputError
 from sfm_face.features import acransac
 from sfm_face.features.extract import STAGE as FEATURES_STAGE
-from sfm_face.features.extract import ImageFeatures, _stamp, load_features
+from sfm_face.features.extract import ImageFeatures, load_features
 from sfm_face.geometry.intrinsics import image_intrinsics  # the mapping stage's matching rule
 from sfm_face.progress import Progress
 from sfm_face.workspace import Workspace
@@ -397,16 +397,14 @@ def run(
     """
     progress = progress or Progress()
     names = workspace.image_names()
-    features_manifest = workspace.read_json(workspace.manifest_path(FEATURES_STAGE))
-    if not features_manifest:
+    if not workspace.read_manifest(FEATURES_STAGE):
         raise InputError(f"{workspace.root}: no features yet; run the features stage first (`sfm-face sparse`)")
     intr_path = Path(intrinsics).expanduser() if intrinsics else None
-    intr_stamp = [str(intr_path.resolve()), _stamp(intr_path)] if intr_path is not None and intr_path.exists() else intrinsics
-    digest = config_hash(config, verify, features_manifest.get("config_hash"), names, intr_stamp)
-    if not overwrite and workspace.stage_is_current(STAGE, digest, [workspace.matches_path]):
-        logger.info("matching: up to date, skipped")
+    st = workspace.stage(STAGE, config, verify, features, names, intrinsics,
+                         inputs=[intr_path] if intr_path is not None and intr_path.exists() else [], after=[FEATURES_STAGE],
+                         outputs=[workspace.matches_path], overwrite=overwrite)
+    if st.current:
         return workspace.matches_path
-    workspace.invalidate_stage(STAGE)
     t0 = time.perf_counter()
     feats = [load_features(workspace, n) for n in names]
     pairs = select_pairs(names, feats, config)
@@ -463,8 +461,7 @@ def run(
         "inliers_per_verified_pair_max": int(n_inl.max()) if len(pairs) else 0,
         "threshold_px_median": float(np.median(arrays["threshold_px"][verified])) if verified.any() else 0.0,
     }
-    workspace.update_report(STAGE, figures)
-    workspace.mark_stage_done(STAGE, digest)
+    st.done(figures)
     logger.info("matching: %d/%d pairs verified in %.1f s", verified.sum(), len(pairs), seconds)
     return workspace.matches_path
 

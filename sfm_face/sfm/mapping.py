@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pycolmap
 
-from sfm_face.config import MapperConfig, config_hash
+from sfm_face.config import MapperConfig
 from sfm_face.errors import InputError, ReconstructionError
 from sfm_face.features.match import STAGE as MATCHING_STAGE
 from sfm_face.progress import Progress
@@ -205,12 +205,11 @@ def run(workspace: Workspace, config: MapperConfig, *, overwrite: bool = False, 
         ReconstructionError: no model could be made, with the reason in plain words.
     """
     progress = progress or Progress()
-    match_manifest = workspace.read_json(workspace.manifest_path(MATCHING_STAGE))
-    if not match_manifest or not workspace.matches_path.exists():
+    if not workspace.read_manifest(MATCHING_STAGE) or not workspace.matches_path.exists():
         raise InputError(f"{workspace.root}: no verified matches yet; run `sfm-face sparse IMAGES -o {workspace.root}`")
-    digest = config_hash(config, match_manifest.get("config_hash"))
-    if not overwrite and workspace.stage_is_current(STAGE, digest, [workspace.database_path, workspace.sparse_model_dir(0)]):
-        logger.info("mapping: up to date, skipped")
+    st = workspace.stage(STAGE, config, inputs=[p for p in [Path(config.intrinsics)] if config.intrinsics and p.exists()],
+                         after=[MATCHING_STAGE], outputs=[workspace.database_path, workspace.sparse_model_dir(0)], overwrite=overwrite)
+    if st.current:
         return workspace.sparse_model_dir(0)
     workspace.invalidate_stage(STAGE)
     t0 = time.perf_counter()
@@ -285,8 +284,7 @@ def run(workspace: Workspace, config: MapperConfig, *, overwrite: bool = False, 
     if len(registered) < n_images:
         figures["unregistered"] = explain_failure(workspace, config, registered)
         logger.warning("%d of %d images registered; %s", len(registered), n_images, figures["unregistered"])
-    workspace.update_report(STAGE, figures)
-    workspace.mark_stage_done(STAGE, digest)
+    st.done(figures)
     logger.info(
         "mapping: %d/%d images registered, %d points, reprojection error %.2f px",
         figures["registered_images"], n_images, figures["points"], figures["mean_reprojection_error_px"],

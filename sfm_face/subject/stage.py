@@ -40,8 +40,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from sfm_face.config import config_hash
-from sfm_face.errors import InputError
+from sfm_face.errors import InputError, write_failed
 from sfm_face.progress import Progress
 from sfm_face.subject.config import SubjectConfig, SubjectMode
 from sfm_face.subject.find import box_corners, fixation_point, grow_box, robust_box, subject_points
@@ -95,17 +94,6 @@ class _Image:
             return (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < self.width) & (uv[:, 1] >= 0) & (uv[:, 1] < self.height)
 
 
-def _model_fingerprint(workspace: Workspace) -> list[object]:
-    model = workspace.sparse_model_dir(0)
-    return [[f, (model / f).stat().st_size, (model / f).stat().st_mtime_ns] for f in ("cameras.bin", "images.bin", "points3D.bin")]
-
-
-def _folder_fingerprint(folder: Path) -> list[object]:
-    if not folder.is_dir():
-        return []
-    return sorted([str(p.relative_to(folder)), p.stat().st_size, p.stat().st_mtime_ns] for p in folder.rglob("*.png"))
-
-
 def _existing_masks_source(workspace: Workspace) -> str | None:
     """"motion"/"file" when the `masks` stage wrote the workspace's masks, "user" for `sparse --masks`, else None."""
     man = workspace.read_json(workspace.manifest_path("masks")) or {}
@@ -118,14 +106,6 @@ def _existing_masks_source(workspace: Workspace) -> str | None:
     if previous is None and workspace.masks_dir.is_dir() and any(workspace.masks_dir.rglob("*.png")):
         return "user"  # masks put there by `sparse --masks` (or by hand)
     return None
-
-
-def _masks_present(workspace: Workspace) -> bool:
-    """Whether every mask subject.json lists is still on disk (another stage may have removed them)."""
-    data = workspace.read_subject()
-    if data.get("masks_source") in (None, "none"):
-        return True
-    return all(workspace.mask_path(name).exists() for name in data.get("coverage", {}))
 
 
 def _remove_auto_masks(workspace: Workspace) -> None:
@@ -182,7 +162,7 @@ def _write_masks(workspace: Workspace, masks: dict[str, NDArray[np.bool_]]) -> N
             path = tmp / f"{name}.png"
             path.parent.mkdir(parents=True, exist_ok=True)
             if not cv2.imwrite(str(path), m.astype(np.uint8) * 255):
-                raise InputError(f"{workspace.masks_dir}: cannot write the mask of {name}; check the disk space and permissions")
+                raise write_failed(path, f"the mask of {name}")
 
 
 def find_subject(
@@ -278,10 +258,12 @@ def run(workspace: Workspace, config: SubjectConfig, *, overwrite: bool = False,
     out = workspace.subject_path
     user_dir = Path(config.masks_dir).expanduser() if config.mode is SubjectMode.MASKS else None
     existing = _existing_masks_source(workspace) if config.mode in (SubjectMode.AUTO, SubjectMode.BOX) else None
-    digest = config_hash(config, _model_fingerprint(workspace), FORMAT, existing,
-                         _folder_fingerprint(user_dir) if user_dir else (_folder_fingerprint(workspace.masks_dir) if existing else []))
-    if not overwrite and workspace.stage_is_current(STAGE, digest, [out]) and _masks_present(workspace):
-        logger.info("subject: up to date, skipped")
+    inputs = [user_dir] if user_dir is not None else ([workspace.masks_dir] if existing else [])
+    if not workspace.read_manifest("mapping"):  # a model made elsewhere (COLMAP): its files are the input
+        inputs += [workspace.sparse_model_dir(0) / f for f in ("cameras.bin", "images.bin", "points3D.bin")]
+    st = workspace.stage(STAGE, config, FORMAT, existing, inputs=[p for p in inputs if p.exists()], after=["mapping"],
+                         outputs=[out], overwrite=overwrite)
+    if st.current:
         return out
     t0 = time.perf_counter()
     images = [_Image(im) for im in sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)]
@@ -355,8 +337,9 @@ def run(workspace: Workspace, config: SubjectConfig, *, overwrite: bool = False,
         **figs,
     }
     report["warnings"] = [f"no subject found ({data['fallback']}): the whole scene was reconstructed"] if data["fallback"] else []
-    workspace.update_report(STAGE, report)
-    workspace.mark_stage_done(STAGE, digest, {"outputs": [str(out)]})
+    if data["masks_source"] in ("auto", "user"):  # masks this stage wrote
+        st.outputs.append(workspace.masks_dir)
+    st.done(report)
     logger.info("subject: %s, %d of %d sparse points, masks %s -> %s", data["method"], data["subject_points"], len(points),
                 data["masks_source"], out)
     return out

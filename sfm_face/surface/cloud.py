@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sfm_face.errors import InputError, ReconstructionError
+from sfm_face.geometry.ply import check_ply
 from sfm_face.surface.config import CloudSource, MeshConfig
 from sfm_face.workspace import Workspace
 
@@ -163,6 +164,8 @@ def read_cloud_ply(path: Path) -> OrientedCloud:
 
     if not path.exists():
         raise InputError(f"{path}: no such point cloud; run `sfm-face dense` or give a PLY with x y z nx ny nz")
+    if path.suffix.lower() == ".ply":
+        check_ply(path, fix="rerun `sfm-face dense WS --overwrite`")
     pcd = o3d.io.read_point_cloud(str(path))
     pts = np.asarray(pcd.points, np.float64)
     if len(pts) == 0:

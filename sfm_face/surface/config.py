@@ -5,6 +5,8 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
+from sfm_face.config import check_value
+
 
 class PoissonBackend(enum.StrEnum):
     """Which implementation of screened Poisson reconstruction (Kazhdan & Hoppe 2013) runs."""
@@ -54,4 +56,22 @@ class MeshConfig:
     target_faces: int = 0  # quadric edge collapse to this many triangles (Garland & Heckbert 1997); 0 = keep all;
     # seed 001 animates faces at ~1700 polygons
     min_points: int = 50  # fewer input points (after cropping) is an error: Poisson needs a sampled surface
-    threads: int = -1  # Poisson threads (-1: all cores; 1M head at depth 10: 23-25 s, 1 thread 30 s on 2 cores)
+    threads: int = 1  # Poisson threads (-1: all cores). One: Open3D's threaded Poisson sums in the order threads finish, so two runs
+    # differ in the last bits and now and then by a triangle (the 480x270 sample: 43243 vs 43244); one thread gives the same mesh every
+    # run for ~10% more time (demo depth 10: 6.3-7.1 s against 5.3-6.2 s on 2 cores; 1M head: 30 s against 23-25 s)
+
+    def __post_init__(self) -> None:
+        check_value(self, "octree_depth", lo=1, hi=16, integer=True, flag="--octree-depth",
+                    why="seed 002: 5 outline, 7 shape, 10-12 detail; default 10")
+        check_value(self, "density_quantile", lo=0, hi=0.99, flag="--density-quantile", why="0 keeps every vertex; default 0.15")
+        check_value(self, "target_faces", lo=0, integer=True, flag="--target-faces", why="0 = no simplification")
+        check_value(self, "min_points", lo=4, integer=True)
+        check_value(self, "crop_quantile", lo=0, hi=0.49)
+        check_value(self, "keep_component_ratio", lo=0, hi=1)
+        for name in ("point_weight", "crop_margin_rel", "max_distance_rel", "max_distance_spacings", "thin_voxel_cells",
+                     "subject_radius_frames"):
+            check_value(self, name, lo=0)
+        check_value(self, "scale", lo=1.0, hi=4.0)
+        check_value(self, "normal_neighbours", lo=3, integer=True)
+        if self.threads != -1:
+            check_value(self, "threads", lo=1, integer=True, why="or -1 for all cores")

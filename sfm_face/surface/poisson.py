@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from sfm_face.errors import ConfigError, InputError, ReconstructionError
+from sfm_face.errors import ConfigError, InputError, ReconstructionError, write_failed
+from sfm_face.geometry.ply import check_ply
 from sfm_face.surface.config import MeshConfig, PoissonBackend
 from sfm_face.workspace import atomic_path
 
@@ -383,7 +384,8 @@ def write_mesh_ply(path: Path, mesh: Mesh) -> Path:
     m.compute_vertex_normals()
     with atomic_path(path, suffix=".ply") as tmp:
         if not o3d.io.write_triangle_mesh(str(tmp), m, write_ascii=False, compressed=False, print_progress=False):
-            raise InputError(f"{path}: cannot write the mesh; check that the folder is writable")
+            raise write_failed(path, "the mesh")
+        check_ply(tmp, shown=path, fix="free disk space and rerun `sfm-face mesh`", written=True)  # Open3D says True for a file it could not finish
     return path
 
 
@@ -397,6 +399,8 @@ def read_mesh_ply(path: Path) -> Mesh:
 
     if not Path(path).exists():
         raise InputError(f"{path}: no such mesh; run `sfm-face mesh WS` first")
+    if Path(path).suffix.lower() == ".ply":
+        check_ply(Path(path), fix="rerun `sfm-face mesh WS --overwrite`")
     m = o3d.io.read_triangle_mesh(str(path))
     if len(m.triangles) == 0:
         raise InputError(f"{path}: the mesh has no triangles; rerun `sfm-face mesh`")

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 
-from sfm_face.config import config_hash
 from sfm_face.progress import Progress
 from sfm_face.surface.cloud import crop, dense_path, load_cloud, load_reconstruction, subject_box
 from sfm_face.surface.config import MeshConfig
@@ -26,13 +25,11 @@ def mesh_path(workspace: Workspace, depth: int) -> Path:
     return workspace.root / "mesh" / f"poisson_d{depth}.ply"
 
 
-def _fingerprint(workspace: Workspace) -> list[object]:
-    out: list[object] = []
-    for p in [dense_path(workspace), workspace.subject_path] + [workspace.sparse_model_dir(0) / f for f in ("cameras.bin", "images.bin", "points3D.bin")]:
-        if p.exists():
-            st = p.stat()
-            out.append([p.name, st.st_size, st.st_mtime_ns])
-    return out
+def _inputs(workspace: Workspace) -> list[Path]:
+    """The cloud (dense, else the sparse model's files), ``subject.json`` and the model's cameras: those present."""
+    model = workspace.sparse_model_dir(0)
+    paths = [dense_path(workspace), workspace.subject_path] + [model / f for f in ("cameras.bin", "images.bin", "points3D.bin")]
+    return [p for p in paths if p.exists()]
 
 
 def run(workspace: Workspace, config: MeshConfig, *, overwrite: bool = False, progress: Progress | None = None) -> Path:
@@ -55,9 +52,9 @@ def run(workspace: Workspace, config: MeshConfig, *, overwrite: bool = False, pr
     check_depth(config.octree_depth)
     workspace.require()
     out = mesh_path(workspace, config.octree_depth)
-    digest = config_hash(config, _fingerprint(workspace), FORMAT)
-    if not overwrite and workspace.stage_is_current(STAGE, digest, [out]):
-        logger.info("mesh: %s is current, skipped", out)
+    st = workspace.stage(STAGE, config, FORMAT, inputs=_inputs(workspace), after=["mapping", "subject", "dense"], outputs=[out],
+                         overwrite=overwrite)
+    if st.current:
         return out
     t0 = time.perf_counter()
     with progress.task("mesh: screened Poisson", total=3) as task:
@@ -89,23 +86,21 @@ def run(workspace: Workspace, config: MeshConfig, *, overwrite: bool = False, pr
         "vertices": len(mesh.vertices),
         "triangles": len(mesh.triangles),
         "diagonal": mesh.diagonal,
-        "output": str(out),
+        "output": workspace.rel(out),
     }
     if cloud.source == "sparse":
         logger.warning("mesh: meshed %d sparse points (no dense/points.ply); expect a coarse surface, run `sfm-face dense` first",
                        len(sub.points))
-    workspace.update_report(STAGE, figures)
-    workspace.mark_stage_done(STAGE, digest, {"outputs": [str(out)]})
+    st.done(figures)
     logger.info("mesh: %d triangles in %.1f s -> %s", len(mesh.triangles), figures["seconds"], out)
     return out
 
 
 def latest_mesh(workspace: Workspace) -> Path | None:
     """The mesh the last `sfm-face mesh` run wrote (manifest), else the newest ``mesh/*.ply``, else None."""
-    manifest = workspace.read_json(workspace.manifest_path(STAGE)) or {}
-    for p in manifest.get("outputs", []):
-        if Path(p).exists():
-            return Path(p)
+    for key in workspace.read_manifest(STAGE).get("outputs", {}):
+        if workspace.resolve(key).exists():
+            return workspace.resolve(key)
     meshes = sorted((workspace.root / "mesh").glob("poisson_d*.ply"), key=lambda p: p.stat().st_mtime) if (workspace.root / "mesh").is_dir() else []
     return meshes[-1] if meshes else None
 

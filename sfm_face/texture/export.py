@@ -9,7 +9,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from sfm_face.errors import InputError
+from sfm_face.errors import write_failed
+from sfm_face.geometry.ply import check_ply
 
 
 def write_obj(folder: Path, stem: str, vertices: NDArray[np.float64], triangles: NDArray[np.int64], corner_uvs: NDArray[np.float64],
@@ -29,7 +30,7 @@ def write_obj(folder: Path, stem: str, vertices: NDArray[np.float64], triangles:
     png = folder / f"{stem}.png"
     bgr = np.ascontiguousarray((np.clip(texture, 0, 1) * 255.0 + 0.5).astype(np.uint8)[:, :, ::-1])
     if not cv2.imwrite(str(png), bgr):
-        raise InputError(f"{png}: cannot write the texture; check that the folder is writable")
+        raise write_failed(png, "the texture")
     (folder / f"{stem}.mtl").write_text(
         f"# sfm-face texture\nnewmtl material0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nillum 1\nmap_Kd {stem}.png\n", encoding="ascii"
     )
@@ -63,7 +64,8 @@ def write_coloured_ply(path: Path, vertices: NDArray[np.float64], triangles: NDA
     m.vertex_colors = o3d.utility.Vector3dVector(np.clip(colours, 0, 1))
     m.compute_vertex_normals()
     if not o3d.io.write_triangle_mesh(str(path), m, write_ascii=False, print_progress=False):
-        raise InputError(f"{path}: cannot write the mesh; check that the folder is writable")
+        raise write_failed(path, "the mesh")
+    check_ply(path, fix="free disk space and rerun `sfm-face texture`", written=True)
     return path
 
 

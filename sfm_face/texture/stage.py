@@ -11,7 +11,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from sfm_face.config import config_hash
 from sfm_face.errors import ConfigError, InputError, ReconstructionError
 from sfm_face.progress import Progress
 from sfm_face.surface.cloud import load_reconstruction
@@ -158,10 +157,6 @@ def texture_dir(workspace: Workspace) -> Path:
     return workspace.root / "texture"
 
 
-def _fingerprint(paths: list[Path]) -> list[object]:
-    return [[str(p), p.stat().st_size, p.stat().st_mtime_ns] for p in paths if p.exists()]
-
-
 def run(workspace: Workspace, config: TextureConfig, *, overwrite: bool = False, progress: Progress | None = None) -> Path:
     """Texture the workspace's mesh from its registered images.
 
@@ -190,10 +185,12 @@ def run(workspace: Workspace, config: TextureConfig, *, overwrite: bool = False,
     out_dir = texture_dir(workspace)
     out = out_dir / "model.obj"
     outputs = [out, out_dir / "model.mtl", out_dir / "model.png", out_dir / "model.ply"]
-    fp = _fingerprint([mesh_file] + [model / f for f in ("cameras.bin", "images.bin", "cameras.txt", "images.txt")])
-    digest = config_hash(config, fp, FORMAT)
-    if not overwrite and workspace.stage_is_current(STAGE, digest, outputs):
-        logger.info("texture: %s is current, skipped", out)
+    inputs = [p for p in [mesh_file, workspace.masks_dir] + [model / f for f in ("cameras.bin", "images.bin", "cameras.txt", "images.txt")]
+              if p.exists()]
+    ours = workspace.rel(mesh_file) in workspace.read_manifest("mesh").get("outputs", {})
+    st = workspace.stage(STAGE, config, FORMAT, inputs=inputs, after=["mapping", "mesh"] if ours else ["mapping"], outputs=[out_dir],
+                         overwrite=overwrite)
+    if st.current and all(p.exists() for p in outputs):
         return out
     t0 = time.perf_counter()
     with progress.task("texture: visibility, blending, atlas", total=3) as task:
@@ -207,9 +204,8 @@ def run(workspace: Workspace, config: TextureConfig, *, overwrite: bool = False,
             write_obj(tmp, "model", model_tex.vertices, model_tex.triangles, model_tex.corner_uvs, model_tex.texture)
             write_coloured_ply(tmp / "model.ply", model_tex.vertices, model_tex.triangles, model_tex.vertex_colours)
         task.advance()
-    figures = {"seconds": round(time.perf_counter() - t0, 3), "mesh": str(mesh_file), **model_tex.figures}
-    workspace.update_report(STAGE, figures)
-    workspace.mark_stage_done(STAGE, digest, {"outputs": [str(p) for p in outputs]})
+    figures = {"seconds": round(time.perf_counter() - t0, 3), "mesh": workspace.rel(mesh_file), **model_tex.figures}
+    st.done(figures)
     logger.info("texture: %d faces (%d seen) in a %d px atlas in %.1f s -> %s", len(model_tex.triangles), model_tex.figures["faces_seen"],
                 model_tex.figures["texture_size"], figures["seconds"], out)
     return out
