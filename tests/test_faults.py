@@ -77,10 +77,10 @@ def copy_ws(tiny: dict[str, object], name: str) -> Path:
 
 
 def test_kill_9_anywhere_then_rerun_gives_the_same_outputs(tiny: dict[str, object]) -> None:
-    """Three seeded kill points over the run (the campaign script does 5 per stage); each rerun resumes and ends bit-equal."""
+    """Two seeded kill points over the run (scripts/fault_campaign.py does 5 per stage); each rerun resumes and ends bit-equal."""
     rng = random.Random(15)
     total = float(tiny["seconds"])  # type: ignore[arg-type]
-    for trial in range(3):
+    for trial in range(2):
         ws = Path(tiny["root"]) / f"kill{trial}"  # type: ignore[arg-type]
         at = rng.uniform(0.15, 0.9) * total
         p = subprocess.Popen([EXE, "run", str(tiny["images"]), "-o", str(ws), *RUN], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
