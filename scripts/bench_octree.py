@@ -62,7 +62,6 @@ def _prepare(source: str, synthetic: int, tmp: Path) -> tuple[Path, object | Non
     from sfm_face.surface.cloud import (
         crop,
         load_cloud,
-        load_reconstruction,
         read_cloud_ply,
         subject_box,
     )
@@ -85,7 +84,7 @@ def _prepare(source: str, synthetic: int, tmp: Path) -> tuple[Path, object | Non
         path = Path(source)
         if path.is_dir():
             ws = Workspace(path)
-            rec = load_reconstruction(ws) if (ws.sparse_model_dir(0) / "images.bin").exists() else None
+            rec = ws.read_sparse_model() if (ws.sparse_model_dir(0) / "images.bin").exists() else None
             cloud, cams = load_cloud(ws, cfg, rec)
         else:
             cloud, cams = read_cloud_ply(path), None

@@ -458,6 +458,13 @@ def _refine_cameras(ws: Workspace, cfg: SparseConfig, *, overwrite: bool, progre
     refine(ws, RefineConfig(), DenseConfig(), cfg.mapper, overwrite=overwrite, progress=progress)
 
 
+def _took(figures: dict[str, Any]) -> str:
+    """``12.3 s``, or ``up to date, not rerun`` for a stage that was skipped."""
+    if figures.get("up_to_date"):
+        return "up to date, not rerun"
+    return f"{figures.get('seconds', float('nan')):.1f} s"
+
+
 def _print_times(ws: Workspace) -> None:
     stages = ws.read_report().get("stages", {})
     timed = {k: v for k, v in stages.items() if isinstance(v, dict) and isinstance(v.get("seconds"), int | float) and v["seconds"] >= 0.05}
@@ -717,7 +724,7 @@ def dense_cmd(
     fig = ws.read_report().get("stages", {}).get("dense", {})
     console.print(
         f"[bold green]dense cloud[/] {_e(out)}: {fig.get('points', '?')} points from {fig.get('images', '?')} images, "
-        f"mean NCC {fig.get('mean_confidence', float('nan')):.2f}, {fig.get('seconds', float('nan')):.1f} s",
+        f"mean NCC {fig.get('mean_confidence', float('nan')):.2f}, {_took(fig)}",
         highlight=False,
     )
 
@@ -725,10 +732,10 @@ def dense_cmd(
 @app.command("mesh")
 def mesh_cmd(
     workspace: Annotated[Path, typer.Argument(help="Workspace with dense/points.ply (preferred) or a sparse model sparse/0.")],
-    octree_depth: Annotated[int, typer.Option("--octree-depth", "-d", help="Poisson octree depth 1..16 (default 10, seed 002: 5 outline, 7 shape, 10-12 detail).")] = 10,
-    backend: Annotated[str, typer.Option(help="Poisson implementation: open3d (default) or pymeshlab.")] = "open3d",
-    source: Annotated[str, typer.Option(help="Cloud to mesh: auto (dense when present, else sparse), dense, sparse.")] = "auto",
-    target_faces: Annotated[int, typer.Option(help="Simplify to this many triangles (quadric edge collapse, boundaries kept); 0 = no simplification.")] = 0,
+    octree_depth: Annotated[int | None, typer.Option("--octree-depth", "-d", help="Poisson octree depth 1..16 (default 10, seed 002: 5 outline, 7 shape, 10-12 detail).")] = None,
+    backend: Annotated[str | None, typer.Option(help="Poisson implementation: open3d (default) or pymeshlab.")] = None,
+    source: Annotated[str | None, typer.Option(help="Cloud to mesh: auto (dense when present, else sparse), dense, sparse.")] = None,
+    target_faces: Annotated[int | None, typer.Option(help="Simplify to this many triangles (quadric edge collapse, boundaries kept); default 0 = no simplification.")] = None,
     density_quantile: Annotated[float | None, typer.Option(help="Trim vertices below this quantile of Poisson density (default 0.15).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo the stage even if the mesh is current.")] = False,
 ) -> None:
@@ -740,11 +747,14 @@ def mesh_cmd(
         choices = {"backend": (backend, surface.PoissonBackend), "source": (source, surface.CloudSource)}
         vals: dict[str, Any] = {}
         for name, (value, enum_type) in choices.items():
+            if value is None:
+                continue
             try:
                 vals[name] = enum_type(value)
             except ValueError:
                 raise ConfigError(f"--{name} {value!r}: choose one of {', '.join(m.value for m in enum_type)}") from None
-        return _override(surface.MeshConfig(octree_depth=octree_depth, target_faces=target_faces, **vals), density_quantile=density_quantile)  # type: ignore[no-any-return]
+        return _override(surface.MeshConfig(), octree_depth=octree_depth, target_faces=target_faces, density_quantile=density_quantile,  # type: ignore[no-any-return]
+                         **vals)
 
     cfg = _guard(build)
     ws = _open(workspace, create=False)
@@ -753,7 +763,7 @@ def mesh_cmd(
     fig = ws.read_report().get("stages", {}).get("mesh", {})
     console.print(
         f"[bold green]mesh[/] {_e(out)}: {fig.get('triangles', '?')} triangles from {fig.get('points_in_subject_box', '?')} "
-        f"{fig.get('source', '?')} points, {fig.get('seconds', float('nan')):.1f} s",
+        f"{fig.get('source', '?')} points, {_took(fig)}",
         highlight=False,
     )
 
@@ -762,9 +772,9 @@ def mesh_cmd(
 def texture_cmd(
     workspace: Annotated[Path, typer.Argument(help="Workspace with a mesh (from `sfm-face mesh`) and its sparse model.")],
     mesh: Annotated[Path | None, typer.Option(help="Mesh to texture (default: the last `sfm-face mesh` output).")] = None,
-    texture_size: Annotated[int, typer.Option(help="Atlas side in texels (default 2048).")] = 2048,
-    mode: Annotated[str, typer.Option(help="blend (weighted mean of the views, smoother) or best (best view per face, sharper).")] = "blend",
-    balance_exposure: Annotated[bool, typer.Option("--balance-exposure/--no-balance-exposure", help="Per-image gains from overlapping faces.")] = True,
+    texture_size: Annotated[int | None, typer.Option(help="Atlas side in texels (default 2048).")] = None,
+    mode: Annotated[str | None, typer.Option(help="blend (weighted mean of the views, smoother; default) or best (best view per face, sharper).")] = None,
+    balance_exposure: Annotated[bool | None, typer.Option("--balance-exposure/--no-balance-exposure", help="Per-image gains from overlapping faces (default on).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo the stage even if the texture is current.")] = False,
 ) -> None:
     """Mesh + registered images to WS/texture/model.obj/.mtl/.png and model.ply (vertex colours)."""
@@ -773,10 +783,11 @@ def texture_cmd(
 
     def build() -> texture.TextureConfig:
         try:
-            blend = texture.BlendMode(mode)
+            blend = None if mode is None else texture.BlendMode(mode)
         except ValueError:
             raise ConfigError(f"--mode {mode!r}: choose blend or best") from None
-        return texture.TextureConfig(mesh=str(mesh) if mesh else "", texture_size=texture_size, mode=blend, balance_exposure=balance_exposure)
+        return _override(texture.TextureConfig(), mesh=str(mesh) if mesh else None, texture_size=texture_size, mode=blend,  # type: ignore[no-any-return]
+                         balance_exposure=balance_exposure)
 
     cfg = _guard(build)
     ws = _open(workspace, create=False)
@@ -785,7 +796,7 @@ def texture_cmd(
     fig = ws.read_report().get("stages", {}).get("texture", {})
     console.print(
         f"[bold green]texture[/] {_e(out)}: {fig.get('faces_seen', '?')}/{fig.get('faces', '?')} faces seen by "
-        f"{fig.get('views', '?')} views, {fig.get('seconds', float('nan')):.1f} s",
+        f"{fig.get('views', '?')} views, {_took(fig)}",
         highlight=False,
     )
 

@@ -133,7 +133,7 @@ def classify_inputs(inputs: list[Path]) -> tuple[str, list[Path]]:
 
 def best_instant_images(workspace: Workspace) -> list[str]:
     """Image names (``phoneK/frame_NNNN.png``) of the instant whose blurriest phone is sharpest."""
-    data = workspace.read_json(workspace.root / "keyframes.json")
+    data = workspace.read_json(workspace.keyframes_path)
     if not data or not data.get("keyframes"):
         raise InputError(f"{workspace.root / 'keyframes.json'}: no keyframes; run `sfm-face keyframes VIDEO... -o {workspace.root}`")
 
@@ -193,9 +193,16 @@ def choose_mode(workspace: Workspace, config: PipelineConfig, *, progress: Progr
 
 
 def mask_coverages(workspace: Workspace) -> list[float]:
-    """Share of the frame each mask of the last `masks` run covers (from report.json)."""
-    phones = workspace.read_report().get("stages", {}).get("masks", {}).get("phones", {})
-    return [float(c) for p in phones.values() for c in p.get("coverage", [])]
+    """Share of the frame each mask in ``WS/masks`` covers, read from the masks themselves (report.json is the
+    record of a run, not the channel between stages)."""
+    import cv2
+
+    out = []
+    for path in sorted(workspace.masks_dir.rglob("*.png")) if workspace.masks_dir.is_dir() else []:
+        m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if m is not None and m.size:
+            out.append(float(np.count_nonzero(m)) / m.size)
+    return out
 
 
 #: A motion mask covering less than this share of the frame is empty: nothing moved there.
@@ -221,7 +228,7 @@ AUTO_SUSPECT_SHARE = 0.1
 
 def rig_instant_images(workspace: Workspace, max_instants: int) -> list[str] | None:
     """Images of at most ``max_instants`` keyframe instants spread evenly in time; None: all of them."""
-    data = workspace.read_json(workspace.root / "keyframes.json") or {}
+    data = workspace.read_json(workspace.keyframes_path) or {}
     kfs = sorted(data.get("keyframes", []), key=lambda k: float(k.get("instant_s", 0.0)))
     if max_instants <= 0 or len(kfs) <= max_instants:
         return None

@@ -116,6 +116,66 @@ class Workspace:
             return None
         return path
 
+    @property
+    def sync_path(self) -> Path:
+        """``sync.json``: the videos' time offsets (`sync`)."""
+        return self.root / "sync.json"
+
+    @property
+    def keyframes_path(self) -> Path:
+        """``keyframes.json``: the chosen instants and each phone's frames (`keyframes`)."""
+        return self.root / "keyframes.json"
+
+    @property
+    def dense_points_path(self) -> Path:
+        """``dense/points.ply``: the oriented coloured cloud (`dense`)."""
+        return self.root / "dense" / "points.ply"
+
+    @property
+    def mesh_dir(self) -> Path:
+        return self.root / "mesh"
+
+    def mesh_path(self, depth: int) -> Path:
+        """``mesh/poisson_d{depth}.ply`` (`mesh`)."""
+        return self.mesh_dir / f"poisson_d{depth}.ply"
+
+    @property
+    def texture_dir(self) -> Path:
+        """``texture/``: model.obj + .mtl + .png and model.ply (`texture`)."""
+        return self.root / "texture"
+
+    @staticmethod
+    def phone_name(index: int) -> str:
+        """The folder of the ``index``-th video (0-based) in the rig layout: ``phone1``, ``phone2``, ..."""
+        return f"phone{index + 1}"
+
+    def read_sparse_model(self, index: int = 0, *, min_registered: int = 0, needed_by: str = "") -> Any:
+        """``sparse/<index>`` as a ``pycolmap.Reconstruction``: the one reader of the workspace's model.
+
+        Raises:
+            InputError: no workspace, no model, an unreadable model.
+            ReconstructionError: fewer than ``min_registered`` registered images (``needed_by`` names who needs them).
+        """
+        import pycolmap
+
+        from sfm_face.errors import ReconstructionError
+
+        self.require()
+        model_dir = self.sparse_model_dir(index)
+        if not all((model_dir / f).exists() for f in ("cameras.bin", "images.bin", "points3D.bin")) and not (model_dir / "images.txt").exists():
+            raise InputError(f"{model_dir}: no sparse model; run `sfm-face sparse IMAGES -o {self.root}` first")
+        try:
+            rec = pycolmap.Reconstruction(str(model_dir))
+        except Exception as exc:  # noqa: BLE001 - pycolmap raises plain RuntimeErrors
+            raise InputError(f"{model_dir}: unreadable sparse model ({exc}); rerun `sfm-face sparse --overwrite`") from None
+        registered = sum(1 for im in rec.images.values() if im.has_pose)
+        if registered < min_registered:
+            raise ReconstructionError(
+                f"{model_dir}: {registered} registered image(s), {needed_by or 'this stage'} needs at least {min_registered}; "
+                "add overlapping photos and rerun sparse"
+            )
+        return rec
+
     def features_path(self, image_name: str) -> Path:
         return self.features_dir / f"{image_name}.npz"
 

@@ -302,7 +302,7 @@ def select_keyframes(
 
 def keyframes_path(workspace: Workspace) -> Path:
     """``WS/keyframes.json``."""
-    return workspace.root / "keyframes.json"
+    return workspace.keyframes_path
 
 
 def run(

@@ -40,6 +40,7 @@ from sfm_face.capture.motion import background_model, subject_mask
 from sfm_face.errors import InputError
 from sfm_face.geometry.camera import opencv_from_colmap
 from sfm_face.progress import Progress
+from sfm_face.workspace import Workspace
 
 logger = logging.getLogger(__name__)
 
@@ -105,7 +106,7 @@ def read_rig_cameras(path: Path, videos: list[Path], infos: list[VideoInfo]) -> 
     Raises:
         InputError: unreadable file, a phone without a camera, a calibration made at another image size.
     """
-    names = [f"phone{k + 1}" for k in range(len(videos))]
+    names = [Workspace.phone_name(k) for k in range(len(videos))]
     out: list[RigCamera] = []
     if path.is_dir():
         import pycolmap
@@ -358,7 +359,7 @@ def refine_offsets(videos: list[Path], infos: list[VideoInfo], cams: list[RigCam
             masks.append(mk)
             scales.append(sk)
             task.advance()
-    names = [f"phone{k + 1}" for k in range(n)]
+    names = [Workspace.phone_name(k) for k in range(n)]
     hull = _Hull(cams, masks, scales, config, names, videos[0])
     # Lags that leave too little common time are not scored: there any two silhouette sequences can agree.
     durations = [t[-1] - t[0] for t in times]

@@ -76,7 +76,7 @@ class PairResult:
 
 def phone_names(n: int) -> list[str]:
     """``phone1`` .. ``phoneN``: the rig folder names of the videos, in the order given."""
-    return [f"phone{k + 1}" for k in range(n)]
+    return [Workspace.phone_name(k) for k in range(n)]
 
 
 def probe_videos(videos: list[Path], config: SyncConfig) -> list[VideoInfo]:
@@ -496,7 +496,7 @@ def read_sync(workspace: Workspace) -> dict[str, Any]:
 
 def sync_path(workspace: Workspace) -> Path:
     """``WS/sync.json``."""
-    return workspace.root / "sync.json"
+    return workspace.sync_path
 
 
 def video_signature(videos: list[Path]) -> list[list[Any]]:

@@ -40,7 +40,7 @@ from sfm_face.config import MapperConfig
 from sfm_face.dense.config import DenseConfig
 from sfm_face.dense.photo import Cameras, sample
 from sfm_face.dense.pmvs import densify
-from sfm_face.dense.views import View, load_model, load_views
+from sfm_face.dense.views import View, load_views
 from sfm_face.errors import ConfigError
 from sfm_face.progress import Progress
 from sfm_face.workspace import Workspace, atomic_dir
@@ -344,7 +344,7 @@ def run(workspace: Workspace, config: RefineConfig, dense: DenseConfig, mapper: 
     """
     progress = progress or Progress()
     model_dir = workspace.sparse_model_dir(0)
-    rec = load_model(workspace)
+    rec = workspace.read_sparse_model(min_registered=2, needed_by="camera refinement")
     image_ids = sorted((i for i, im in rec.images.items() if im.has_pose), key=lambda i: rec.images[i].name)
     st = workspace.stage(STAGE, config, dense, mapper, FORMAT, after=["mapping", "subject"], updates=[model_dir], overwrite=overwrite)
     if st.current:

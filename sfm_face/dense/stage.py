@@ -13,7 +13,7 @@ import numpy as np
 from sfm_face.dense.config import DenseConfig
 from sfm_face.dense.ply import write_points_ply
 from sfm_face.dense.pmvs import densify
-from sfm_face.dense.views import View, load_model, load_views
+from sfm_face.dense.views import View, load_views
 from sfm_face.progress import Progress
 from sfm_face.workspace import Workspace
 
@@ -25,7 +25,7 @@ FORMAT = 2  # bumped when points.ply changes meaning (2: confidence 0 marks cont
 
 def points_path(workspace: Workspace) -> Path:
     """``dense/points.ply`` of the workspace."""
-    return workspace.root / "dense" / "points.ply"
+    return workspace.dense_points_path
 
 
 def resolve_level(config: DenseConfig, rec: object) -> DenseConfig:
@@ -108,7 +108,7 @@ def run(workspace: Workspace, config: DenseConfig, *, overwrite: bool = False, p
         ReconstructionError: fewer than 2 registered images.
     """
     progress = progress or Progress()
-    rec = load_model(workspace)
+    rec = workspace.read_sparse_model(min_registered=2, needed_by="dense")
     out = points_path(workspace)
     st = workspace.stage(STAGE, config, FORMAT, inputs=stage_inputs(workspace), after=["mapping", "subject", "refine"], outputs=[out],
                          overwrite=overwrite)

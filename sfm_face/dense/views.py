@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from sfm_face.errors import InputError, ReconstructionError
+from sfm_face.errors import InputError
 from sfm_face.workspace import Workspace
 
 logger = logging.getLogger(__name__)
@@ -96,31 +96,6 @@ def pinhole_maps(camera: object) -> tuple[NDArray[np.float64], NDArray[np.float3
     mx = (uv[:, 0] - 0.5).reshape(h, w).astype(np.float32)
     my = (uv[:, 1] - 0.5).reshape(h, w).astype(np.float32)
     return K, mx, my
-
-
-def load_model(workspace: Workspace) -> object:
-    """Read ``sparse/0`` of the workspace as a pycolmap.Reconstruction.
-
-    Raises:
-        InputError: the workspace or the model is missing or unreadable.
-        ReconstructionError: fewer than 2 registered images.
-    """
-    import pycolmap
-
-    workspace.require()
-    model_dir = workspace.sparse_model_dir(0)
-    if not all((model_dir / f).exists() for f in ("cameras.bin", "images.bin", "points3D.bin")):
-        raise InputError(f"{model_dir}: no sparse model; run `sfm-face sparse IMAGES -o {workspace.root}` first")
-    try:
-        rec = pycolmap.Reconstruction(str(model_dir))
-    except Exception as exc:  # noqa: BLE001 - pycolmap raises plain RuntimeErrors
-        raise InputError(f"{model_dir}: unreadable sparse model ({exc}); rerun `sfm-face sparse --overwrite`") from None
-    registered = sum(1 for im in rec.images.values() if im.has_pose)
-    if registered < 2:
-        raise ReconstructionError(
-            f"{model_dir}: {registered} registered image(s), dense needs at least 2; add overlapping photos and rerun sparse"
-        )
-    return rec
 
 
 def load_views(workspace: Workspace, rec: object, *, levels: int, mask_margin_px: int = 0) -> tuple[list[View], dict[int, int]]:

@@ -59,8 +59,8 @@ class EvaluateConfig:
 def _geometry_points(ws: Workspace, which: str, rec: Any) -> tuple[str, np.ndarray]:
     import open3d as o3d
 
-    dense = ws.root / "dense" / "points.ply"
-    meshes = sorted((ws.root / "mesh").glob("*.ply")) if (ws.root / "mesh").is_dir() else []
+    dense = ws.dense_points_path
+    meshes = sorted(ws.mesh_dir.glob("*.ply")) if ws.mesh_dir.is_dir() else []
     if which in ("auto", "dense") and dense.exists():
         pts = np.asarray(o3d.io.read_point_cloud(str(dense)).points, np.float64)
         return "dense", pts
@@ -84,7 +84,7 @@ def _run_video(workspace: Workspace, gt_dir: Path, config: EvaluateConfig, rec: 
     """The figures of a workspace made from a video capture, in the subject's frame (:mod:`sfm_face.evaluate.rig`)."""
     from sfm_face.evaluate import rig
 
-    keyframes = workspace.read_json(workspace.root / "keyframes.json")
+    keyframes = workspace.read_json(workspace.keyframes_path)
     if not keyframes or not keyframes.get("keyframes"):
         raise InputError(
             f"{workspace.root / 'keyframes.json'}: missing; {gt_dir} is a video capture's ground truth, compared image by image "

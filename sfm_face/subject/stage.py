@@ -251,10 +251,8 @@ def run(workspace: Workspace, config: SubjectConfig, *, overwrite: bool = False,
         InputError: no sparse model, a masks folder with missing or wrongly sized masks, a box that
             holds no sparse point, an unreadable image.
     """
-    from sfm_face.dense.views import load_model
-
     progress = progress or Progress()
-    rec = load_model(workspace)
+    rec = workspace.read_sparse_model(min_registered=2, needed_by="the subject stage")
     out = workspace.subject_path
     user_dir = Path(config.masks_dir).expanduser() if config.mode is SubjectMode.MASKS else None
     existing = _existing_masks_source(workspace) if config.mode in (SubjectMode.AUTO, SubjectMode.BOX) else None

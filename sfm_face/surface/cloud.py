@@ -43,22 +43,8 @@ class CameraCentres:
 
 
 def dense_path(workspace: Workspace) -> Path:
-    """``WS/dense/points.ply`` (written by `sfm-face dense`)."""
-    return workspace.root / "dense" / "points.ply"
-
-
-def load_reconstruction(workspace: Workspace) -> object:
-    """``sparse/0`` as a pycolmap.Reconstruction (InputError when missing)."""
-    import pycolmap
-
-    workspace.require()
-    model = workspace.sparse_model_dir(0)
-    if not all((model / f).exists() for f in ("cameras.bin", "images.bin", "points3D.bin")) and not (model / "images.txt").exists():
-        raise InputError(f"{model}: no sparse model; run `sfm-face sparse IMAGES -o {workspace.root}` first")
-    try:
-        return pycolmap.Reconstruction(str(model))
-    except Exception as exc:  # noqa: BLE001 - pycolmap raises plain RuntimeErrors
-        raise InputError(f"{model}: unreadable sparse model ({exc}); rerun `sfm-face sparse --overwrite`") from None
+    """``WS/dense/points.ply`` (written by `sfm-face dense`; :attr:`Workspace.dense_points_path`)."""
+    return workspace.dense_points_path
 
 
 def camera_centres(rec: object) -> CameraCentres:

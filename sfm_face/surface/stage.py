@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from sfm_face.progress import Progress
-from sfm_face.surface.cloud import crop, dense_path, load_cloud, load_reconstruction, subject_box
+from sfm_face.surface.cloud import crop, dense_path, load_cloud, subject_box
 from sfm_face.surface.config import MeshConfig
 from sfm_face.surface.poisson import check_depth, mesh_from_cloud, write_mesh_ply
 from sfm_face.workspace import Workspace
@@ -22,7 +22,7 @@ FORMAT = 1  # bumped when the mesh file changes meaning
 
 def mesh_path(workspace: Workspace, depth: int) -> Path:
     """``WS/mesh/poisson_d{depth}.ply``."""
-    return workspace.root / "mesh" / f"poisson_d{depth}.ply"
+    return workspace.mesh_path(depth)
 
 
 def _inputs(workspace: Workspace) -> list[Path]:
@@ -59,7 +59,7 @@ def run(workspace: Workspace, config: MeshConfig, *, overwrite: bool = False, pr
     t0 = time.perf_counter()
     with progress.task("mesh: screened Poisson", total=3) as task:
         has_sparse = (workspace.sparse_model_dir(0) / "images.bin").exists()
-        rec = load_reconstruction(workspace) if has_sparse else None
+        rec = workspace.read_sparse_model() if has_sparse else None
         cloud, cams = load_cloud(workspace, config, rec)
         box = subject_box(cloud.points, cams, config)
         region = workspace.read_subject().get("region_in_world")
@@ -101,7 +101,7 @@ def latest_mesh(workspace: Workspace) -> Path | None:
     for key in workspace.read_manifest(STAGE).get("outputs", {}):
         if workspace.resolve(key).exists():
             return workspace.resolve(key)
-    meshes = sorted((workspace.root / "mesh").glob("poisson_d*.ply"), key=lambda p: p.stat().st_mtime) if (workspace.root / "mesh").is_dir() else []
+    meshes = sorted(workspace.mesh_dir.glob("poisson_d*.ply"), key=lambda p: p.stat().st_mtime) if workspace.mesh_dir.is_dir() else []
     return meshes[-1] if meshes else None
 
 

@@ -13,7 +13,6 @@ from numpy.typing import NDArray
 
 from sfm_face.errors import ConfigError, InputError, ReconstructionError
 from sfm_face.progress import Progress
-from sfm_face.surface.cloud import load_reconstruction
 from sfm_face.surface.poisson import Mesh, read_mesh_ply, simplify
 from sfm_face.surface.stage import latest_mesh
 from sfm_face.texture.atlas import atlas_capacity, make_atlas, plan_atlas
@@ -154,7 +153,7 @@ def texture_mesh(vertices: NDArray[np.float64], triangles: NDArray[np.int64], vi
 
 def texture_dir(workspace: Workspace) -> Path:
     """``WS/texture``."""
-    return workspace.root / "texture"
+    return workspace.texture_dir
 
 
 def run(workspace: Workspace, config: TextureConfig, *, overwrite: bool = False, progress: Progress | None = None) -> Path:
@@ -195,7 +194,7 @@ def run(workspace: Workspace, config: TextureConfig, *, overwrite: bool = False,
     t0 = time.perf_counter()
     with progress.task("texture: visibility, blending, atlas", total=3) as task:
         mesh = read_mesh_ply(mesh_file)
-        rec = load_reconstruction(workspace)
+        rec = workspace.read_sparse_model()
         views = load_views(workspace.images_dir, rec, workspace.masks_dir if workspace.masks_dir.is_dir() else None)
         task.advance()
         model_tex = texture_mesh(mesh.vertices, mesh.triangles, views, config)

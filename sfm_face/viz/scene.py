@@ -226,20 +226,19 @@ class Artifacts:
 
 def find_artifacts(workspace: Workspace) -> Artifacts:
     """Locate every stage's output in ``workspace`` (layout in docs/workspace.md)."""
-    root = workspace.root
-
     def existing(p: Path) -> Path | None:
         return p if p.exists() else None
 
+    from sfm_face.surface.stage import latest_mesh
+
     sparse = workspace.sparse_model_dir(0)
-    meshes = sorted((root / "mesh").glob("poisson_d*.ply"), key=lambda p: p.stat().st_mtime) if (root / "mesh").is_dir() else []
-    textured = existing(root / "texture" / "model.ply") or existing(root / "texture" / "model.obj")
+    textured = existing(workspace.texture_dir / "model.ply") or existing(workspace.texture_dir / "model.obj")
     return Artifacts(
         sparse=sparse if (sparse / "images.bin").exists() or (sparse / "images.txt").exists() else None,
         matches=existing(workspace.matches_path),
-        dense=existing(root / "dense" / "points.ply"),
-        mesh=meshes[-1] if meshes else None,
+        dense=existing(workspace.dense_points_path),
+        mesh=latest_mesh(workspace),
         textured=textured,
-        sync=existing(root / "sync.json"),
-        keyframes=existing(root / "keyframes.json"),
+        sync=existing(workspace.sync_path),
+        keyframes=existing(workspace.keyframes_path),
     )
