@@ -78,7 +78,10 @@ def _open(path: Path, *, create: bool = True, lock: bool = True) -> Workspace:
     ws = Workspace(path)
     if not create:
         _guard(ws.require)
-    _guard(ws.acquire if lock else ws.create) if (lock or create) else None
+    if lock:
+        _guard(ws.acquire)  # creates the folder too
+    elif create:
+        _guard(ws.create)
     _setup_logging(_state["verbose"], ws)
     return ws
 

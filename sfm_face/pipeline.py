@@ -296,7 +296,6 @@ def check_config(config: PipelineConfig) -> None:
         ConfigError: the first bad option, named as the stage names it.
     """
     from sfm_face.capture.masks import _validate as check_masks
-    from sfm_face.surface.poisson import check_depth
     from sfm_face.texture.atlas import check_min_cell, check_texture_size
 
     if config.until not in _ORDER:
@@ -304,8 +303,6 @@ def check_config(config: PipelineConfig) -> None:
     if config.masks is not None:
         check_masks(config.masks)
     stop = _ORDER.index(config.until)
-    if stop >= _ORDER.index(Stage.MESH):
-        check_depth(config.mesh.octree_depth)
     if stop >= _ORDER.index(Stage.TEXTURE):
         check_texture_size(config.texture.texture_size)
         check_texture_size(config.texture.max_texture_size, option="max_texture_size",

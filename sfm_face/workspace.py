@@ -243,15 +243,16 @@ class Workspace:
         gone: list[Path] = []
         for dirpath, dirnames, filenames in os.walk(self.root):
             for name in list(dirnames) + filenames:
-                if name.startswith(".") and (".tmp" in name or name.endswith(".old")):
-                    p = Path(dirpath) / name
-                    if p.is_dir() and not p.is_symlink():
-                        shutil.rmtree(p, ignore_errors=True)
-                        dirnames.remove(name) if name in dirnames else None
-                    else:
-                        with contextlib.suppress(FileNotFoundError):
-                            p.unlink()
-                    gone.append(p)
+                if not (name.startswith(".") and (".tmp" in name or name.endswith(".old"))):
+                    continue
+                p = Path(dirpath) / name
+                if name in dirnames and not p.is_symlink():
+                    shutil.rmtree(p, ignore_errors=True)
+                    dirnames.remove(name)  # not walked into
+                else:
+                    with contextlib.suppress(FileNotFoundError):
+                        p.unlink()
+                gone.append(p)
         if gone:
             logger.info("removed %d leftover(s) of an interrupted run: %s", len(gone), ", ".join(self.rel(p) for p in gone[:5]))
         return gone

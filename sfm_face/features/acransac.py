@@ -92,6 +92,7 @@ from sfm_face.features.solvers import (
     _count_per_batch,
     _epipolar_rows,
     _essential_5pt,
+    _essential_svd,
     _fundamental_7pt,
     _fundamental_8pt,
     _hartley,
@@ -939,12 +940,7 @@ def relative_pose_from_essential(
     k2 = _check_k(K2, "K2")
     q1 = _homog(a) @ np.linalg.inv(k1).T
     q2 = _homog(b) @ np.linalg.inv(k2).T
-    u, _, vt = np.linalg.svd(e)
-    if np.linalg.det(u) < 0:
-        u = -u
-    if np.linalg.det(vt) < 0:
-        vt = -vt
-    w = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    u, vt, w = _essential_svd(e)
     best: tuple[int, FloatArray, FloatArray, BoolArray] | None = None
     for r in (u @ w @ vt, u @ w.T @ vt):
         for t in (u[:, 2], -u[:, 2]):

@@ -497,6 +497,17 @@ def _polish_sampson(
     return sol.x if np.all(np.isfinite(sol.x)) else None
 
 
+def _essential_svd(e: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """U, V^T of E's SVD, both proper rotations, and W (Hartley & Zisserman 9.13): R = U W V^T or U W^T V^T, t = +-U[:, 2]."""
+    u, _, vt = np.linalg.svd(e)
+    if np.linalg.det(u) < 0:
+        u = -u
+    if np.linalg.det(vt) < 0:
+        vt = -vt
+    w = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    return u, vt, w
+
+
 def _polish_essential(
     e: FloatArray,
     k1_inv: FloatArray,
@@ -506,12 +517,7 @@ def _polish_essential(
     scale: float,
 ) -> FloatArray:
     """Refine E = [t]_x R on the Sampson error; chart R exp(w), t + a b1 + b b2 (5 params)."""
-    u, _, vt = np.linalg.svd(e)
-    if np.linalg.det(u) < 0:
-        u = -u
-    if np.linalg.det(vt) < 0:
-        vt = -vt
-    w = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    u, vt, w = _essential_svd(e)
     r0 = u @ w @ vt
     t0, b1, b2 = u[:, 2], u[:, 0], u[:, 1]
 

@@ -96,7 +96,7 @@ class _Image:
 
 def _existing_masks_source(workspace: Workspace) -> str | None:
     """"motion"/"file" when the `masks` stage wrote the workspace's masks, "user" for `sparse --masks`, else None."""
-    man = workspace.read_json(workspace.manifest_path("masks")) or {}
+    man = workspace.read_manifest("masks")
     mode = str(man.get("config", {}).get("mode", ""))
     if mode in ("motion", "file") and workspace.masks_dir.is_dir():
         return mode

@@ -11,7 +11,7 @@ import numpy as np
 from sfm_face.progress import Progress
 from sfm_face.surface.cloud import crop, dense_path, load_cloud, subject_box
 from sfm_face.surface.config import MeshConfig
-from sfm_face.surface.poisson import check_depth, mesh_from_cloud, write_mesh_ply
+from sfm_face.surface.poisson import mesh_from_cloud, write_mesh_ply
 from sfm_face.workspace import Workspace
 
 logger = logging.getLogger(__name__)
@@ -49,7 +49,6 @@ def run(workspace: Workspace, config: MeshConfig, *, overwrite: bool = False, pr
         ReconstructionError: Poisson or trimming left no surface.
     """
     progress = progress or Progress()
-    check_depth(config.octree_depth)
     workspace.require()
     out = mesh_path(workspace, config.octree_depth)
     st = workspace.stage(STAGE, config, FORMAT, inputs=_inputs(workspace), after=["mapping", "subject", "dense"], outputs=[out],
