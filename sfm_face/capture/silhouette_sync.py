@@ -245,22 +245,48 @@ class _Hull:
             idx.append(i)
         self.idx = [i[ok_all] for i in idx]
         self.shifts = [tuple(s) for s in shifts]
+        # Each view's hull image is drawn only in the box of its voxels' pixels, grown by 2 px: the 3x3 closing
+        # reaches 1 px, so inside the box it is the full image's closing, and outside the box both are empty.
+        self.box, self.box_idx = [], []
+        for k, i in enumerate(self.idx):
+            h, w = self.hw[k]
+            v, u = np.divmod(i, w)
+            y0, y1 = (max(int(v.min()) - 2, 0), min(int(v.max()) + 3, h)) if len(i) else (0, 0)
+            x0, x1 = (max(int(u.min()) - 2, 0), min(int(u.max()) + 3, w)) if len(i) else (0, 0)
+            self.box.append((y0, y1, x0, x1))
+            self.box_idx.append((v - y0) * (x1 - x0) + (u - x0))
+        self._occupied: dict[tuple[int, int], NDArray[np.uint8]] = {}
+
+    def occupied(self, view: int, frame: int) -> NDArray[np.uint8]:
+        """(ceil(voxels / 8),) bits: whether each voxel projects into view's silhouette at that frame.
+
+        Kept, bit-packed, until the shifts change: the lattice searches score the same frames many times.
+        """
+        key = (view, frame)
+        occ = self._occupied.get(key)
+        if occ is None:
+            occ = self._occupied[key] = np.packbits(self.masks[view][frame][self.idx[view]])
+        return occ
 
     def uncovered(self, frames: list[int], views: tuple[int, ...], carvers: tuple[int, ...]) -> NDArray[np.float64]:
         """(V, 2) [silhouette pixels of view k the hull of the other carvers leaves uncovered, silhouette pixels] at one instant."""
-        occ = {j: self.masks[j][frames[j]][self.idx[j]] for j in carvers}  # only the views that carve
+        occ = {j: self.occupied(j, frames[j]) for j in carvers}  # only the views that carve
         out = np.zeros((len(self.masks), 2))
+        n = len(self.idx[0])
         for k in views:
-            hull = np.ones(len(self.idx[k]), bool)
+            packed = np.full(-(-n // 8), 255, np.uint8)
             for j in carvers:
                 if j != k:
-                    hull &= occ[j]
+                    packed &= occ[j]
+            hull = np.unpackbits(packed, count=n).view(bool)
             h, w = self.hw[k]
-            img = np.zeros(h * w, np.uint8)
-            img[self.idx[k][hull]] = 255
-            img = cv2.morphologyEx(img.reshape(h, w), cv2.MORPH_CLOSE, self.kernel).reshape(-1)
-            sil = self.masks[k][frames[k]]
-            out[k] = (np.count_nonzero(sil & (img == 0)), self.counts[k][frames[k]])
+            y0, y1, x0, x1 = self.box[k]
+            img = np.zeros((y1 - y0) * (x1 - x0), np.uint8)
+            img[self.box_idx[k][hull]] = 255
+            img = cv2.morphologyEx(img.reshape(y1 - y0, x1 - x0), cv2.MORPH_CLOSE, self.kernel)
+            sil = self.masks[k][frames[k]].reshape(h, w)[y0:y1, x0:x1]
+            total = self.counts[k][frames[k]]
+            out[k] = (total - np.count_nonzero(sil & (img != 0)), total)
         return out
 
 
