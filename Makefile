@@ -58,11 +58,13 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/sfm-face demo -o work/demo
 
-## The tests: lint, then pytest (what .ci/run runs).
+## The tests: lint, then pytest (what .ci/run runs) on TEST_WORKERS processes (pytest-xdist; a test file
+## stays on one worker; the shared fixtures are built once, tests/conftest.py). TEST_WORKERS=0: one process.
+TEST_WORKERS ?= 2
 test: $(STAMP)
 	$(MAKE) system EXTRA_SYSTEM_PACKAGES="$(TEST_SYSTEM_PACKAGES)"
 	$(VENV)/bin/ruff check sfm_face tests scripts
-	$(PY) -m pytest -q --durations=15
+	$(PY) -m pytest -q --durations=15 -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check sfm_face tests scripts

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -29,6 +32,33 @@ def shared_dataset(name: str) -> Path:
     return path
 
 
+def shared_build(tmp_path_factory: pytest.TempPathFactory, name: str, build: Callable[[Path], object], done: str) -> Path:
+    """``<basetemp>/name``, built once per test session by ``build(folder)`` (finished when ``folder/done`` exists).
+
+    Under pytest-xdist (``make test`` runs ``-n 2``) every worker has its own basetemp: the build is then made
+    once in their common parent, under a lock (flock) that makes the other worker wait for it, and each
+    worker gets its own copy (tests may write into their workspace: the copies keep workers apart).
+    """
+    local = tmp_path_factory.getbasetemp() / name
+    if (local / done).exists():
+        return local
+    try:
+        import fcntl
+    except ImportError:  # Windows: no flock; each xdist worker builds its own
+        fcntl = None  # type: ignore[assignment]
+    if fcntl is None or not os.environ.get("PYTEST_XDIST_WORKER"):
+        build(local)
+        return local
+    shared = tmp_path_factory.getbasetemp().parent / name
+    with open(shared.with_name(f"{name}.lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (shared / done).exists():
+            shutil.rmtree(shared, ignore_errors=True)
+            build(shared)
+    shutil.copytree(shared, local, symlinks=True)
+    return local
+
+
 @pytest.fixture(scope="session")
 def temple_sparse_ring() -> Path:
     return shared_dataset("middlebury_templeSparseRing")
@@ -46,9 +76,8 @@ def temple_sparse_workspace(temple_sparse_ring: Path, tmp_path_factory: pytest.T
     from sfm_face.config import SparseConfig
     from sfm_face.workspace import Workspace
 
-    ws = Workspace(tmp_path_factory.mktemp("temple_ws"))
-    sparse.run(temple_sparse_ring, ws, SparseConfig())
-    return ws.root
+    return shared_build(tmp_path_factory, "temple_ws", lambda root: sparse.run(temple_sparse_ring, Workspace(root), SparseConfig()),
+                        "sparse/0/points3D.bin")
 
 
 def textured_image(seed: int, size: tuple[int, int] = (320, 240)) -> np.ndarray:
@@ -58,3 +87,16 @@ def textured_image(seed: int, size: tuple[int, int] = (320, 240)) -> np.ndarray:
     img = cv2.resize(rng.integers(0, 255, (h // 8, w // 8, 3), dtype=np.uint8), (w, h), interpolation=cv2.INTER_CUBIC)
     noise = rng.integers(0, 40, (h, w, 3), dtype=np.uint8)
     return cv2.add(img, noise)
+
+
+#: The longest test files (an idle 2-core machine: about 3, 2.5, 1.5 and 1 min), scheduled first so that
+#: pytest-xdist's two workers (``--dist loadfile``: a file stays on one worker) finish at about the same time.
+HEAVY_FIRST = ("test_rig.py", "test_capture.py", "test_faults.py", "test_pose2sim_registration.py", "test_pipeline.py")
+
+
+def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
+    def rank(item: pytest.Item) -> int:
+        name = item.path.name
+        return HEAVY_FIRST.index(name) if name in HEAVY_FIRST else len(HEAVY_FIRST)
+
+    items.sort(key=rank)  # stable: the order inside a file, and of the other files, is kept

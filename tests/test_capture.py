@@ -53,6 +53,21 @@ def flash_videos(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return _head_videos(tmp_path_factory.mktemp("capture_flash"), audio=False, flash=True, seed=4)
 
 
+#: Known trims (frames) of the four pose2sim videos: both pose2sim sync tests read the same copies.
+POSE2SIM_TRIMS = [0, 7, 3, 12]
+
+
+@pytest.fixture(scope="module")
+def pose2sim_trimmed(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """Copies of the pose2sim videos with the first POSE2SIM_TRIMS frames cut (cam01..cam04)."""
+    out = tmp_path_factory.mktemp("pose2sim_trims")
+    copies = []
+    for v, s in zip(sorted((shared_dataset("pose2sim_demo_singleperson") / "videos").glob("cam0*.mp4")), POSE2SIM_TRIMS, strict=True):
+        copies.append(out / v.name)
+        trim_copy(v, copies[-1], s)
+    return copies
+
+
 def _gt_offsets(render: Path) -> dict[str, float]:
     gt = json.loads((render / "gt" / "sync.json").read_text())
     o0 = gt["phones"]["phone1"]["offset_s"]
@@ -203,19 +218,14 @@ def test_pose2sim_decode_mixed_codecs() -> None:
         assert frames[0].image.shape[0] > frames[0].image.shape[1]  # portrait
 
 
-def test_pose2sim_trims_motion_sync(tmp_path: Path) -> None:
+def test_pose2sim_trims_motion_sync(pose2sim_trimmed: list[Path]) -> None:
     """Known trims of the real 60 fps videos, by motion alone (they hold no light switch).
 
     Measured: 0, 5.1, -2.6, 9.5 frames for trims 0, 7, 3, 12 (cam03 films the other side): not
     frame-exact, so the result must say it is unsure and point to --offsets.
     """
-    videos = sorted((shared_dataset("pose2sim_demo_singleperson") / "videos").glob("cam0*.mp4"))
-    trims = [0, 7, 3, 12]
-    copies = []
-    for v, s in zip(videos, trims, strict=True):
-        copies.append(tmp_path / v.name)
-        trim_copy(v, copies[-1], s)
-    data = sync.measure_offsets(copies, SyncConfig(method=SyncMethod.VISUAL))
+    trims = POSE2SIM_TRIMS
+    data = sync.measure_offsets(pose2sim_trimmed, SyncConfig(method=SyncMethod.VISUAL))
     got = np.asarray([p["offset_s"] * 60 for p in data["phones"].values()])
     err = got - np.asarray([t - trims[0] for t in trims])
     assert np.abs(err).max() < 7.0, got
@@ -223,7 +233,7 @@ def test_pose2sim_trims_motion_sync(tmp_path: Path) -> None:
     assert data["low_confidence"] and all("--offsets" in w for w in data["warnings"])
 
 
-def test_pose2sim_trims_silhouette_sync_exact(tmp_path: Path) -> None:
+def test_pose2sim_trims_silhouette_sync_exact(pose2sim_trimmed: list[Path], tmp_path: Path) -> None:
     """Known trims of the real 60 fps videos, recovered exactly by silhouette coherence with the rig's calibration.
 
     The Qualisys cameras (scripts/bench_sync_pose2sim.py writes them as a cameras JSON for the videos'
@@ -232,12 +242,8 @@ def test_pose2sim_trims_silhouette_sync_exact(tmp_path: Path) -> None:
     """
     data_dir = shared_dataset("pose2sim_demo_singleperson")
     cams = qualisys_cameras_json(data_dir, tmp_path / "cameras.json")
-    trims = [0, 7, 3, 12]
-    copies = []
-    for v, s in zip(sorted((data_dir / "videos").glob("cam0*.mp4")), trims, strict=True):
-        copies.append(tmp_path / v.name)
-        trim_copy(v, copies[-1], s)
-    data = sync.measure_offsets(copies, SyncConfig(method=SyncMethod.VISUAL, cameras=str(cams)))
+    trims = POSE2SIM_TRIMS
+    data = sync.measure_offsets(pose2sim_trimmed, SyncConfig(method=SyncMethod.VISUAL, cameras=str(cams)))
     got = np.asarray([p["offset_s"] * 60 for p in data["phones"].values()])
     true = np.asarray([t - trims[0] for t in trims], dtype=np.float64)
     assert (np.round(got) == true).all(), got

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -87,7 +88,10 @@ def test_rig_relative_poses_match_the_static_phones(rig_run: tuple[Workspace, di
 
 def test_rig_mode_beats_the_single_instant(rig_run: tuple[Workspace, dict], spot_turning: Path, tmp_path: Path) -> None:
     """Completeness over the surface seen by 2+ phones at any instant, rig vs the best instant."""
-    _, rig = rig_run
+    rig_ws, rig = rig_run
+    # The rig run's sync, keyframes and motion masks are this run's too (same options): start from a copy of its
+    # workspace, as a user rerunning with --mode static would; the stages after them are redone for one instant.
+    shutil.copytree(rig_ws.root, tmp_path / "static", symlinks=True)
     ws = Workspace(tmp_path / "static")
     cfg = pipeline.PipelineConfig(
         keyframes=KEYFRAMES,
@@ -95,7 +99,8 @@ def test_rig_mode_beats_the_single_instant(rig_run: tuple[Workspace, dict], spot
         video_mode=pipeline.VideoMode.STATIC,
         masks=MaskConfig(mode=MaskMode.MOTION, margin_px=pipeline.RIG_MASK_MARGIN_PX),
     )
-    pipeline.run(_videos(spot_turning), ws, cfg)
+    results = pipeline.run(_videos(spot_turning), ws, cfg)
+    assert {"sync", "keyframes"} <= {name for name, r in results.items() if not r.ran}, {n: r.ran for n, r in results.items()}
     best = Path(pipeline.best_instant_images(ws)[0]).name
     single = _scores(ws, spot_turning, instants=[best], icp=True)
     c_rig, c_one = rig["surface"]["completeness"], single["surface"]["completeness"]

@@ -12,14 +12,16 @@ from sfm_face import viz
 from sfm_face.errors import InputError
 from sfm_face.viz.interactive import MAX_FIGURE_POINTS
 from sfm_face.workspace import Workspace
+from tests.conftest import shared_build
 
 
 def make_demo_workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The demo workspace (sparse + evaluation) plus small stand-ins for the dense, mesh and texture
     outputs and a sync.json, made once per test session and shared by the viz, report and notebook tests."""
-    root = tmp_path_factory.getbasetemp() / "viz_demo_ws"
-    if (root / "texture" / "model.ply").exists():
-        return root
+    return shared_build(tmp_path_factory, "viz_demo_ws", _build_demo_workspace, "sync.json")  # sync.json: written last
+
+
+def _build_demo_workspace(root: Path) -> None:
     import dataclasses
 
     import open3d as o3d
@@ -59,7 +61,6 @@ def make_demo_workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
     ws.write_json(root / "sync.json", {"method": "audio", "warnings": ["phone3: low confidence 0.4; give --offsets"],
                                        "phones": {f"phone{k}": {"video": f"/x/phone{k}.mp4", "offset_s": 0.1 * k, "method": "audio",
                                                                 "confidence": 3.0, "fps": 30.0} for k in range(1, 5)}})
-    return root
 
 
 @pytest.fixture(scope="session")
