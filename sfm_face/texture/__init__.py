@@ -1,6 +1,7 @@
-"""Texturing: visibility by ray casting, cosine/resolution view weights (seed 001), exposure balance, per-face atlas.
+"""Texturing: visibility by ray casting, cosine/resolution view quality (seed 001), one view per face by a labelling
+that trades quality against seams, charts packed into the atlas, colour levelling across seams.
 
-Entry point :func:`run` (``sfm-face texture WS``) writes ``WS/texture/model.{obj,mtl,png,ply}``; see docs/surface.md.
+Entry point :func:`run` (``sfm-face texture WS``) writes ``WS/texture/model.{obj,mtl,png,glb,ply}``; see docs/surface.md.
 """
 
 from sfm_face.texture.config import BlendMode, TextureConfig

@@ -1,4 +1,10 @@
-"""A per-face UV atlas: every triangle gets its own square cell of ``s x s`` texels.
+"""Atlas layout helpers: per-face cells, the atlas size limits, and the rasterisation of UV triangles.
+
+The chart atlas (texture/charts.py) uses the per-face cells only for the faces no view sees (:func:`cell_block`), and
+:func:`rasterise_uvs` to find the face and barycentrics of every texel; :func:`plan_atlas` decides whether a mesh must
+be simplified (every face could be unseen and need a cell). The per-face layout:
+
+Every triangle gets its own square cell of ``s x s`` texels.
 
 Cells are laid out row-major on a square grid of ``n = ceil(sqrt(F))`` cells per side, with
 ``s = floor(size / n)``. Triangle corners 0, 1, 2 map to the texel centres (0, 0), (s - 1, 0) and
@@ -18,6 +24,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 from numpy.typing import NDArray
 
@@ -141,6 +148,25 @@ def make_atlas(num_faces: int, size: int, *, min_cell: int = 3) -> Atlas:
             f"{num_faces} faces leave {s} texel(s) per face in a {size}px atlas (need {min_cell}); "
             f"simplify with `sfm-face mesh --target-faces {max_faces}` or raise --texture-size"
         )
+    return _cells(num_faces, size, n, s)
+
+
+def cell_block(num_faces: int, cell: int) -> Atlas:
+    """The per-face layout of :func:`make_atlas` for ``num_faces`` cells of exactly ``cell`` texels, in a square block
+    of ``ceil(sqrt(num_faces)) * cell`` texels (the faces no view sees, packed into the chart atlas as one piece).
+
+    Raises:
+        ConfigError: no faces or a cell below 2 texels.
+    """
+    if num_faces < 1:
+        raise ConfigError("the mesh has no faces to texture; rerun `sfm-face mesh`")
+    check_min_cell(cell)
+    n = math.ceil(math.sqrt(num_faces))
+    return _cells(num_faces, n * cell, n, cell)
+
+
+def _cells(num_faces: int, size: int, n: int, s: int) -> Atlas:
+    """``num_faces`` cells of ``s`` texels, ``n`` per row, in a ``size`` texture (see module docstring)."""
     jj, ii = np.meshgrid(np.arange(s), np.arange(s), indexing="ij")  # jj rows, ii columns
     xy = np.stack([ii.ravel(), jj.ravel()], 1).astype(np.int64)
     b1 = xy[:, 0] / (s - 1)
@@ -156,3 +182,55 @@ def make_atlas(num_faces: int, size: int, *, min_cell: int = 3) -> Atlas:
     corners_y = np.stack([y0, y0, y0 + (s - 1)], 1)
     uv = np.stack([corners_x / size, 1.0 - corners_y / size], 2)
     return Atlas(size=size, cell=s, per_row=n, num_faces=num_faces, corner_uvs=uv, template_xy=xy, template_bary=bary)
+
+
+def rasterise_uvs(corner_uvs: NDArray[np.float64], size: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """Which face's UV triangle holds each texel centre of a ``size`` x ``size`` atlas, and where in it.
+
+    A compiled scan of every face's bounding box of texels (numba, one thread): a texel centre belongs to the face
+    when its barycentrics are all >= 0 (to -1e-9); on an edge two faces share, the later face keeps it, so the result
+    depends only on the input. Degenerate (zero-area) UV triangles hold no texel.
+
+    Args:
+        corner_uvs: (F, 3, 2) OBJ UVs (v up) of the face corners.
+        size: atlas side in texels.
+    Returns:
+        ``texel`` (N,) flat indices (row * size + column) of the covered texels in increasing order, ``face`` (N,) the
+        face holding each, and ``bary`` (N, 3) the texel centre's barycentrics in that face (corners 0, 1, 2).
+    """
+    F = len(corner_uvs)
+    if F == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3))
+    xy = np.empty((F, 3, 2), np.float64)
+    xy[..., 0] = corner_uvs[..., 0] * size
+    xy[..., 1] = (1.0 - corner_uvs[..., 1]) * size
+    owner = np.full(size * size, -1, np.int64)
+    lam = np.zeros((size * size, 2), np.float32)
+    _raster(xy, size, owner, lam)
+    texel = np.flatnonzero(owner >= 0)
+    l12 = lam[texel].astype(np.float64)
+    bary = np.clip(np.stack([1.0 - l12[:, 0] - l12[:, 1], l12[:, 0], l12[:, 1]], 1), 0.0, 1.0)
+    return texel, owner[texel], bary / bary.sum(1, keepdims=True)
+
+
+@nb.njit(cache=True)
+def _raster(xy: NDArray[np.float64], size: int, owner: NDArray[np.int64], lam: NDArray[np.float32]) -> None:
+    for f in range(xy.shape[0]):
+        ax, ay, bx, by, cx, cy = xy[f, 0, 0], xy[f, 0, 1], xy[f, 1, 0], xy[f, 1, 1], xy[f, 2, 0], xy[f, 2, 1]
+        d = (bx - ax) * (cy - ay) - (cx - ax) * (by - ay)
+        if d == 0.0:
+            continue
+        c0 = max(int(np.floor(min(ax, bx, cx) - 0.5)), 0)
+        c1 = min(int(np.ceil(max(ax, bx, cx) - 0.5)), size - 1)
+        r0 = max(int(np.floor(min(ay, by, cy) - 0.5)), 0)
+        r1 = min(int(np.ceil(max(ay, by, cy) - 0.5)), size - 1)
+        for r in range(r0, r1 + 1):
+            py = r + 0.5
+            for c in range(c0, c1 + 1):
+                px = c + 0.5
+                l1 = ((px - ax) * (cy - ay) - (cx - ax) * (py - ay)) / d
+                l2 = ((bx - ax) * (py - ay) - (px - ax) * (by - ay)) / d
+                if l1 >= -1e-9 and l2 >= -1e-9 and 1.0 - l1 - l2 >= -1e-9:
+                    owner[r * size + c] = f
+                    lam[r * size + c, 0] = l1
+                    lam[r * size + c, 1] = l2

@@ -16,7 +16,8 @@ from sfm_face.texture.views import TexView
 
 
 def render_textured(vertices: NDArray[np.float64], triangles: NDArray[np.int64], corner_uvs: NDArray[np.float64],
-                    texture: NDArray[np.float32], view: TexView, *, scene: object | None = None) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+                    texture: NDArray[np.float32], view: TexView, *, scene: object | None = None,
+                    stride: int = 1) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
     """Render the mesh from ``view``.
 
     Args:
@@ -26,13 +27,19 @@ def render_textured(vertices: NDArray[np.float64], triangles: NDArray[np.int64],
         texture: (H, W, 3) float32 in [0, 1].
         view: the camera.
         scene: RaycastingScene of the mesh (built when None).
+        stride: render every ``stride``-th pixel of every ``stride``-th row only (the pixels ``[::stride, ::stride]``
+            of the full render, for a quicker PSNR).
     Returns:
-        (H, W, 3) float32 image in [0, 1] (0 where nothing is hit) and the (H, W) hit mask.
+        (H', W', 3) float32 image in [0, 1] (0 where nothing is hit) and the (H', W') hit mask; H' = ceil(H / stride).
     """
     import open3d as o3d
 
     scene = scene or raycasting_scene(vertices, triangles)
     d_cam = view.pixel_rays_in_cam()
+    h, w = view.height, view.width
+    if stride > 1:
+        d_cam = d_cam.reshape(h, w, 3)[::stride, ::stride].reshape(-1, 3)
+        h, w = -(-h // stride), -(-w // stride)
     d = d_cam @ view.R  # world_from_cam rotation is R^T
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     rays = np.empty((len(d), 6), np.float32)
@@ -46,7 +53,7 @@ def render_textured(vertices: NDArray[np.float64], triangles: NDArray[np.int64],
     uv = (1.0 - b[:, 0:1] - b[:, 1:2]) * c[:, 0] + b[:, 0:1] * c[:, 1] + b[:, 1:2] * c[:, 2]
     img = np.zeros((len(d), 3), np.float32)
     img[ok] = sample_texture(texture, uv)
-    return img.reshape(view.height, view.width, 3), ok.reshape(view.height, view.width)
+    return img.reshape(h, w, 3), ok.reshape(h, w)
 
 
 def psnr(a: NDArray[np.floating], b: NDArray[np.floating], mask: NDArray[np.bool_]) -> float:

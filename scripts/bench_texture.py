@@ -1,0 +1,230 @@
+#!/usr/bin/env python
+"""Benchmark the texture stage on captures with ground truth: the figures of issue 16, part 1.
+
+    python scripts/bench_texture.py demo spot [--work /tmp/bench_texture] [--runs 3] [--set KEY=VALUE ...]
+    python scripts/bench_texture.py WS [WS ...]          # workspaces that hold capture/gt, a mesh and sparse/0
+    python scripts/bench_texture.py WS --pair docs/img/texture_pair.png   # photo 2 | textured model | atlas
+
+``demo`` is the demo capture (`sfm-face demo`: the sample head, 4 phones 960x540, every stage to the mesh);
+``spot`` is ../shared/data/spot_cow in the same rig (sparse, GT silhouettes as masks, dense, mesh: what
+``scripts/bench_dense.py WS --render cow.obj --gt-masks`` and ``sfm-face mesh WS`` make). Either is built once
+under ``--work`` and reused. On each, :func:`sfm_face.texture.texture_mesh` textures the workspace's mesh from its
+registered images (the library form of ``sfm-face texture``) and the script prints:
+
+* PSNR (dB) of the textured mesh re-rendered from every input camera against that photo, inside the subject's
+  GT silhouette where the mesh is hit (per view; mean and min); and the same over the pixels whose ray meets a face
+  from its front (what a single-sided glTF viewer draws; the rest look into the mesh through a hole in it);
+* the share of faces no view sees and of faces left grey (neither seen nor reached by the colour diffusion);
+* atlas fill (share of texels the surface reads, ``texture.quality.atlas_fill``), number of charts;
+* seam visibility: mean RGB jump (8-bit levels) across the chart borders in the atlas, before and after the
+  colour levelling (``texture.quality.seam_jump``);
+* the seconds of ``texture_mesh`` (per run; ``--runs`` repeats it: results are identical, times vary with load).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import time
+from dataclasses import fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import sfm_face  # noqa: F401 - before pycolmap (zlib / PNG writer clash)
+from sfm_face.evaluate.masks import gt_silhouettes
+from sfm_face.geometry import frame
+from sfm_face.surface import read_mesh_ply
+from sfm_face.surface.stage import latest_mesh
+from sfm_face.texture import TextureConfig, load_views, psnr, render_textured, texture_mesh
+from sfm_face.texture.bake import face_normals, raycasting_scene
+from sfm_face.texture.quality import atlas_fill, seam_jump
+from sfm_face.workspace import Workspace
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def build(name: str, work: Path) -> Path:
+    """The workspace of a named capture under ``work`` (made once: capture, sparse, [masks,] dense, mesh)."""
+    from sfm_face import dense, sparse
+    from sfm_face import surface as surface_stage
+    from sfm_face.config import SparseConfig
+    from sfm_face.evaluate.masks import write_gt_masks
+
+    root = work / name
+    ws = Workspace(root)
+    if (root / "mesh").is_dir() and latest_mesh(ws) is not None and (root / "capture" / "gt").is_dir():
+        return root
+    if name == "demo":
+        import dataclasses
+
+        from sfm_face import demo
+        from sfm_face.pipeline import Stage
+
+        cfg = demo.DemoConfig()
+        demo.run(ws, dataclasses.replace(cfg, pipeline=dataclasses.replace(cfg.pipeline, until=Stage.MESH)))
+    elif name == "spot":
+        from sfm_face.synthetic.camera import PhoneRigConfig
+        from sfm_face.synthetic.stills import StillsConfig, render_stills
+
+        cap = render_stills(REPO.parent / "shared" / "data" / "spot_cow" / "cow.obj", root / "capture",
+                            StillsConfig(rig=PhoneRigConfig(width=960, height=540, num_phones=4)))
+        sparse.run(cap / "images", ws, SparseConfig())
+        write_gt_masks(ws, cap)
+        dense.run(ws, dense.DenseConfig())
+        surface_stage.run(ws, surface_stage.MeshConfig())
+    else:
+        raise SystemExit(f"{name}: not a workspace and not one of demo, spot")
+    return root
+
+
+def front_facing(scene: object, normals: np.ndarray, view: Any) -> np.ndarray:
+    """(H, W) pixels whose ray first hits a face from its front (a single-sided glTF viewer draws only those; the
+    others look into the mesh through a hole in it)."""
+    import open3d as o3d
+
+    d = view.pixel_rays_in_cam() @ view.R
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    rays = np.hstack([np.broadcast_to(view.centre, d.shape), d]).astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))  # type: ignore[attr-defined]
+    prim = hit["primitive_ids"].numpy().astype(np.int64)
+    ok = np.isfinite(hit["t_hit"].numpy())
+    out = np.zeros(len(d), bool)
+    out[ok] = np.einsum("ij,ij->i", normals[prim[ok]], d[ok]) < 0
+    return out.reshape(view.height, view.width)
+
+
+def figures(root: Path, cfg: TextureConfig) -> dict[str, Any]:
+    """Texture the workspace's mesh once and measure it (see module docstring)."""
+    import pycolmap
+
+    ws = Workspace(root)
+    mesh = read_mesh_ply(latest_mesh(ws))  # type: ignore[arg-type]
+    model_from_colmap = frame.load(ws)  # WS/mesh is in the model frame: back to the cameras' (what the stage does)
+    if model_from_colmap is not None:
+        mesh = dataclasses.replace(mesh, vertices=model_from_colmap.inverse().apply(mesh.vertices))
+    rec = pycolmap.Reconstruction(str(ws.sparse_model_dir(0)))
+    views = load_views(ws.images_dir, rec, ws.masks_dir if ws.masks_dir.is_dir() else None)
+    t0 = time.perf_counter()
+    model = texture_mesh(mesh.vertices, mesh.triangles, views, cfg)
+    seconds = time.perf_counter() - t0
+    sil = gt_silhouettes(root / "capture" / "gt")
+    scene = raycasting_scene(model.vertices, model.triangles)
+    per_view, front_view, back_share = {}, {}, {}
+    normals, _ = face_normals(model.vertices, model.triangles)
+    for v in views:
+        img, hit = render_textured(model.vertices, model.triangles, model.corner_uvs, model.texture, v, scene=scene)
+        per_view[v.name] = psnr(img, v.rgb, hit & sil[v.name])
+        front = front_facing(scene, normals, v) & hit & sil[v.name]
+        front_view[v.name] = psnr(img, v.rgb, front)
+        back_share[v.name] = 1.0 - front.sum() / max((hit & sil[v.name]).sum(), 1)
+    fig = model.figures
+    out = {
+        "workspace": str(root),
+        "faces": len(model.triangles),
+        "psnr_db": per_view,
+        "psnr_mean_db": float(np.mean(list(per_view.values()))),
+        "psnr_min_db": float(np.min(list(per_view.values()))),
+        "psnr_front_db": front_view,
+        "psnr_front_mean_db": float(np.mean(list(front_view.values()))),
+        "backfacing_share": back_share,
+        "unseen_share": fig["faces_unseen_share"],
+        "grey_share": (fig["faces"] - fig["faces_seen"] - fig["faces_filled"]) / fig["faces"],
+        "atlas_fill": fig["atlas_fill"] if "atlas_fill" in fig else atlas_fill(model.corner_uvs, model.texture.shape[0]),
+        "texture_size": model.texture.shape[0],
+        "charts": fig.get("charts", len(model.triangles)),
+        "seam_jump_before": fig.get("seam_jump_before", float("nan")),
+        "seam_jump_after": fig["seam_jump_after"] if "seam_jump_after" in fig else seam_jump(model.texture, model.triangles, model.corner_uvs),
+        "seconds": seconds,
+    }
+    return out
+
+
+def read_obj(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(V, 3) vertices, (F, 3) triangles and (F, 3, 2) corner UVs of an OBJ of triangles (``f v/vt[/vn]``)."""
+    rows: dict[str, list[list[str]]] = {"v": [], "vt": [], "f": []}
+    for line in path.read_text(encoding="ascii").splitlines():
+        key, _, rest = line.partition(" ")
+        if key in rows:
+            rows[key].append(rest.replace("/", " ").split())
+    f = np.array(rows["f"], np.int64) - 1
+    f = f.reshape(len(f), 3, -1)
+    vt = np.array(rows["vt"], np.float64)
+    return np.array(rows["v"], np.float64), f[:, :, 0], vt[f[:, :, 1]]
+
+
+def pair_png(root: Path, out: Path, view: int = 1, height: int = 320) -> None:
+    """The photo of registered image ``view`` (sorted by name), the stage's textured model (``WS/texture/model.obj`` +
+    ``model.png``) rendered from its camera, and the atlas itself, side by side."""
+    import cv2
+    import pycolmap
+
+    ws = Workspace(root)
+    vertices, triangles, uvs = read_obj(ws.texture_dir / "model.obj")
+    model_from_colmap = frame.load(ws)
+    if model_from_colmap is not None:
+        vertices = model_from_colmap.inverse().apply(vertices)
+    atlas = cv2.imread(str(ws.texture_dir / "model.png"))[:, :, ::-1].astype(np.float32) / 255.0
+    v = load_views(ws.images_dir, pycolmap.Reconstruction(str(ws.sparse_model_dir(0))))[view]
+    img, hit = render_textured(vertices, triangles, uvs, atlas, v)
+    ys, xs = np.nonzero(hit)
+    m = 20
+    y0, y1, x0, x1 = max(ys.min() - m, 0), min(ys.max() + m, v.height), max(xs.min() - m, 0), min(xs.max() + m, v.width)
+    tiles = [v.rgb[y0:y1, x0:x1], img[y0:y1, x0:x1], atlas]
+    tiles = [cv2.resize(t, (round(t.shape[1] * height / t.shape[0]), height), interpolation=cv2.INTER_AREA) for t in tiles]
+    page = (np.clip(np.hstack(tiles), 0, 1) * 255 + 0.5).astype(np.uint8)[:, :, ::-1]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), page, [cv2.IMWRITE_PNG_COMPRESSION, 9])  # full colour: a 256-colour palette turned the pink nose brown
+    print(f"wrote {out}: {v.name}, the textured model rendered from it, the {atlas.shape[0]} px atlas")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("captures", nargs="+", help="demo, spot, or workspace folders")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/bench_texture"), help="where demo and spot are built")
+    ap.add_argument("--runs", type=int, default=1, help="texture each capture this many times (times vary, figures not)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="TextureConfig field (JSON value; repeatable)")
+    ap.add_argument("--json", type=Path, help="write the figures here")
+    ap.add_argument("--pair", type=Path, help="only write this PNG from the first workspace's WS/texture outputs: photo 2, the "
+                    "textured model rendered from its camera, the atlas (docs/img/texture_pair.png)")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
+    known = {f.name for f in fields(TextureConfig)}
+    over: dict[str, Any] = {}
+    for kv in args.set:
+        key, val = kv.split("=", 1)
+        if key not in known:
+            raise SystemExit(f"--set {key}: not a TextureConfig field ({', '.join(sorted(known))})")
+        try:
+            over[key] = json.loads(val)
+        except json.JSONDecodeError:
+            over[key] = val
+    cfg = replace(TextureConfig(), **over)
+    if args.pair:
+        pair_png(Path(args.captures[0]), args.pair)
+        return
+    rows = []
+    for name in args.captures:
+        root = Path(name) if Path(name).is_dir() else build(name, args.work)
+        for run in range(args.runs):
+            f = figures(root, cfg)
+            f["capture"], f["run"] = name, run + 1
+            rows.append(f)
+            views = " / ".join(f"{v:.2f}" for v in f["psnr_db"].values())
+            front = " / ".join(f"{v:.2f}" for v in f["psnr_front_db"].values())
+            back = " / ".join(f"{100 * v:.0f}%" for v in f["backfacing_share"].values())
+            print(f"{name} run {run + 1}: PSNR {f['psnr_mean_db']:.2f} dB mean, {f['psnr_min_db']:.2f} min ({views}); "
+                  f"front-facing hits only {f['psnr_front_mean_db']:.2f} dB ({front}; hits seeing a face from behind: {back}); "
+                  f"unseen {100 * f['unseen_share']:.1f}%, grey {100 * f['grey_share']:.2f}%; atlas {f['texture_size']} px, "
+                  f"fill {100 * f['atlas_fill']:.1f}%, {f['charts']} charts; seam jump {f['seam_jump_before']:.2f} -> "
+                  f"{f['seam_jump_after']:.2f} (8-bit RGB); {f['faces']} faces in {f['seconds']:.2f} s", flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
