@@ -23,6 +23,7 @@ import open3d.core as o3c
 from numpy.typing import NDArray
 
 from sfm_face.geometry.camera import Camera
+from sfm_face.synthetic.board import Board
 from sfm_face.synthetic.mesh import (
     TexturedMesh,
     albedo_at,
@@ -180,6 +181,8 @@ class RenderScene:
         config: RenderConfig,
         *,
         backdrop: Backdrop | None,
+        board: Board | None = None,
+        board_supersample: int = 4,
     ) -> None:
         """Prepare a scene.
 
@@ -187,10 +190,16 @@ class RenderScene:
             mesh: The subject in its own frame.
             config: Render options.
             backdrop: The static backdrop in the world frame, or None for a plain background.
+            board: A static printed board in the world frame (`sfm_face.synthetic.board`), or None.
+            board_supersample: Rays per pixel side on the board.
         """
         self.mesh = mesh
         self.config = config
         self.backdrop = backdrop
+        self.board = board
+        self.board_supersample = board_supersample
+        # Embree numbers the geometries in the order they are added: subject, backdrop, board
+        self.board_geometry = SUBJECT_GEOMETRY + 1 + (backdrop is not None)
         self.normals_in_subject = vertex_normals(mesh.vertices, mesh.triangles)
         self._tri_subject = o3c.Tensor(mesh.triangles.astype(np.uint32))
         self._world_from_subject: NDArray[np.float64] | None = None
@@ -215,6 +224,10 @@ class RenderScene:
                 o3c.Tensor(self.backdrop.vertices.astype(np.float32)),
                 o3c.Tensor(self.backdrop.triangles.astype(np.uint32)),
             )
+        if self.board is not None:
+            bv, bt = self.board.triangles_in_world()
+            gid = scene.add_triangles(o3c.Tensor(bv.astype(np.float32)), o3c.Tensor(bt.astype(np.uint32)))
+            assert gid == self.board_geometry
         self._scene = scene
         self._world_from_subject = np.array(world_from_subject, np.float64)
 
@@ -275,6 +288,13 @@ class RenderScene:
             back = np.flatnonzero(gid == SUBJECT_GEOMETRY + 1)
             if back.size:
                 out[back] = self._shade_backdrop(prim[back].astype(np.int64), bary[back])
+
+        if self.board is not None:
+            on_board = np.flatnonzero(gid == self.board_geometry)
+            if on_board.size:
+                alb = self.board.shade_pixels(camera, on_board, self.board_supersample)
+                normal = np.broadcast_to(self.board.normal_in_world, (on_board.size, 3))
+                out[on_board] = lambert(alb, normal, self.config)
 
         img = out.reshape(camera.height, camera.width, 3)
         img *= 255.0 * gain

@@ -11,6 +11,7 @@ On-disk layout written by `render_stills(mesh_path, out_dir, config)`:
       gt/mesh_subject.ply                the subject in its own (file) frame
       gt/visibility.npz                  surface samples and which camera sees them
       gt/scene.json                      world_from_subject, shading and config values
+      gt/board.json                      with a board (`StillsConfig.board`): its corners in the world
 
 `visibility.npz` (no pickle) holds `points_in_world` (P, 3) float64, `normals_in_world`
 (P, 3), `albedo` (P, 3) float32 in [0, 1] (texture colour at the point), `shaded` (P, 3)
@@ -35,6 +36,7 @@ from numpy.typing import NDArray
 
 from sfm_face.errors import ConfigError, InputError
 from sfm_face.geometry.camera import Camera
+from sfm_face.synthetic.board import Board, BoardConfig, place_board, write_board_json
 from sfm_face.synthetic.camera import (
     PhoneRigConfig,
     make_phone_arc,
@@ -66,6 +68,7 @@ class StillsConfig:
     subject_yaw_deg: float | None = None  # turn about +y so the face looks at +z; None: 180
     # for a file named cow.obj (Spot), else 0
     texture: str | None = None  # image replacing the mesh's own texture (mesh needs UVs); None: the mesh's
+    board: BoardConfig | None = None  # a printed ChArUco board beside the subject (gt/board.json); None: none
     num_surface_samples: int = 100_000  # P, ground-truth surface points in visibility.npz
     seed: int = 0  # seed of sensor noise and surface sampling
 
@@ -78,6 +81,7 @@ class SubjectSetup:
     world_from_subject_rest: NDArray[np.float64]  # (4, 4) centre at the origin, face to +z
     cameras: list[Camera]  # the phones, left to right
     scene: RenderScene  # ray-casting scene with the backdrop
+    board: Board | None = None  # the printed board beside the subject, or None
 
 
 def rotation_y(angle_deg: float) -> NDArray[np.float64]:
@@ -104,6 +108,7 @@ def prepare_subject(
     detail: DetailConfig | None,
     subject_yaw_deg: float | None,
     texture: Path | str | None = None,
+    board: BoardConfig | None = None,
 ) -> SubjectSetup:
     """Load the mesh, centre and orient it, place the phones and build the scene.
 
@@ -120,6 +125,7 @@ def prepare_subject(
         subject_yaw_deg: Yaw of the rest pose in degrees, or None for the default (see
             `StillsConfig`).
         texture: Optional image replacing the mesh's texture.
+        board: A printed board to stand beside the subject (`sfm_face.synthetic.board.place_board`), or None.
 
     Returns:
         The setup.
@@ -161,10 +167,15 @@ def prepare_subject(
             texture_px=render.backdrop_texture_px,
             seed=render.seed,
         )
-    scene = RenderScene(mesh, render, backdrop=backdrop)
-    return SubjectSetup(
-        mesh=mesh, world_from_subject_rest=rest, cameras=cameras, scene=scene
-    )
+    if board is None:
+        scene = RenderScene(mesh, render, backdrop=backdrop)
+        return SubjectSetup(
+            mesh=mesh, world_from_subject_rest=rest, cameras=cameras, scene=scene
+        )
+    axis_radius = 1.05 * float(np.linalg.norm(in_world[:, [0, 2]], axis=1).max())  # 5%: a nod tilts it a little
+    placed = place_board(board, cameras, subject_radius=axis_radius, floor_y=floor_y)
+    scene = RenderScene(mesh, render, backdrop=backdrop, board=placed, board_supersample=board.supersample)
+    return SubjectSetup(mesh=mesh, world_from_subject_rest=rest, cameras=cameras, scene=scene, board=placed)
 
 
 def write_png(path: Path, rgb: NDArray[np.uint8]) -> None:
@@ -210,6 +221,7 @@ def render_stills(mesh_path: Path | str, out_dir: Path | str, config: StillsConf
         detail=config.detail,
         subject_yaw_deg=config.subject_yaw_deg,
         texture=config.texture,
+        board=config.board,
     )
     world_from_subject = setup.world_from_subject_rest
     names = phone_names(len(setup.cameras))
@@ -225,6 +237,8 @@ def render_stills(mesh_path: Path | str, out_dir: Path | str, config: StillsConf
     write_ply(setup.mesh, gt / "mesh_subject.ply")
     write_visibility(setup, world_from_subject, gt / "visibility.npz", config=config)
     write_scene_json(gt / "scene.json", setup, world_from_subject, config)
+    if setup.board is not None:
+        write_board_json(gt / "board.json", setup.board)
     logger.info(
         "rendered %d stills in %.2f s (setup %.2f s), ground truth in %.2f s",
         len(names),
@@ -320,6 +334,8 @@ def write_scene_json(
         ],
         "config": asdict(config),  # type: ignore[call-overload]
     }
+    if doc["config"].get("board", 0) is None:  # type: ignore[attr-defined]
+        del doc["config"]["board"]  # type: ignore[attr-defined]  # captures without a board: the scene.json they always had
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(_jsonable(doc), indent=1))
     return path

@@ -31,6 +31,7 @@ On-disk layout written by `render_videos(mesh_path, out_dir, config)`:
       gt/sync.json                       offsets, clap time, fps, per-frame timestamps
       gt/subject_poses.json              world_from_subject per rendered frame of each phone
       gt/scene.json                      rest pose, cameras and config
+      gt/board.json                      with a board (`VideoConfig.board`, static in the world): its corners
 
 `sync.json`: {"fps", "duration_s", "variable_frame_rate", "time_base": "1/90000",
 "audio_rate", "clap_time_s" (world), "flash_on_s", "flash_off_s" (world, null without
@@ -60,6 +61,7 @@ from numpy.typing import NDArray
 
 from sfm_face.errors import ConfigError, InputError
 from sfm_face.geometry.camera import Camera
+from sfm_face.synthetic.board import BoardConfig, write_board_json
 from sfm_face.synthetic.camera import PhoneRigConfig, write_colmap_model
 from sfm_face.synthetic.mesh import DetailConfig, write_ply
 from sfm_face.synthetic.render import RenderConfig
@@ -86,6 +88,7 @@ class VideoConfig:
     detail: DetailConfig | None = field(default_factory=DetailConfig)  # None: texture as is
     subject_yaw_deg: float | None = None  # rest yaw; None: 180 for cow.obj (Spot), else 0
     texture: str | None = None  # image replacing the mesh's own texture (mesh needs UVs); None: the mesh's
+    board: BoardConfig | None = None  # a printed ChArUco board beside the subject, static with the phones; None: none
     duration_s: float = 3.0  # length of every recording in seconds
     fps: float = 30.0  # nominal frame rate
     max_offset_s: float = 1.0  # start offsets are uniform in [0, max_offset_s)
@@ -313,6 +316,7 @@ def render_videos(mesh_path: Path | str, out_dir: Path | str, config: VideoConfi
         detail=config.detail,
         subject_yaw_deg=config.subject_yaw_deg,
         texture=config.texture,
+        board=config.board,
     )
     rest = setup.world_from_subject_rest
     n = len(setup.cameras)
@@ -412,6 +416,8 @@ def render_videos(mesh_path: Path | str, out_dir: Path | str, config: VideoConfi
     (gt / "sync.json").write_text(json.dumps(_jsonable(sync), indent=1))
     (gt / "subject_poses.json").write_text(json.dumps(_jsonable(poses)))
     write_scene_json(gt / "scene.json", setup, rest, config)
+    if setup.board is not None:
+        write_board_json(gt / "board.json", setup.board)
     logger.info(
         "rendered %d videos x %d frames in %.1f s (total %.1f s)",
         n,
