@@ -30,6 +30,7 @@ from sfm_face import pipeline
 from sfm_face.capture.config import KeyframeConfig, MaskConfig, MaskMode
 from sfm_face.dense.ply import read_points_ply
 from sfm_face.evaluate.rig import evaluate, load_rig_ground_truth
+from sfm_face.geometry import frame
 from sfm_face.surface.poisson import read_mesh_ply
 from sfm_face.surface.stage import latest_mesh
 from sfm_face.workspace import Workspace
@@ -54,6 +55,9 @@ def scores(ws: Workspace, capture: Path, instants: list[str] | None, icp: bool, 
     rec = pycolmap.Reconstruction(str(ws.sparse_model_dir(0)))
     if geometry == "mesh":
         xyz = read_mesh_ply(latest_mesh(ws)).vertices
+        model_from_colmap = frame.load(ws)  # the mesh is in the model frame: back to sparse/0's
+        if model_from_colmap is not None:
+            xyz = model_from_colmap.inverse().apply(xyz)
     else:
         pts = read_points_ply(ws.root / "dense" / "points.ply")
         xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=1)

@@ -11,12 +11,14 @@ the mesh lacks shows as white: the background the subject stage left out.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pycolmap
 
+from sfm_face.geometry import frame
 from sfm_face.geometry.camera import Camera
 from sfm_face.surface.poisson import read_mesh_ply
 from sfm_face.surface.stage import latest_mesh
@@ -35,6 +37,9 @@ def main() -> None:
     ws = Workspace(args.workspace)
     textured = ws.root / "texture" / "model.ply"
     mesh = read_mesh_ply(textured if textured.exists() else latest_mesh(ws))  # type: ignore[arg-type]
+    model_from_colmap = frame.load(ws)  # mesh/ and texture/ are in the model frame: back to the cameras' frame
+    if model_from_colmap is not None:
+        mesh = dataclasses.replace(mesh, vertices=model_from_colmap.inverse().apply(mesh.vertices))
     rec = pycolmap.Reconstruction(str(ws.sparse_model_dir(0)))
     images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
     rows = []

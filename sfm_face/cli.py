@@ -38,8 +38,8 @@ from sfm_face.progress import RichProgress
 from sfm_face.workspace import StageResult, Workspace
 
 #: `sfm-face --help` lists the commands in the order a capture goes through them, then the tools.
-COMMAND_ORDER = ("run", "demo", "sync", "keyframes", "masks", "sparse", "dense", "mesh", "texture", "report", "export",
-                 "evaluate", "compare", "synth", "stereo", "calibrate")
+COMMAND_ORDER = ("run", "demo", "sync", "keyframes", "masks", "sparse", "scale", "dense", "mesh", "texture", "measure", "report",
+                 "export", "batch", "evaluate", "compare", "synth", "stereo", "calibrate")
 
 
 def _plain_flags(params: list[Any]) -> list[Any]:
@@ -75,7 +75,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-console = Console(stderr=True)
+console = Console(stderr=True, emoji=False)  # emoji=False: a value such as "known:100:" prints as typed
 logger = logging.getLogger("sfm_face")
 
 _state: dict[str, bool] = {"verbose": False}
@@ -189,6 +189,22 @@ SubjectOption = Annotated[
     ),
 ]
 
+#: The `--scale-points` option of run and scale (docs/scale.md).
+ScalePointsOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--scale-points",
+        help='known:MM: JSON with the two points, each \\[x, y, z] in sparse/0\'s frame or {"image.png": \\[u, v], ...} (pixels in 2+ images).',
+    ),
+]
+
+
+def _scale_config(spec: str | None, points: Path | None) -> Any:
+    """The scale stage's config of `--scale` and `--scale-points` (a malformed value is a ConfigError here, before any stage)."""
+    from sfm_face.scale import ScaleConfig, parse_scale
+
+    return ScaleConfig(spec=None if spec is None else parse_scale(spec), points=None if points is None else str(points.absolute()))
+
 
 def _threads(value: int | None) -> int | None:
     """Check `--threads` and hand OpenCV and numba (the dense stage's kernels) the same count; None: the defaults."""
@@ -301,6 +317,10 @@ def run_cmd(
     rig_instants: Annotated[int | None, typer.Option(help="Rig mode: at most this many keyframe instants, evenly spread, are reconstructed (default 10; 0: all).")] = None,
     subject: SubjectOption = "auto",
     threads: Annotated[int | None, typer.Option(help="Threads of every step (see `sfm-face sparse --threads`); results do not depend on it.")] = None,
+    scale: Annotated[str | None, typer.Option("--scale", help="Millimetres (WS/scale.json, docs/scale.md): board:charuco,SQUARES_X,SQUARES_Y,SQUARE_MM,MARKER_MM[,DICT] "
+                                               "(a printed ChArUco board 2+ phones see), distance:A,B,MM (between two phones' lenses: images, "
+                                               "stems or phone folders), known:MM (with --scale-points) or none. Default: the scale given before, if any.")] = None,
+    scale_points: ScalePointsOption = None,
 ) -> None:
     """The whole pipeline: videos (sync, keyframes) or photos -> sparse -> dense -> mesh -> textured mesh."""
     from sfm_face import pipeline
@@ -335,6 +355,7 @@ def run_cmd(
             video_mode=vmode,
             masks=mcfg,
             rig_max_instants=base.rig_max_instants if rig_instants is None else rig_instants,
+            scale=_scale_config(scale, scale_points),
         )
 
     cfg = _guard(build)
@@ -371,31 +392,39 @@ def synth(
     vfr: Annotated[bool, typer.Option("--vfr", help="Variable frame rate: jittered real timestamps.")] = False,
     flash: Annotated[bool, typer.Option("--flash", help="Switch a light on (x1.5) for 0.4 s inside every video: a visual sync event.")] = False,
     seed: Annotated[int, typer.Option(help="Seed of noise, offsets and clap time.")] = 0,
+    board: Annotated[str | None, typer.Option(help="Stand a printed ChArUco board beside the subject: charuco,SQUARES_X,SQUARES_Y,SQUARE_MM,MARKER_MM[,DICT] "
+                                              "(the --scale board: grammar); its corners go to gt/board.json (docs/scale.md).")] = None,
+    mm_per_unit: Annotated[float, typer.Option(help="Millimetres per mesh unit, for --board (1000: the mesh is in metres).")] = 1000.0,
 ) -> None:
     """Render a synthetic multi-phone capture of a textured mesh with exact ground truth."""
     _setup_logging(_state["verbose"])
+    from sfm_face.synthetic.board import BoardConfig
     from sfm_face.synthetic.camera import PhoneRigConfig
     from sfm_face.synthetic.mesh import DetailConfig
     from sfm_face.synthetic.stills import StillsConfig, render_stills
     from sfm_face.synthetic.video import VideoConfig, render_videos
 
     def build_and_render() -> Path:
+        from sfm_face.scale import parse_board
+
         rig = PhoneRigConfig(num_phones=phones, width=width, height=height, arc_deg=arc, hfov_deg=hfov, distance=distance, height_jitter=height_jitter, seed=seed)
         det = DetailConfig(seed=seed) if detail else None
         tex = str(texture) if texture else None
+        brd = None if board is None else BoardConfig(spec=parse_board(board, option="--board"), mm_per_unit=mm_per_unit)
         if not videos:
-            return render_stills(mesh, output, StillsConfig(rig=rig, detail=det, texture=tex, seed=seed))
+            return render_stills(mesh, output, StillsConfig(rig=rig, detail=det, texture=tex, seed=seed, board=brd))
         try:
             dropped = tuple(int(v) for v in no_audio.split(",") if v.strip())
         except ValueError:
             raise ConfigError(f"--no-audio {no_audio!r}: expected phone numbers like '2,4'") from None
         cfg = VideoConfig(rig=rig, detail=det, texture=tex, duration_s=duration, fps=fps, turn_deg=turn, nod_deg=nod,
-                          drop_audio_phones=dropped, variable_frame_rate=vfr, flash=flash, seed=seed)
+                          drop_audio_phones=dropped, variable_frame_rate=vfr, flash=flash, seed=seed, board=brd)
         return render_videos(mesh, output, cfg)
 
     with console.status("rendering"):
         out = _guard(build_and_render)
-    console.print(f"[bold green]capture[/] {_e(out)}: {'videos/' if videos else 'images/'} and gt/ (ground truth)", highlight=False)
+    extra = ", gt/board.json (the board)" if board is not None else ""
+    console.print(f"[bold green]capture[/] {_e(out)}: {'videos/' if videos else 'images/'} and gt/ (ground truth){extra}", highlight=False)
 
 
 @app.command()
@@ -729,6 +758,81 @@ def compare_cmd(
         console.print(f"figures: {_e(output / 'compare.json')}, {_e(output / 'profile.png')}", highlight=False)
 
 
+@app.command("scale")
+def scale_cmd(
+    workspace: Annotated[Path, typer.Argument(help="Workspace with a sparse model (sparse/0) from `sfm-face sparse` or `run`.")],
+    spec: Annotated[str, typer.Argument(help="board:charuco,SQUARES_X,SQUARES_Y,SQUARE_MM,MARKER_MM[,DICT] (a printed ChArUco board 2+ phones see), "
+                                        "distance:A,B,MM (between two phones' lenses: image names, stems or phone folders), known:MM "
+                                        "(between the two points of --scale-points) or none (drop the scale); docs/scale.md.")],
+    scale_points: ScalePointsOption = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo even if WS/scale.json is current.")] = False,
+) -> None:
+    """Millimetres per unit of the sparse model, WS/scale.json: from a printed ChArUco board, two phones or two points."""
+    from sfm_face import scale as scale_stage
+
+    cfg = _guard(_scale_config, spec, scale_points)
+    ws = _open(workspace, create=False)
+    with RichProgress(console) as progress:
+        out = _guard(scale_stage.run, ws, cfg, overwrite=overwrite, progress=progress)
+    _print_scale(out)
+    if out is not None and "removed" not in out.figures:
+        console.print("mesh/ and texture/ take it when they run next (`sfm-face mesh WS`, `sfm-face texture WS`; `sfm-face run` "
+                      "redoes what is out of date)", highlight=False)
+
+
+def _print_scale(result: StageResult | None) -> None:
+    if result is None:
+        return
+    fig = result.figures
+    if "removed" in fig:
+        console.print(f"[bold green]scale[/] {'removed' if fig['removed'] else 'none was given'}: the model is unscaled", highlight=False)
+        return
+    views = f": {fig['views']} views, {fig['corners']} corners, reprojection {fig['reprojection_px_median']:.2f} px median" if "views" in fig else ""
+    console.print(
+        f"[bold green]scale[/] {fig.get('mm_per_unit', float('nan')):.6g} mm per unit (+- {100 * fig.get('uncertainty_rel', float('nan')):.2f}%) "
+        f"from {_e(fig.get('source', '?'))}{views}; {_e(result.path)}, {_took(result)}",
+        highlight=False,
+    )
+
+
+@app.command("measure")
+def measure_cmd(
+    workspace: Annotated[Path, typer.Argument(help="Workspace with a mesh (`sfm-face mesh`) or a textured model (`sfm-face texture`); only read.")],
+    mesh: Annotated[Path | None, typer.Option(help="Mesh to measure (.ply, .obj) in the workspace's model frame (default: WS/texture/model.ply, else "
+                                                   "the last `sfm-face mesh` output).")] = None,
+    landmarks: Annotated[Path | None, typer.Option(help='JSON of named points in the mesh\'s frame and unit, {"muzzle": \\[x, y, z], ...} (or '
+                                                        '{"points": {...}, "pairs": [["a", "b"], ...]}): prints their distances.')] = None,
+    output: Annotated[Path | None, typer.Option("--output", "-o", help="Also write the figures to this JSON file.")] = None,
+) -> None:
+    """The model's bounding box (mm), surface area (cm^2), volume when watertight, and distances between landmarks."""
+    from sfm_face import measure
+
+    ws = _open(workspace, create=False, lock=False)
+    cfg = measure.MeasureConfig(mesh=None if mesh is None else str(mesh), landmarks=None if landmarks is None else str(landmarks))
+    fig = _guard(measure.run, ws, cfg)
+    u, au, vu = fig["unit"], fig["area_unit"], fig["volume_unit"]
+    sc = fig["scale"]
+    how = (f"{sc['mm_per_unit']:.6g} mm per unit of sparse/0 (+- {100 * (sc['uncertainty_rel'] or 0):.2f}%) from {_e(sc['source'])}"
+           if sc["mm_per_unit"] is not None else "unscaled")
+    frame_words = "model frame: x right, y up, z towards the phones" if fig["frame"] == "model" else "sparse/0's frame: axes not upright"
+    console.print(f"[bold]mesh[/] {_e(fig['mesh'])} ({frame_words}; {how})", highlight=False)
+    sx, sy, sz = fig["box_size"]
+    console.print(f"[bold green]box[/] {sx:.1f} x {sy:.1f} x {sz:.1f} {u} (x, y, z)", highlight=False)
+    console.print(f"[bold green]area[/] {fig['area']:.2f} {au}", highlight=False)
+    if fig["volume"] is not None:
+        console.print(f"[bold green]volume[/] {fig['volume']:.2f} {vu} (watertight)", highlight=False)
+    else:
+        console.print(f"[bold]volume[/] none: not watertight ({fig['boundary_edges']} boundary, {fig['non_manifold_edges']} non-manifold, "
+                      f"{fig['misoriented_edges']} misoriented edges)", highlight=False)
+    for d in fig.get("landmarks", []):
+        console.print(f"{_e(d['a'])} - {_e(d['b'])}: {d['distance']:.2f} {u}", highlight=False)
+    for w in fig["warnings"]:
+        console.print(f"[yellow]warning:[/] {_e(w)}", highlight=False)
+    if output is not None:
+        _guard(Workspace.write_json, output, fig)
+        console.print(f"figures: {_e(output)}", highlight=False)
+
+
 @app.command("dense")
 def dense_cmd(
     workspace: Annotated[Path, typer.Argument(help="Workspace with a sparse model (sparse/0) from `sfm-face sparse`.")],
@@ -777,7 +881,8 @@ def mesh_cmd(
     density_quantile: Annotated[float | None, typer.Option(help="Trim vertices below this quantile of Poisson density (default 0.15).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo the stage even if the mesh is current.")] = False,
 ) -> None:
-    """Oriented cloud to a trimmed screened-Poisson mesh WS/mesh/poisson_d{D}.ply (Kazhdan & Hoppe 2013)."""
+    """Oriented cloud to a trimmed screened-Poisson mesh WS/mesh/poisson_d{D}.ply (Kazhdan & Hoppe 2013), in the model frame
+    (+Y up, +Z towards the phones, the subject at the origin; mm with WS/scale.json), recorded in WS/orientation.json."""
     from sfm_face import surface
 
 
@@ -811,11 +916,12 @@ def texture_cmd(
     workspace: Annotated[Path, typer.Argument(help="Workspace with a mesh (from `sfm-face mesh`) and its sparse model.")],
     mesh: Annotated[Path | None, typer.Option(help="Mesh to texture (default: the last `sfm-face mesh` output).")] = None,
     texture_size: Annotated[int | None, typer.Option(help="Atlas side in texels (default 2048).")] = None,
-    mode: Annotated[str | None, typer.Option(help="blend (weighted mean of the views, smoother; default) or best (best view per face, sharper).")] = None,
+    mode: Annotated[str | None, typer.Option(help="chart (one view per chart, colours levelled and blended at the seams: sharp; default), blend (weighted mean of the views: smoother) or best (the best view per face, levelled).")] = None,
+    seam_cost: Annotated[float | None, typer.Option(help="Cost of a seam against view quality in the choice of each face's view (default 1; 0: the best view per face, more charts).")] = None,
     balance_exposure: Annotated[bool | None, typer.Option("--balance-exposure/--no-balance-exposure", help="Per-image gains from overlapping faces (default on).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo the stage even if the texture is current.")] = False,
 ) -> None:
-    """Mesh + registered images to WS/texture/model.obj/.mtl/.png and model.ply (vertex colours)."""
+    """Mesh + registered images to WS/texture/model.obj/.mtl/.png, model.glb (binary glTF) and model.ply (vertex colours), in the model frame."""
     from sfm_face import texture
 
 
@@ -823,9 +929,9 @@ def texture_cmd(
         try:
             blend = None if mode is None else texture.BlendMode(mode)
         except ValueError:
-            raise ConfigError(f"--mode {mode!r}: choose blend or best") from None
+            raise ConfigError(f"--mode {mode!r}: choose one of {', '.join(texture.BlendMode)}") from None
         return _override(texture.TextureConfig(), mesh=str(mesh) if mesh else None, texture_size=texture_size, mode=blend,  # type: ignore[no-any-return]
-                         balance_exposure=balance_exposure)
+                         seam_cost=seam_cost, balance_exposure=balance_exposure)
 
     cfg = _guard(build)
     ws = _open(workspace, create=False)
@@ -834,7 +940,8 @@ def texture_cmd(
     fig = out.figures
     console.print(
         f"[bold green]texture[/] {_e(out.path)}: {fig.get('faces_seen', '?')}/{fig.get('faces', '?')} faces seen by "
-        f"{fig.get('views', '?')} views, {_took(out)}",
+        f"{fig.get('views', '?')} views, {fig.get('charts', '?')} charts, atlas {100 * fig.get('atlas_fill', 0):.0f}% used, "
+        f"re-rendered PSNR {fig.get('psnr_mean_db', float('nan')):.1f} dB, {_took(out)}",
         highlight=False,
     )
 
@@ -881,6 +988,58 @@ def export_cmd(
         f"{fig.get('reprojection_px_median') or 0:.3f} px; names in names.json (docs/export.md)",
         highlight=False,
     )
+
+
+@app.command("batch")
+def batch_cmd(
+    captures: Annotated[Path, typer.Argument(help="Folder with one subfolder per animal (its videos, or its photos), or a CSV id,path[,options...] whose "
+                                             "option columns are options of `run` (docs/batch.md).")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Batch folder: OUT/<id>/ (a workspace per capture), OUT/batch.csv, OUT/index.html.")],
+    scheduler: Annotated[str | None, typer.Option(help="Address of a running Dask scheduler (tcp://host:8786) whose workers share OUT and offer the "
+                                                  "resource capture=1; default: a LocalCluster on this machine.")] = None,
+    workers: Annotated[int | None, typer.Option(help="LocalCluster worker processes, one capture each (default: what the cores and memory allow).")] = None,
+    retries: Annotated[int | None, typer.Option(help="A capture whose worker died runs again up to this many times, resuming its workspace (default 2).")] = None,
+    config_file: Annotated[Path | None, typer.Option("--config", help="JSON object of PipelineConfig sections for every capture, e.g. "
+                                                     "'{\"mesh\": {\"octree_depth\": 8}}'; a CSV's options override it.")] = None,
+    until: Annotated[str | None, typer.Option(help="Last stage of every capture: sparse, dense, mesh or texture (a CSV's until column overrides it).")] = None,
+    render_size: Annotated[int | None, typer.Option(help="Side in pixels of each render of the captures' report.html (default 420, as `run`).")] = None,
+) -> None:
+    """Many captures as one batch on Dask: each into OUT/<id> as `run` makes it, resumable, failures kept to their capture."""
+    from sfm_face import batch
+
+    _setup_logging(_state["verbose"])
+
+    def build() -> tuple[list[batch.Capture], batch.BatchConfig]:
+        from sfm_face.pipeline import Stage
+
+        data = batch.read_config_file(config_file) if config_file is not None else {}
+        if until is not None:
+            if until not in {s.value for s in Stage}:
+                raise ConfigError(f"--until {until!r}: choose sparse, dense, mesh or texture")
+            data["until"] = until
+        cfg = _override(batch.BatchConfig(config=data), scheduler=scheduler, workers=workers, retries=retries, report_render_size=render_size)
+        return batch.read_captures(captures, skip=output), cfg
+
+    caps, cfg = _guard(build)
+
+    def show(row: dict[str, Any]) -> None:
+        if row["status"] == "done":
+            again = f", {row['stages_run']} stages run" if row.get("stages_run") else ", every stage current"
+            console.print(f"[green]done[/] {_e(row['id'])} ({row.get('seconds') or 0:.1f} s{again})", highlight=False)
+        else:
+            console.print(f"[red]failed[/] {_e(row['id'])}: {_e(row.get('error', ''))}", highlight=False, soft_wrap=True)
+
+    with RichProgress(console) as progress:
+        result = _guard(batch.run, caps, output, cfg, progress=progress, on_result=show)
+    failed = result.failed
+    colour = "bold red" if failed else "bold green"
+    console.print(
+        f"[{colour}]batch[/] {_e(result.out)}: {len(result.done)} done, {len(failed)} failed of {len(result.rows)} in {result.seconds:.1f} s "
+        f"on {result.workers} workers; table {_e(result.out / 'batch.csv')}, index {_e(result.out / 'index.html')}",
+        highlight=False,
+    )
+    if failed:
+        raise typer.Exit(1)
 
 
 #: click's usage error and its base (typer >= 0.2x vendors click; reached through typer's public BadParameter either way).

@@ -28,6 +28,7 @@ from sfm_face.dense.config import DenseConfig
 from sfm_face.dense.refine import RefineConfig
 from sfm_face.errors import ConfigError, InputError
 from sfm_face.progress import Progress
+from sfm_face.scale.stage import ScaleConfig
 from sfm_face.subject.config import SubjectConfig
 from sfm_face.surface.config import MeshConfig
 from sfm_face.texture.config import TextureConfig
@@ -81,6 +82,8 @@ class PipelineConfig:
     dense: DenseConfig = field(default_factory=DenseConfig)  # PMVS-style patches
     mesh: MeshConfig = field(default_factory=MeshConfig)  # screened Poisson
     texture: TextureConfig = field(default_factory=TextureConfig)  # texture atlas
+    scale: ScaleConfig = field(default_factory=ScaleConfig)  # millimetres (WS/scale.json), after the cameras are final;
+    # no spec: the scale recorded before, if any (docs/scale.md)
     until: Stage = Stage.TEXTURE  # last stage to run
     video_mode: VideoMode = VideoMode.AUTO  # videos: which keyframes the sparse stage uses, and how
     rig_max_instants: int = 10  # rig mode: at most this many keyframe instants, evenly spread, are reconstructed
@@ -279,6 +282,11 @@ def run_after_sparse(workspace: Workspace, config: PipelineConfig, *, overwrite:
     stop = _ORDER.index(config.until)
     out["subject"] = subject.run(workspace, config.subject, overwrite=overwrite, progress=progress)
     out["refine"] = refine.run(workspace, config.refine, config.dense, mapper or config.sparse.mapper, overwrite=overwrite, progress=progress)
+    from sfm_face import scale
+
+    scaled = scale.run(workspace, config.scale, overwrite=overwrite, progress=progress)  # None: no scale asked, none recorded
+    if scaled is not None:
+        out["scale"] = scaled
     if stop >= _ORDER.index(Stage.DENSE):
         out["dense"] = dense.run(workspace, config.dense, overwrite=overwrite, progress=progress)
     if stop >= _ORDER.index(Stage.MESH):
@@ -370,6 +378,10 @@ def summary(results: dict[str, StageResult]) -> list[str]:
             f"sparse   {results['sparse'].path}: {m.get('registered_images', '?')}/{m.get('images', '?')} images, "
             f"{m.get('points', '?')} points, reprojection {m.get('mean_reprojection_error_px', float('nan')):.2f} px"
         )
+    if "scale" in results and "mm_per_unit" in results["scale"].figures:
+        s = results["scale"].figures
+        lines.append(f"scale    {results['scale'].path}: {s['mm_per_unit']:.6g} mm per unit (+- {100 * s.get('uncertainty_rel', 0.0):.2f}%) "
+                     f"from {s.get('source', '?')}")
     for key in ("dense", "mesh", "texture"):
         if key in results:
             r = results[key]

@@ -1,11 +1,12 @@
 """The run report: ``WS/report.html``, one self-contained page per workspace.
 
 Every image is a base64 PNG inside the page and there is no script or stylesheet from the
-network, so the file can be mailed, archived or opened offline. It shows what went in (images,
+network, so the file can be mailed, archived or opened offline (from ``file://``). It shows what went in (images,
 sync offsets), what was chosen (keyframes), how the images were tied together (matches per pair),
 how well they registered (reprojection errors, camera layout), what came out (dense cloud, mesh,
-textured mesh, each from two viewpoints), where the time went, and warnings. A stage that has not
-run says "not run".
+textured mesh, each from two viewpoints), an interactive 3D view of the textured mesh (plotly, its
+JavaScript inlined from the plotly wheel: rotate, zoom; the mesh decimated for display, the page stays
+a few MB), where the time went, and warnings. A stage that has not run says "not run".
 
     from sfm_face.report import write_report
     write_report("work/demo")          # -> work/demo/report.html
@@ -26,11 +27,19 @@ from typing import Any
 
 from sfm_face import __version__
 from sfm_face.errors import SfmFaceError
+from sfm_face.geometry import frame
 from sfm_face.workspace import Workspace, atomic_path
 
 logger = logging.getLogger(__name__)
 
 REPORT_NAME = "report.html"
+
+#: Triangles of the textured mesh drawn in the 3D view (vertex clustering, ``viz.display_mesh``): about 0.6 MB of
+#: the page, next to plotly.js's 4.8 MB; the demo's report is 6.2 MB with it (docs/index.md).
+VIEW3D_MAX_TRIANGLES = 20000
+
+#: The id of the 3D view's section: ``report.html#view3d`` opens the page there.
+VIEW3D_ID = "view3d"
 
 _CSS = """
 body{font-family:system-ui,-apple-system,'Segoe UI',Roboto,sans-serif;margin:0;background:#f4f5f7;color:#1d2330}
@@ -148,6 +157,13 @@ class _Report:
                     self.warnings.append(f"{stage}: {w}")
         if self.art.sparse is None and self.stages.get("mapping") is not None:
             self.warnings.append("report.json has a mapping stage but sparse/0 is missing")
+
+    def in_colmap(self, mesh: Any) -> Any:
+        """``mesh`` (a ``viz.TriMesh`` of mesh/ or texture/, in the model frame) in sparse/0's frame, that of the phones
+        the renders are framed from (unchanged without ``WS/orientation.json``)."""
+        from sfm_face import viz
+
+        return viz.in_sparse_frame(mesh, self.ws)
 
     # -- sections --------------------------------------------------------------------------------
     def summary(self) -> str:
@@ -274,6 +290,7 @@ class _Report:
             parts.append(_not_run("mesh", "`sfm-face mesh WS` writes WS/mesh/poisson_d10.ply"))
         else:
             mesh = viz.load_mesh(self.art.mesh)
+            mesh = None if mesh is None else self.in_colmap(mesh)
             if mesh is None:
                 parts.append(_not_run("mesh", f"{self.art.mesh.name} has no triangles"))
             else:
@@ -286,11 +303,43 @@ class _Report:
         else:
             tm = viz.load_mesh(self.art.textured)
             if tm is not None:
+                tm = self.in_colmap(tm)
                 renders = viz.mesh_renders(tm, self.scene, size=self.render_size, use_colours=True)
                 fig = viz.renders_figure([r for _, r in renders], [t for t, _ in renders])
                 parts.append(f"<p>textured mesh {_esc(self.art.textured.name)} (vertex colours of the atlas).</p>")
                 parts.append(_img(viz.figure_to_png(fig, dpi=80), "textured mesh"))
         return "".join(parts)
+
+    def view3d(self) -> str:
+        """The textured mesh (vertex colours of the atlas, ``texture/model.ply``; else the mesh, grey) as an interactive
+        plotly figure whose JavaScript is inlined: it rotates and zooms from ``file://`` with no network."""
+        from sfm_face import viz
+
+        path = self.art.textured or self.art.mesh
+        if path is None:
+            return _not_run("3D view", "`sfm-face mesh WS` and `sfm-face texture WS` make the mesh it shows")
+        tm = viz.load_mesh(path)
+        if tm is None:
+            return _not_run("3D view", f"{path.name} has no triangles")
+        import plotly.io as pio
+
+        fig = viz.scene_figure(mesh=tm, max_triangles=VIEW3D_MAX_TRIANGLES)
+        if fig is None:
+            return _not_run("3D view", "plotly is not installed (a dependency of sfm-face: reinstall it)")
+        data = frame.read(self.ws)
+        units = data.get("units", "colmap") if data else None
+        if data is not None:  # the model frame: +Y up, the face towards +Z; look at it from the front, a little above
+            unit = "mm" if units == "mm" else "units"
+            fig.update_layout(scene={"camera": {"up": {"x": 0, "y": 1, "z": 0}, "eye": {"x": 0.0, "y": 0.35, "z": 1.9}},
+                                     "xaxis": {"title": {"text": f"x ({unit})"}}, "yaxis": {"title": {"text": f"y up ({unit})"}},
+                                     "zaxis": {"title": {"text": f"z front ({unit})"}}})
+        div = pio.to_html(fig, include_plotlyjs=True, full_html=False, div_id=f"{VIEW3D_ID}-plot",
+                          config={"displaylogo": False, "responsive": True})
+        shown = min(len(tm.triangles), VIEW3D_MAX_TRIANGLES)
+        frame_txt = (f"model frame of orientation.json: +Y up, +Z front, {'millimetres' if units == 'mm' else 'unscaled (COLMAP units)'}"
+                     if data is not None else "COLMAP's frame (no orientation.json: run `sfm-face mesh` again)")
+        return (f"<p>{_esc(path.name)}: {len(tm.triangles)} triangles, {shown} drawn ({_esc(frame_txt)}). Drag to rotate, "
+                "scroll to zoom; works offline.</p>" + div)
 
     def timing(self) -> str:
         from sfm_face import viz
@@ -320,7 +369,7 @@ class _Report:
         return f"<details><summary>report.json</summary><pre>{_esc(json.dumps(self.figures, indent=1, default=str))}</pre></details>"
 
     # -- page ------------------------------------------------------------------------------------
-    def section(self, title: str, fn: Callable[[], str]) -> str:
+    def section(self, title: str, fn: Callable[[], str], *, anchor: str = "") -> str:
         try:
             body = fn()
         except (SfmFaceError, OSError, ValueError, RuntimeError) as exc:
@@ -328,7 +377,8 @@ class _Report:
             logger.warning("report: section %r failed: %s", title, exc)
             self.warnings.append(f"section '{title}' could not be drawn: {exc}")
             body = f'<p class="notrun">could not be drawn: {_esc(exc)}</p>'
-        return f"<section><h2>{_esc(title)}</h2>{body}</section>"
+        ident = f' id="{_esc(anchor)}"' if anchor else ""
+        return f"<section{ident}><h2>{_esc(title)}</h2>{body}</section>"
 
     def page(self) -> str:
         self.collect_warnings()
@@ -345,7 +395,9 @@ class _Report:
             self.section("Evaluation against ground truth", self.evaluation),
             self.section("All figures", self.raw),
         ]
-        sections.insert(1, self.warnings_html())  # after the sections ran: they add warnings too
+        # the result near the top: the summary, the warnings (made after the sections ran: they add some), then the 3D view
+        sections.insert(1, self.section("Textured mesh in 3D", self.view3d, anchor=VIEW3D_ID))
+        sections.insert(1, self.warnings_html())
         stamp = time.strftime("%Y-%m-%d %H:%M:%S")
         return (
             "<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"

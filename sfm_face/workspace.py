@@ -147,8 +147,18 @@ class Workspace:
 
     @property
     def texture_dir(self) -> Path:
-        """``texture/``: model.obj + .mtl + .png and model.ply (`texture`)."""
+        """``texture/``: model.obj + .mtl + .png, model.glb and model.ply (`texture`)."""
         return self.root / "texture"
+
+    @property
+    def orientation_path(self) -> Path:
+        """``orientation.json``: the similarity ``model_from_colmap`` of mesh/ and texture/ (`mesh`; sfm_face.geometry.frame)."""
+        return self.root / "orientation.json"
+
+    @property
+    def scale_path(self) -> Path:
+        """``scale.json``: millimetres per COLMAP unit, its source and uncertainty (``--scale``; read by `mesh`)."""
+        return self.root / "scale.json"
 
     @staticmethod
     def phone_name(index: int) -> str:
@@ -523,7 +533,7 @@ _STAGE_COMMANDS = {
     "sync": "sfm-face sync VIDEOS -o WS", "keyframes": "sfm-face keyframes VIDEOS -o WS", "masks": "sfm-face masks WS",
     "features": "sfm-face sparse IMAGES -o WS", "matching": "sfm-face sparse IMAGES -o WS", "mapping": "sfm-face sparse IMAGES -o WS",
     "subject": "sfm-face sparse IMAGES -o WS", "refine": "sfm-face sparse IMAGES -o WS", "dense": "sfm-face dense WS",
-    "mesh": "sfm-face mesh WS", "texture": "sfm-face texture WS",
+    "mesh": "sfm-face mesh WS", "texture": "sfm-face texture WS", "scale": "sfm-face scale WS SPEC",
 }
 
 

@@ -31,9 +31,18 @@ def test_report_is_self_contained_and_complete(demo_report: Path) -> None:
         assert title in page
     assert "phone3: low confidence" in page  # sync warning surfaced
     assert "not run" not in page.split("Dense cloud")[1].split("Time per stage")[0]  # dense, mesh and texture are there
-    # no network: no external sources, every image embedded
-    assert not re.search(r"""(src|href)=["']?(https?:)?//""", page)
+    # no network: no external sources, every image embedded, every script inline (plotly.js's own text holds link
+    # strings, e.g. its logo's href; they are not fetched)
+    html_only = re.sub(r"<script\b[^>]*>.*?</script>", "", page, flags=re.S)
+    assert not re.search(r"""(src|href)=["']?(https?:)?//""", html_only)
+    assert not re.search(r"<(script|link|iframe)\b[^>]*\b(src|href)=", page)
     assert len(re.findall(r'src="data:image/png;base64,', page)) >= 8
+    # the 3D view: plotly.js inlined once, a Mesh3d of the textured mesh, right below the summary and the warnings
+    view = page.split('<section id="view3d">')[1].split("</section>")[0]
+    assert page.count("<section") > 10 and page.index('id="view3d"') < page.index("Inputs and sync offsets")
+    assert page.count("plotly.js v") == 1 and '"type":"mesh3d"' in view and "Plotly.newPlot" in view
+    assert "model.ply: 3480 triangles, 3480 drawn" in view  # the fixture's sphere (resolution 30: 3,480 faces)
+    assert demo_report.stat().st_size < 15e6  # measured 5.8 MB (plotly.js 4.8 MB of it); the demo's report 6.2 MB
 
 
 def test_missing_stages_say_not_run(tmp_path: Path) -> None:
@@ -60,9 +69,11 @@ def test_report_renders_in_headless_chromium(demo_report: Path, tmp_path: Path) 
     import cv2
 
     shot = tmp_path / "report.png"
-    cmd = ["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-           "--disable-background-networking", "--disable-component-update", "--disable-sync",
-           f"--user-data-dir={tmp_path / 'profile'}", f"--screenshot={shot}", "--window-size=1200,2000", demo_report.as_uri()]
+    # WebGL through Chromium's software renderer (SwiftShader): its implicit fallback is deprecated, so ask for it
+    # (with --use-angle=swiftshader as well the compositing runs through it too: 15 s instead of 7 s at load 16)
+    cmd = ["chromium", "--headless", "--no-sandbox", "--enable-unsafe-swiftshader", "--disable-quic", "--no-first-run",
+           "--disable-background-networking", "--disable-component-update", "--disable-sync", f"--user-data-dir={tmp_path / 'profile'}",
+           f"--screenshot={shot}", "--window-size=1200,2000", demo_report.as_uri()]
     subprocess.run(cmd, capture_output=True, timeout=90, check=False)
     img = cv2.imread(str(shot))
     assert img is not None, "chromium wrote no screenshot"
@@ -70,3 +81,11 @@ def test_report_renders_in_headless_chromium(demo_report: Path, tmp_path: Path) 
     assert img.std() > 20  # not a blank page
     colours = np.unique((img[::4, ::4] // 32).reshape(-1, 3), axis=0)
     assert len(colours) > 20  # text, plots and thumbnails, not one flat colour
+    # The 3D view, below the summary and the warnings (rows ~250-900): WebGL drew the fixture's sphere, coloured by its
+    # normal (0.5 + 0.5 n), so the canvas holds vivid pixels of many hues; around it the page has the header's blue
+    # and the warnings' orange. Measured: 64,331 vivid pixels in 18 hue bins; with --disable-webgl (plotly's "WebGL
+    # is not supported" box instead of the mesh) 8,579 in 2 bins.
+    hsv = cv2.cvtColor(np.ascontiguousarray(img[120:1100]), cv2.COLOR_BGR2HSV)
+    vivid = (hsv[..., 1] > 80) & (hsv[..., 2] > 60)
+    hues = np.bincount(hsv[..., 0][vivid] // 10, minlength=18)
+    assert vivid.sum() > 20000 and (hues > 200).sum() >= 6, (int(vivid.sum()), hues.tolist())

@@ -190,3 +190,94 @@ def test_canonical_order_is_the_same_for_any_numbering_and_keeps_the_orientation
     v = a.vertices[a.triangles]
     normal = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
     assert (np.einsum("ij,ij->i", normal, v.mean(1)) > 0).mean() > 0.99  # outward on the unit sphere, as Poisson made it
+
+
+def test_edge_manifold_faces_keeps_two_largest_per_edge() -> None:
+    from sfm_face.surface.stage import edge_manifold_faces
+
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0.5, 1, 0], [0.5, -1, 0], [0.5, 0, 2], [0.5, 0, 0.1], [3, 3, 3]])
+    # four faces on edge 0-1 (areas 0.5, 0.5, 1.0, 0.05), a repeat of face 0 turned over, a degenerate face
+    t = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4], [1, 0, 5], [2, 1, 0], [6, 6, 2]])
+    keep, removed = edge_manifold_faces(v, t)
+    assert removed == {"degenerate": 1, "duplicate": 1, "non_manifold": 2}
+    assert keep.tolist() == [True, False, True, False, False, False]  # face 4 is face 0's repeat; 1 and 3 the smallest
+    keep2, removed2 = edge_manifold_faces(v, t[keep])
+    assert keep2.all() and removed2 == {"degenerate": 0, "duplicate": 0, "non_manifold": 0}
+
+
+def _upright_workspace(root: Path) -> tuple[Workspace, object]:
+    """A workspace whose sparse model (4 phones on a 90 degree arc, raised 0.3 and looking down at a 0.3-radius sphere, in
+    a +Y-up world) and dense cloud (the sphere's half they see) are seen through a random similarity, as SfM's frame is: (ws, colmap_from_world)."""
+    import pycolmap
+    from scipy.spatial.transform import Rotation
+
+    from sfm_face.geometry.camera import Camera
+    from sfm_face.geometry.frame import Similarity
+    from sfm_face.synthetic.camera import look_at, write_colmap_model
+
+    colmap_from_world = Similarity(s=2.0, R=Rotation.random(random_state=7).as_matrix(), t=np.array([1.0, 2.0, -3.0]))
+    world_from_colmap = colmap_from_world.inverse()
+    ws = Workspace(root).create()
+    cams, names = [], []
+    for k, az in enumerate(np.radians([-45.0, -15.0, 15.0, 45.0])):
+        T = look_at(np.array([1.5 * np.sin(az), 0.3, 1.5 * np.cos(az)]), np.zeros(3))  # cam_from_world
+        R = T[:3, :3] @ world_from_colmap.R  # cam_from_colmap = cam_from_world world_from_colmap (scaled: t / s)
+        t = (T[:3, :3] @ world_from_colmap.t + T[:3, 3]) * colmap_from_world.s
+        K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+        cams.append(Camera(K=K, R=R, t=t, width=640, height=480, name=f"phone{k + 1}.png"))
+        names.append(f"phone{k + 1}.png")
+    model = ws.sparse_model_dir(0)
+    write_colmap_model(cams, names, model)
+    pycolmap.Reconstruction(str(model)).write(str(model))  # binary, as the mapping stage writes it
+    pts, nrm = sphere_cloud(6000, seed=8, radius=0.3)
+    front = nrm[:, 2] > 0.0  # the half the phones see (the dense stage orients normals towards the cameras that see a point)
+    pts, nrm = pts[front], nrm[front]
+    write_cloud(ws.dense_points_path, colmap_from_world.apply(pts), colmap_from_world.apply_directions(nrm))
+    c = colmap_from_world.apply(np.zeros(3))  # the subject stage's box: the sphere's, in COLMAP's frame
+    ws.write_json(ws.subject_path, {"format_version": 1, "method": "box", "box_in_world": {"min": (c - 0.6).tolist(), "max": (c + 0.6).tolist()}})
+    return ws, colmap_from_world
+
+
+def test_mesh_stage_writes_the_upright_model_and_reruns_for_a_new_scale(tmp_path: Path) -> None:
+    """The mesh comes out in the model frame (the sphere at the origin, the world's +Y up and +Z towards the phones),
+    edge-manifold, with orientation.json; scale.json appearing or changing reruns the stage, in millimetres."""
+    import open3d as o3d
+
+    from sfm_face.geometry import frame
+
+    ws, colmap_from_world = _upright_workspace(tmp_path / "ws")
+    cfg = MeshConfig(octree_depth=6)
+    first = mesh_run(ws, cfg)
+    model_from_colmap = frame.load(ws)
+    assert first.ran and model_from_colmap is not None and ws.orientation_path.exists()
+    data = frame.read(ws)
+    assert data is not None and data["up_from"] == "camera x axes" and data["units"] == "colmap"
+    assert data["centre_from"] == "the subject's box (subject.json)" and data["floor"] is None
+    model_from_world = model_from_colmap.compose(colmap_from_world)
+    assert model_from_world.s == pytest.approx(2.0)
+    assert np.allclose(model_from_world.R, np.eye(3), atol=1e-9)  # +Y up (the phones' level x axes), +Z towards them
+    assert np.allclose(model_from_world.t, 0.0, atol=1e-9)  # the subject's centre at the origin
+    mesh = read_mesh_ply(first.path)
+    front = mesh.vertices[:, 2] > 0.35  # the cap the phones saw lies towards +Z (at its rim and behind it: Poisson's closing surface)
+    assert front.sum() > 500 and np.quantile(np.abs(np.linalg.norm(mesh.vertices[front], axis=1) - 0.6), 0.9) < 0.01  # the
+    # sphere (radius 0.3 x 2) centred at the origin
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.triangles.astype(np.int32)))
+    assert m.is_edge_manifold(allow_boundary_edges=True)
+    # back in COLMAP's frame (what the evaluation does) it lies on the input cloud
+    back = model_from_colmap.inverse().apply(mesh.vertices)
+    centre = colmap_from_world.apply(np.zeros(3))
+    assert np.quantile(np.abs(np.linalg.norm(back[front] - centre, axis=1) - 0.6), 0.9) < 0.01
+    assert first.figures["frame"]["up_from"] == "camera x axes" and not mesh_run(ws, cfg).ran  # current: skipped
+    ws.write_json(ws.scale_path, {"mm_per_unit": 250.0, "source": "known:150", "uncertainty_rel": 0.01})
+    scaled = mesh_run(ws, cfg)
+    assert scaled.ran and frame.read(ws)["units"] == "mm"  # type: ignore[index]
+    v_mm = read_mesh_ply(scaled.path).vertices
+    np.testing.assert_allclose(v_mm, 250.0 * mesh.vertices, rtol=1e-9, atol=1e-9)  # the same mesh, 0.6 COLMAP units = 150 mm
+    assert not mesh_run(ws, cfg).ran
+    ws.write_json(ws.scale_path, {"mm_per_unit": 500.0, "source": "known:300", "uncertainty_rel": 0.01})
+    assert mesh_run(ws, cfg).ran and frame.load(ws).s == 500.0  # type: ignore[union-attr]
+    before = scaled.path.read_bytes()
+    ws.scale_path.write_text('{"mm_per_unit": "a lot"}', encoding="utf-8")
+    with pytest.raises(InputError, match="scale.json: .*mm_per_unit"):
+        mesh_run(ws, cfg)
+    assert scaled.path.read_bytes() == before and frame.load(ws).s == 500.0  # type: ignore[union-attr]  # the last good run's outputs

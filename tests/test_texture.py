@@ -48,7 +48,7 @@ def _views_and_mesh(cap: Path) -> tuple[list, object]:
     return load_views(cap / "images", rec), read_mesh_ply(cap / "gt" / "mesh_world.ply")
 
 
-@pytest.mark.parametrize("mode", [BlendMode.BLEND, BlendMode.BEST])
+@pytest.mark.parametrize("mode", [BlendMode.CHART, BlendMode.BLEND, BlendMode.BEST])
 def test_gt_mesh_rerender_psnr(gt_capture: Path, mode: BlendMode) -> None:
     views, mesh = _views_and_mesh(gt_capture)
     model = texture_mesh(mesh.vertices, mesh.triangles, views, TextureConfig(mode=mode, texture_size=1024))
@@ -126,6 +126,9 @@ def test_atlas_layout_and_limits() -> None:
         make_atlas(1_000_000, 512)
     with pytest.raises(ConfigError, match="texture size"):
         make_atlas(10, 4)
+    for bad in ({"seam_cost": -1.0}, {"chart_padding": 100}, {"label_iterations": 2.5}, {"min_texel_scale": 0.0}):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            TextureConfig(**bad)  # type: ignore[arg-type]
 
 
 def test_atlas_plan_grows_then_simplifies() -> None:
@@ -216,13 +219,15 @@ def _min_psnr(model: object, views: list) -> float:
 def test_atlas_grows_when_that_suffices(sphere_capture: Path) -> None:
     views = _sphere_views(sphere_capture)
     vertices, triangles = _fine_sphere()
-    # 64 px holds 441 faces at 3 texels, 128 1,764, 256 7,225, 512 28,900 >= 20,480: four doublings, no simplification
+    # the charts get fewer texels than photo pixels up to 256 px (0.94 at 256), 2.14 at 512: three doublings; the
+    # 20,480 faces fit 4096 px as cells (1,863,225), so no simplification
     model = texture_mesh(vertices, triangles, views, TextureConfig(texture_size=64))
     fig = model.figures
     assert (fig["texture_size"], fig["texture_size_requested"], fig["simplified"]) == (512, 64, False)
+    assert fig["texels_per_pixel"] >= 1.0
     assert fig["faces"] == fig["faces_in"] == 20_480 and model.texture.shape == (512, 512, 3)
     assert model.triangles is triangles and fig["cell_texels"] == 3
-    assert _min_psnr(model, views) > 33.0  # measured 36.6-41.4 dB per view
+    assert _min_psnr(model, views) > 38.0  # measured 41.2-49.2 dB per view (the per-face atlas: 36.6-41.4)
 
 
 def test_too_many_faces_are_simplified_to_fit(sphere_capture: Path, caplog: pytest.LogCaptureFixture) -> None:
@@ -239,7 +244,7 @@ def test_too_many_faces_are_simplified_to_fit(sphere_capture: Path, caplog: pyte
     assert "simplified copy" in caplog.text
     assert np.array_equal(vertices, before[0]) and np.array_equal(triangles, before[1])  # the input is left alone
     # the coarse sphere still reproduces the views (a neutral grey texture gives 13.5-14.2 dB)
-    assert _min_psnr(model, views) > 28.0  # measured 31.5-35.4 dB per view (all 20,480 faces at 512 px: 36.6-41.4)
+    assert _min_psnr(model, views) > 28.0  # measured 31.9-36.6 dB per view (the per-face atlas: 31.5-35.4)
     with pytest.raises(ConfigError, match="simplify_to_fit is off"):
         texture_mesh(vertices, triangles, views, replace(cfg, simplify_to_fit=False))
 
@@ -283,6 +288,125 @@ def test_exposure_gains_exact() -> None:
     assert np.allclose(prod / prod[0], 1.0, atol=1e-6)
 
 
+def _grid(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A flat n x n grid of unit squares in z = 0, two triangles each (2 n^2 faces, counter-clockwise seen from +z)."""
+    x, y = np.meshgrid(np.arange(n + 1.0), np.arange(n + 1.0))
+    vertices = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], 1)
+    i = np.arange((n + 1) * (n + 1)).reshape(n + 1, n + 1)
+    a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, :-1].ravel(), i[1:, 1:].ravel()
+    return vertices, np.concatenate([np.stack([a, b, c], 1), np.stack([d, c, b], 1)]).astype(np.int64)
+
+
+def test_labelling_trades_view_quality_against_seams() -> None:
+    """A 40 x 40 grid seen by two views, view 0 the better one on the left half, view 1 on the right; 15% of the faces
+    (random) prefer the other view by 5%, and a 4 x 4 patch is seen by no view. Without the seam term the labels copy
+    that noise; with it they are the two halves, one chart each, and belief propagation ends lower than ICM alone."""
+    from sfm_face.texture.charts import chart_ids
+    from sfm_face.texture.labels import UNSEEN, candidates, edge_faces, label_faces, seam_weights
+
+    vertices, triangles = _grid(40)
+    centroid = vertices[triangles].mean(1)
+    left = centroid[:, 0] < 20.0
+    weight = np.where(left[:, None], [[1.0, 0.8]], [[0.8, 1.0]])
+    noise = np.random.default_rng(0).random(len(triangles)) < 0.15
+    weight[noise] = np.where(left[noise, None], [[0.95, 1.0]], [[1.0, 0.95]])
+    visible = np.ones_like(weight, bool)
+    hole = (np.abs(centroid[:, 0] - 8.0) < 2.0) & (np.abs(centroid[:, 1] - 30.0) < 2.0)
+    visible[hole] = False
+    weight[hole] = 0.0
+    cand = candidates(weight, visible, np.full(len(triangles), 0.5))
+    edges, adj, _ = edge_faces(triangles)
+    truth = np.where(hole, UNSEEN, np.where(left, 0, 1))
+    greedy = label_faces(cand, adj, seam_weights(vertices, edges, 0.0))
+    assert np.array_equal(greedy.labels == truth, ~noise | hole)  # the best view of every face, noise included
+    lab = label_faces(cand, adj, seam_weights(vertices, edges, 1.0))
+    assert np.array_equal(lab.labels, truth)  # measured: every face
+    assert chart_ids(lab.labels, adj)[1] == 2
+    icm = label_faces(cand, adj, seam_weights(vertices, edges, 1.0), iterations=0)
+    assert lab.energy <= icm.energy and lab.bp_rounds > 0
+    assert np.array_equal(label_faces(cand, adj, seam_weights(vertices, edges, 1.0)).labels, lab.labels)  # deterministic
+
+
+def test_levelling_makes_both_sides_of_a_seam_meet() -> None:
+    """Two charts on a grid, the right one brighter by 0.1 + 0.004 y along the seam: the global levelling takes out most of
+    the jump (all of a constant offset), the seam blending the rest at the seam vertices, and fades to 0 inside."""
+    from sfm_face.texture.level import global_levelling, make_nodes, seam_blending
+
+    vertices, triangles = _grid(20)
+    labels = np.where(vertices[triangles].mean(1)[:, 0] < 10.0, 0, 1)
+    nodes = make_nodes(triangles, labels, 2)
+    p = vertices[nodes.vertex]
+    base = np.stack([0.3 + 0.01 * p[:, 0], 0.5 - 0.01 * p[:, 1], np.full(len(p), 0.4)], 1)
+    a, b = nodes.seam_pairs.T
+    assert len(a) == 21 and (nodes.label[a] != nodes.label[b]).all() and (nodes.vertex[a] == nodes.vertex[b]).all()
+    flat = base + 0.1 * (nodes.label == 1)[:, None]
+    g = global_levelling(nodes, flat, smoothness=10.0)
+    np.testing.assert_allclose((flat + g)[a], (flat + g)[b], atol=1e-3)  # a constant offset: gone (measured 5.6e-5 left)
+    sloped = base + ((0.1 + 0.004 * p[:, 1]) * (nodes.label == 1))[:, None]
+    g = global_levelling(nodes, sloped, smoothness=10.0)
+    before = np.abs(sloped[a] - sloped[b]).max()
+    after_global = np.abs((sloped + g)[a] - (sloped + g)[b]).max()
+    assert after_global < 0.2 * before  # measured 0.180 -> 0.023
+    h = seam_blending(nodes, sloped + g, band=4)
+    np.testing.assert_allclose((sloped + g + h)[a], (sloped + g + h)[b], atol=1e-12)
+    far = np.abs(p[:, 0] - 10.0) > 5.0  # beyond the 4-ring band
+    assert np.all(h[far] == 0.0) and np.abs(h).max() > 0
+
+
+def test_rasterise_uvs_exact() -> None:
+    """Two triangles making a 6.4 x 6.4 texel square: its 36 texel centres, each once, with barycentrics that give the
+    centre back."""
+    from sfm_face.texture.atlas import rasterise_uvs
+
+    uv = np.array([[[0.1, 0.9], [0.5, 0.9], [0.1, 0.5]], [[0.5, 0.9], [0.5, 0.5], [0.1, 0.5]]])
+    texel, face, bary = rasterise_uvs(uv, 16)
+    assert len(texel) == 36 and len(np.unique(texel)) == 36 and set(face.tolist()) == {0, 1}
+    xy = np.stack([uv[..., 0] * 16, (1 - uv[..., 1]) * 16], -1)
+    np.testing.assert_allclose(np.einsum("nk,nkd->nd", bary, xy[face]), np.stack([texel % 16 + 0.5, texel // 16 + 0.5], 1), atol=1e-6)
+
+
+def test_chart_atlas_on_the_sphere(sphere_capture: Path) -> None:
+    """Four analytic views of the sphere: a few charts fill the atlas without overlapping (their bilinear footprints
+    included), the texture reproduces the views, and with one view 25% darker and no exposure balance the colour
+    levelling hides the seams that view makes."""
+    import cv2
+
+    from sfm_face.texture.atlas import rasterise_uvs
+    from sfm_face.texture.bake import bake, keep_best_views, view_weights
+
+    views = _sphere_views(sphere_capture)
+    vertices, triangles = _fine_sphere()
+    cfg = TextureConfig(texture_size=512)
+    model = texture_mesh(vertices, triangles, views, cfg)
+    fig = model.figures
+    assert fig["mode"] == "chart" and fig["texture_size"] == 512
+    assert 2 <= fig["charts"] <= 8 and fig["atlas_fill"] >= 0.7 and fig["faces_grey_share"] == 0.0  # measured 4 charts, 78%
+    assert _min_psnr(model, views) > 38.0  # measured 41.3-48.3 dB per view (the per-face atlas: 36.6-41.4)
+    assert min(fig["psnr_db"].values()) > 38.0 and set(fig["psnr_db"]) == {v.name for v in views}
+    again = texture_mesh(vertices, triangles, views, cfg)
+    assert np.array_equal(again.texture, model.texture) and np.array_equal(again.corner_uvs, model.corner_uvs)
+    # no two pieces (tiles of the charts) read each other's texels: their 3 x 3 grown coverages are disjoint
+    w = keep_best_views(view_weights(vertices, triangles, views, cfg), cfg.max_views_per_face)
+    baked = bake(vertices, triangles, views, w, cfg, size=512)
+    assert np.array_equal(baked.texture, model.texture) and baked.layout.turned.any()
+    owners = np.full(512 * 512, -1)
+    for k in range(baked.pieces.max() + 1):  # a few dozen pieces
+        mask = np.zeros(512 * 512, np.uint8)
+        mask[rasterise_uvs(baked.corner_uvs[baked.pieces == k], 512)[0]] = 1
+        grown = np.flatnonzero(cv2.dilate(mask.reshape(512, 512), np.ones((3, 3), np.uint8)).ravel())
+        assert (owners[grown] == -1).all(), k
+        owners[grown] = k
+    # one view darker, no exposure balance: seams where its charts meet the others, levelled away
+    dark = list(views)
+    dark[2] = replace(views[2], rgb=(views[2].rgb * 0.75).astype(np.float32))
+    level = texture_mesh(vertices, triangles, dark, replace(cfg, balance_exposure=False))
+    raw = texture_mesh(vertices, triangles, dark, replace(cfg, balance_exposure=False, level_colours=False))
+    assert level.figures["seam_jump_before"] == raw.figures["seam_jump_after"] > 30.0  # measured 46.8 (8-bit RGB)
+    assert level.figures["seam_jump_after"] < 5.0  # measured 2.6
+    for k in (1, 3):  # the untouched views see the darkened charts levelled towards them
+        assert level.figures["psnr_db"][views[k].name] > raw.figures["psnr_db"][views[k].name] + 5.0  # measured 22.3 -> 31.0, 21.9 -> 28.7
+
+
 def test_texture_stage_errors_keep_outputs(tmp_path: Path) -> None:
     from sfm_face.texture import run
     from sfm_face.workspace import Workspace
@@ -315,6 +439,10 @@ def test_end_to_end_demo(tmp_path: Path) -> None:
         assert (obj.parent / f"model.{ext}").stat().st_size > 0
     fig = ws.read_report()["stages"]["texture"]
     assert fig["faces_seen"] > 0.5 * fig["faces"]
+    # the chart atlas on the real pipeline's mesh (depth 8): no grey face, most texels used, levelled seams
+    assert fig["mode"] == "chart" and fig["faces_grey_share"] == 0.0 and fig["charts"] > 1
+    assert fig["atlas_fill"] > 0.6 and fig["seam_jump_after"] < fig["seam_jump_before"]
+    assert fig["psnr_mean_db"] > 17.0  # inside the auto masks; measured 20.1 dB on this mesh of 508 sparse points
     before = obj.read_bytes()
     runner = CliRunner()
     res = runner.invoke(app, ["mesh", str(ws.root), "--octree-depth", "8"])
@@ -327,3 +455,91 @@ def test_end_to_end_demo(tmp_path: Path) -> None:
     assert obj.read_bytes() == before  # a failed run leaves the previous model
     res = runner.invoke(app, ["mesh", str(ws.root), "--octree-depth", "0"])
     assert res.exit_code == 3
+
+
+def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(v (V, 3), vt (T, 2), vn (N, 3), f (F, 3, 3) 0-based v/vt/vn indices) of an OBJ of triangles."""
+    rows: dict[str, list[list[str]]] = {"v": [], "vt": [], "vn": [], "f": []}
+    for line in path.read_text(encoding="ascii").splitlines():
+        key, _, rest = line.partition(" ")
+        if key in rows:
+            rows[key].append(rest.replace("/", " ").split())
+    f = np.array(rows["f"], np.int64).reshape(-1, 3, 3) - 1
+    return (np.array(rows["v"], np.float64), np.array(rows["vt"], np.float64), np.array(rows["vn"], np.float64), f)
+
+
+def test_stage_writes_normals_a_glb_and_the_model_frame(sphere_capture: Path, tmp_path: Path) -> None:
+    """WS/texture in the model frame of orientation.json (a mesh the mesh stage wrote in it): the OBJ has a unit, outward
+    ``vn`` per vertex and is edge-manifold; model.glb, read back by pygltflib (and Open3D), holds the same triangles, UVs and
+    atlas; re-rendered from the cameras (the vertices brought back to COLMAP's frame) the texture scores what texturing
+    the mesh in COLMAP's frame scores."""
+    import open3d as o3d
+    import pygltflib
+
+    from sfm_face.geometry.frame import Similarity
+    from sfm_face.surface import Mesh, write_mesh_ply
+    from sfm_face.texture import run
+    from sfm_face.workspace import Workspace
+
+    ws = Workspace(tmp_path / "ws").create()
+    shutil.copytree(sphere_capture / "images", ws.images_dir)
+    shutil.copytree(sphere_capture / "sparse", ws.sparse_dir)
+    vertices, triangles = _fine_sphere()
+    # a power-of-two scale, an axis permutation and no shift: the mesh comes back to COLMAP's frame bit for bit, so the
+    # stage textures exactly the mesh textured directly below (any rounding could flip a face's label)
+    model_from_colmap = Similarity(s=32.0, R=np.array([[0.0, 0, 1], [0, -1, 0], [1, 0, 0]]), t=np.zeros(3))
+    ws.write_json(ws.orientation_path, {"format_version": 1, **model_from_colmap.as_dict()})
+    write_mesh_ply(ws.root / "mesh" / "poisson_d8.ply", Mesh(vertices=model_from_colmap.apply(vertices), triangles=triangles))
+    cfg = TextureConfig(texture_size=512)
+    obj = run(ws, cfg).path
+    v, vt, vn, f = _read_obj(obj)
+    assert len(vn) == len(v) and np.array_equal(f[:, :, 2], f[:, :, 0]) and np.array_equal(f[:, :, 1], np.arange(3 * len(f)).reshape(-1, 3))
+    np.testing.assert_allclose(np.linalg.norm(vn, axis=1), 1.0, atol=2e-6)
+    outward = np.einsum("ij,ij->i", vn, v - model_from_colmap.t)  # the sphere's centre is the model's t
+    assert (outward > 0).all()
+    np.testing.assert_allclose(model_from_colmap.inverse().apply(v), vertices, atol=1e-6)  # %.7g of 32-unit coordinates
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f[:, :, 0].astype(np.int32)))
+    assert mesh.is_edge_manifold(allow_boundary_edges=True)
+    # the GLB, through an independent reader
+    glb = pygltflib.GLTF2().load(str(obj.parent / "model.glb"))
+    assert glb.asset.version == "2.0" and len(glb.meshes) == 1 and len(glb.meshes[0].primitives) == 1
+    prim = glb.meshes[0].primitives[0]
+    blob = glb.binary_blob()
+
+    def accessor(i: int, dtype: type, width: int) -> np.ndarray:
+        a = glb.accessors[i]
+        view = glb.bufferViews[a.bufferView]
+        return np.frombuffer(blob, dtype, count=a.count * width, offset=view.byteOffset + (a.byteOffset or 0)).reshape(a.count, width)
+
+    pos, nrm, uv = accessor(prim.attributes.POSITION, np.float32, 3), accessor(prim.attributes.NORMAL, np.float32, 3), \
+        accessor(prim.attributes.TEXCOORD_0, np.float32, 2)
+    idx = accessor(prim.indices, np.uint32, 1).reshape(-1, 3)
+    assert prim.mode == 4 and idx.shape == f.shape[:2] and len(pos) <= 3 * len(f)
+    np.testing.assert_allclose(pos[idx], v[f[:, :, 0]], rtol=1e-6, atol=1e-5)  # the same triangles, float32
+    np.testing.assert_allclose(uv[idx], np.stack([vt[:, 0], 1.0 - vt[:, 1]], 1)[f[:, :, 1]], atol=1e-6)  # glTF's v points down
+    np.testing.assert_allclose(nrm[idx], vn[f[:, :, 2]], atol=1e-5)
+    np.testing.assert_allclose(glb.accessors[prim.attributes.POSITION].min, pos.min(0))
+    material = glb.materials[prim.material]
+    image = glb.images[glb.textures[material.pbrMetallicRoughness.baseColorTexture.index].source]
+    view = glb.bufferViews[image.bufferView]
+    assert image.mimeType == "image/png"
+    assert blob[view.byteOffset: view.byteOffset + view.byteLength] == (obj.parent / "model.png").read_bytes()  # the atlas itself
+    assert glb.nodes[glb.scenes[glb.scene].nodes[0]].scale is None  # an unscaled model: no metres to convert to
+    from sfm_face.texture.export import write_glb
+
+    mm = write_glb(tmp_path / "mm.glb", v[:3], np.array([[0, 1, 2]]), vt[:3][None], np.zeros((4, 4, 3), np.float32), metres_per_unit=0.001)
+    assert pygltflib.GLTF2().load(str(mm)).nodes[0].scale == [0.001] * 3  # a model in mm: its node scales it to glTF's metres
+    model = o3d.io.read_triangle_model(str(obj.parent / "model.glb"))
+    assert len(model.meshes) == 1 and np.asarray(model.materials[0].albedo_img).shape == (512, 512, 3)
+    # the texture, brought back to COLMAP's frame, is that of the same mesh textured there (both in 8 bits, as the PNG)
+    import cv2
+
+    views = _sphere_views(sphere_capture)
+    png = cv2.imread(str(obj.parent / "model.png"))[:, :, ::-1].astype(np.float32) / 255.0
+    direct = texture_mesh(vertices, triangles, views, cfg)
+    eight_bit = (np.clip(direct.texture, 0, 1) * 255.0 + 0.5).astype(np.uint8).astype(np.float32) / 255.0
+    back = model_from_colmap.inverse().apply(v)  # the OBJ's %.7g vertices: within 1e-6 of the mesh's
+    for view_ in views:
+        a, hit_a = render_textured(back, f[:, :, 0], vt[f[:, :, 1]], png, view_)
+        b, hit_b = render_textured(direct.vertices, direct.triangles, direct.corner_uvs, eight_bit, view_)
+        assert abs(psnr(a, view_.rgb, hit_a) - psnr(b, view_.rgb, hit_b)) < 0.05, view_.name  # measured within 0.0002 dB (the OBJ's printed digits)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import enum
 import json
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -455,10 +455,27 @@ def compare_points(points: np.ndarray | Geometry, reference: np.ndarray | Geomet
     return CompareReport(distances=dist, grid=grid, transform=T, diagonal=ref.diagonal)
 
 
+def _in_sparse_frame(geometry: Geometry, path: Path) -> Geometry:
+    """A workspace's ``mesh/`` or ``texture/`` file (in the model frame of its ``orientation.json``) in sparse/0's frame,
+    that of the workspace's cameras (``--cloud-cameras WS/sparse/0``); any other file as it is."""
+    from sfm_face.geometry import frame
+
+    folder = path.resolve().parent
+    if folder.name not in ("mesh", "texture"):
+        return geometry
+    model_from_colmap = frame.load(folder.parent)
+    if model_from_colmap is None:
+        return geometry
+    logger.info("%s: in the model frame of %s/orientation.json; compared in sparse/0's frame", path, folder.parent)
+    return replace(geometry, points=model_from_colmap.inverse().apply(geometry.points))
+
+
 def run(cloud_path: str | Path, reference_path: str | Path, config: CompareConfig, *, output: str | Path | None = None,
         cloud_cameras: str | Path | None = None, reference_cameras: str | Path | None = None) -> CompareReport:
     """The ``compare`` command: read both files, compare, write ``compare.json`` + ``profile.png`` to ``output``."""
     cloud, ref = read_geometry(cloud_path), read_geometry(reference_path)
+    if config.align == AlignMode.CAMERAS:  # the cameras are sparse/0's: so must the workspace's mesh be
+        cloud = _in_sparse_frame(cloud, Path(cloud_path))
     cams_c = read_cameras(cloud_cameras) if cloud_cameras is not None else None
     cams_r = read_cameras(reference_cameras) if reference_cameras is not None else None
     report = compare_points(cloud, ref, config, cloud_cameras=cams_c, reference_cameras=cams_r)

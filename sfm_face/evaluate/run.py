@@ -38,6 +38,7 @@ from sfm_face.evaluate.surface import (
     score_points,
     visual_hull_mask,
 )
+from sfm_face.geometry import frame
 from sfm_face.workspace import Workspace
 
 logger = logging.getLogger(__name__)
@@ -77,7 +78,8 @@ def _geometry_points(ws: Workspace, which: str, rec: Any) -> tuple[str, np.ndarr
         raise InputError(f"{dense}: no dense cloud; run `sfm-face dense {ws.root}` first")
     if which in ("auto", "mesh") and meshes:
         pts = np.asarray(o3d.io.read_triangle_mesh(str(meshes[-1])).vertices, np.float64)
-        return "mesh", pts
+        model_from_colmap = frame.load(ws)  # the mesh is in the model frame: back to sparse/0's, as the cameras are
+        return "mesh", pts if model_from_colmap is None else model_from_colmap.inverse().apply(pts)
     if which == "mesh":
         raise InputError(f"{ws.root / 'mesh'}: no mesh; run `sfm-face mesh {ws.root}` first")
     pts = np.array([p.xyz for p in rec.points3D.values()], np.float64).reshape(-1, 3)

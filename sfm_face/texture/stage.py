@@ -15,10 +15,12 @@ from sfm_face.errors import ConfigError, InputError, ReconstructionError
 from sfm_face.progress import Progress
 from sfm_face.surface.poisson import Mesh, read_mesh_ply, simplify
 from sfm_face.surface.stage import latest_mesh
-from sfm_face.texture.atlas import atlas_capacity, make_atlas, plan_atlas
+from sfm_face.texture.atlas import plan_atlas
 from sfm_face.texture.bake import bake, keep_best_views, raycasting_scene, view_weights
-from sfm_face.texture.config import TextureConfig
+from sfm_face.texture.config import BlendMode, TextureConfig
 from sfm_face.texture.export import vertex_colours_from_atlas, write_coloured_ply, write_obj
+from sfm_face.texture.quality import atlas_fill_of, border_edges, seam_jump
+from sfm_face.texture.render import psnr, render_textured
 from sfm_face.texture.views import TexView, load_views
 from sfm_face.workspace import StageResult, Workspace, atomic_dir
 
@@ -76,10 +78,14 @@ def simplified_copy(vertices: NDArray[np.float64], triangles: NDArray[np.int64],
 def texture_mesh(vertices: NDArray[np.float64], triangles: NDArray[np.int64], views: list[TexView], config: TextureConfig) -> TexturedModel:
     """Texture a mesh from posed images (the library form of `sfm-face texture`).
 
-    The atlas is sized for the mesh (:func:`sfm_face.texture.atlas.plan_atlas`): ``texture_size``
-    when the faces fit at ``min_cell_texels`` texels each, else the smallest doubling of it up to
-    ``max_texture_size`` that holds them; a mesh too large even for that is replaced by a
-    simplified copy with as many faces as the atlas holds (:func:`simplified_copy`, a warning,
+    Visibility and view weights (:func:`~sfm_face.texture.bake.view_weights`), one view per face from a labelling
+    that trades view quality against seams (texture/labels.py), charts of connected faces with one view laid out
+    as their photo regions (texture/charts.py), colours levelled across the seams and blended at them
+    (texture/level.py); faces no view sees get a cell each and the colour diffused from the seen surface. The
+    atlas is ``texture_size`` wide, grown by doublings up to ``max_texture_size`` while the charts would get
+    fewer than ``min_texel_scale`` texels per photo pixel; the charts are scaled to fill it. A mesh with more faces
+    than ``max_texture_size`` holds as cells of ``min_cell_texels`` (:func:`sfm_face.texture.atlas.plan_atlas`:
+    every face could be unseen) is replaced by a simplified copy (:func:`simplified_copy`, a warning,
     ``figures["simplified"]``). The inputs are never modified.
 
     Args:
@@ -99,10 +105,8 @@ def texture_mesh(vertices: NDArray[np.float64], triangles: NDArray[np.int64], vi
         raise InputError(f"texture_mesh: vertices (V, 3) and triangles (F, 3) expected, got {vertices.shape} and {triangles.shape}")
     ts = time.perf_counter()
     faces_in, vertices_in = len(triangles), len(vertices)
+    # every face could be unseen and need a cell: the mesh is simplified when the ceiling cannot hold them all
     plan = plan_atlas(faces_in, config.texture_size, max_size=config.max_texture_size, min_cell=config.min_cell_texels)
-    if plan.size != config.texture_size:
-        logger.info("texture: %d faces need a %d px atlas (texture_size %d holds %d at %d texels per face)", faces_in, plan.size,
-                    config.texture_size, atlas_capacity(config.texture_size, config.min_cell_texels), config.min_cell_texels)
     if plan.simplify:
         if not config.simplify_to_fit:
             raise ConfigError(
@@ -115,14 +119,18 @@ def texture_mesh(vertices: NDArray[np.float64], triangles: NDArray[np.int64], vi
                        "(quadric edge collapse, %.1f s), the mesh file keeps all of them (raise max_texture_size to keep more)",
                        faces_in, plan.size, config.min_cell_texels, len(triangles), time.perf_counter() - ts)
     t0 = time.perf_counter()
-    atlas = make_atlas(len(triangles), plan.size, min_cell=config.min_cell_texels)
     scene = raycasting_scene(vertices, triangles)
     w_all = view_weights(vertices, triangles, views, config, scene)
     w = keep_best_views(w_all, config.max_views_per_face)
     t1 = time.perf_counter()
-    baked = bake(vertices, triangles, views, atlas, w, config)
+    baked = bake(vertices, triangles, views, w, config, size=config.texture_size)
     t2 = time.perf_counter()
-    vcol = vertex_colours_from_atlas(triangles, atlas.corner_uvs, baked.texture, len(vertices), baked.seen_faces)
+    seen = baked.seen_faces
+    vcol = vertex_colours_from_atlas(triangles, baked.corner_uvs, baked.texture, len(vertices), seen)
+    size = baked.layout.size
+    lab = baked.labelling
+    labelled = lab.labels[seen]
+    borders = border_edges(triangles, baked.corner_uvs)
     figures = {
         "faces_in": faces_in,
         "vertices_in": vertices_in,
@@ -130,27 +138,69 @@ def texture_mesh(vertices: NDArray[np.float64], triangles: NDArray[np.int64], vi
         "vertices": len(vertices),
         "simplified": plan.simplify,
         "views": len(views),
-        "faces_seen": int(baked.seen_faces.sum()),
-        "faces_unseen_share": float(1.0 - baked.seen_faces.mean()),
+        "faces_seen": int(seen.sum()),
+        "faces_unseen_share": float(1.0 - seen.mean()),
         "faces_filled": int(baked.filled_faces.sum()),
+        "faces_grey_share": float(np.mean(~seen & ~baked.filled_faces)),
         "fill_rings": baked.fill_rings,
-        "mean_views_per_seen_face": float(w_all.visible[baked.seen_faces].sum(1).mean()),
-        "mean_views_blended_per_face": float(w.visible[baked.seen_faces].sum(1).mean()),
-        "best_view_share": {v.name: float(np.mean(baked.best_view[baked.seen_faces] == k)) for k, v in enumerate(views)},
+        "mean_views_per_seen_face": float(w_all.visible[seen].sum(1).mean()),
+        "mean_views_blended_per_face": float(w.visible[seen].sum(1).mean()) if config.mode == BlendMode.BLEND else 1.0,
+        "best_view_share": {v.name: float(np.mean(baked.best_view[seen] == k)) for k, v in enumerate(views)},
+        "label_share": {v.name: float(np.mean(labelled == k)) for k, v in enumerate(views)},
+        "label_is_best_share": float(np.mean(labelled == baked.best_view[seen])),
+        "label_energy": round(lab.energy, 3),
+        "label_seam_energy": round(lab.seam_energy, 3),
+        "label_bp_rounds": lab.bp_rounds,
+        "label_icm_moves": lab.icm_moves,
+        "charts": baked.num_charts,
+        "seam_vertices": baked.seam_vertices,
+        "atlas_fill": atlas_fill_of(baked.covered),
+        "texels_per_pixel": round(baked.layout.scale, 4),
+        "chart_padding": baked.layout.padding,
+        "seam_jump_before": round(seam_jump(baked.unlevelled, triangles, baked.corner_uvs, lab.labels, borders=borders), 3),
+        "seam_jump_after": round(seam_jump(baked.texture, triangles, baked.corner_uvs, lab.labels, borders=borders), 3),
         "gains": {v.name: baked.gains[k].round(4).tolist() for k, v in enumerate(views)},
-        "texture_size": plan.size,
+        "texture_size": size,
         "texture_size_requested": config.texture_size,
         "atlas_capacity_faces": plan.capacity,
-        "cell_texels": atlas.cell,
+        "cell_texels": config.min_cell_texels,
         "mode": str(config.mode),
         "seconds_simplify": round(t0 - ts, 3),
         "seconds_visibility": round(t1 - t0, 3),
         "seconds_bake": round(t2 - t1, 3),
+        **{f"seconds_{k}": round(v, 3) for k, v in baked.seconds.items()},
         "warnings": [f"the mesh's {faces_in} faces do not fit a {plan.size} px atlas: a simplified copy with {len(triangles)} faces "
                      "was textured (WS/mesh keeps them all; raise max_texture_size or lower --octree-depth)"] if plan.simplify else [],
     }
-    return TexturedModel(vertices=vertices, triangles=triangles, corner_uvs=atlas.corner_uvs, texture=baked.texture,
+    figures.update(rerender_psnr(vertices, triangles, baked.corner_uvs, baked.texture, views, config.psnr_views, scene))
+    if size != config.texture_size:
+        logger.info("texture: the charts need a %d px atlas for %.2f texels per photo pixel (texture_size %d)", size,
+                    baked.layout.scale, config.texture_size)
+    return TexturedModel(vertices=vertices, triangles=triangles, corner_uvs=baked.corner_uvs, texture=baked.texture,
                          vertex_colours=vcol, figures=figures)
+
+
+def rerender_psnr(vertices: NDArray[np.float64], triangles: NDArray[np.int64], corner_uvs: NDArray[np.float64],
+                  texture: NDArray[np.float32], views: list[TexView], max_views: int, scene: object | None = None) -> dict[str, Any]:
+    """The textured mesh re-rendered from up to ``max_views`` of the views (evenly spread) against their photos.
+
+    PSNR (dB) inside the view's subject mask where the mesh is hit (every hit pixel when the view has no mask), on
+    every other pixel of every other row (a quarter of the rays: within 0.15 dB of all pixels on the demo):
+    ``psnr_db`` per view, ``psnr_mean_db``, ``psnr_min_db``; nothing when ``max_views`` is 0.
+    """
+    if max_views <= 0 or not views:
+        return {}
+    pick = np.unique(np.linspace(0, len(views) - 1, min(max_views, len(views))).round().astype(int))
+    t0 = time.perf_counter()
+    per_view = {}
+    for k in pick.tolist():
+        v = views[k]
+        img, hit = render_textured(vertices, triangles, corner_uvs, texture, v, scene=scene, stride=2)
+        mask = hit & v.mask[::2, ::2] if v.mask is not None else hit
+        per_view[v.name] = round(psnr(img, v.rgb[::2, ::2], mask), 3)
+    vals = [x for x in per_view.values() if np.isfinite(x)]
+    return {"psnr_db": per_view, "psnr_mean_db": round(float(np.mean(vals)), 3) if vals else float("nan"),
+            "psnr_min_db": round(float(np.min(vals)), 3) if vals else float("nan"), "seconds_psnr": round(time.perf_counter() - t0, 3)}
 
 
 def texture_dir(workspace: Workspace) -> Path:
@@ -165,9 +215,13 @@ def run(workspace: Workspace, config: TextureConfig, *, overwrite: bool = False,
     exposure gains, a per-face atlas of ``config.texture_size`` grown up to ``max_texture_size``
     when the mesh needs it; a mesh too large even for that is textured as a simplified copy (see
     :func:`texture_mesh`; the mesh file is left as it is). Unseen faces take the colour of the seen surface around them (``fill_unseen``), else ``fill_rgb``.
-    Writes ``WS/texture/model.obj`` + ``.mtl`` + ``.png`` and ``model.ply`` (vertex colours) into
-    a temporary folder that replaces ``WS/texture`` only on success. Resumable by config hash and
-    the mesh's and model's fingerprints.
+    Writes ``WS/texture/model.obj`` + ``.mtl`` + ``.png`` (with ``vn`` normals), ``model.glb`` (binary glTF 2.0,
+    the same atlas) and ``model.ply`` (vertex colours) into a temporary folder that replaces ``WS/texture`` only
+    on success. The mesh is in the model frame of ``WS/orientation.json`` (what `sfm-face mesh` writes; a mesh
+    of your own must be in that frame too, or in COLMAP's when there is no orientation.json): its vertices are
+    brought into COLMAP's frame to be projected, and the outputs are written in the model frame, edge-manifold
+    (:func:`sfm_face.surface.stage.edge_manifold_faces`). Resumable by config hash and the mesh's, the
+    orientation's and the model's fingerprints.
 
     Returns:
         ``WS/texture/model.obj``.
@@ -185,9 +239,9 @@ def run(workspace: Workspace, config: TextureConfig, *, overwrite: bool = False,
     model = workspace.sparse_model_dir(0)
     out_dir = texture_dir(workspace)
     out = out_dir / "model.obj"
-    outputs = [out, out_dir / "model.mtl", out_dir / "model.png", out_dir / "model.ply"]
-    inputs = [p for p in [mesh_file, workspace.masks_dir] + [model / f for f in ("cameras.bin", "images.bin", "cameras.txt", "images.txt")]
-              if p.exists()]
+    outputs = [out, out_dir / "model.mtl", out_dir / "model.png", out_dir / "model.glb", out_dir / "model.ply"]
+    inputs = [p for p in [mesh_file, workspace.masks_dir, workspace.orientation_path]
+              + [model / f for f in ("cameras.bin", "images.bin", "cameras.txt", "images.txt")] if p.exists()]
     ours = workspace.rel(mesh_file) in workspace.read_manifest("mesh").get("outputs", {})
     st = workspace.stage(STAGE, config, FORMAT, inputs=inputs, after=["mapping", "mesh"] if ours else ["mapping"], outputs=[out_dir],
                          overwrite=overwrite)
@@ -195,17 +249,32 @@ def run(workspace: Workspace, config: TextureConfig, *, overwrite: bool = False,
         return st.skipped(out)
     t0 = time.perf_counter()
     with progress.task("texture: visibility, blending, atlas", total=3) as task:
+        from sfm_face.geometry import frame
+        from sfm_face.surface.stage import edge_manifold_faces
+        from sfm_face.texture.export import png_bytes, vertex_normals, write_glb
+
         mesh = read_mesh_ply(mesh_file)
+        orientation = frame.read(workspace)  # the mesh's frame (the mesh stage's)
+        model_from_colmap = frame.Similarity.from_dict(orientation) if orientation else frame.Similarity.identity()
+        metres_per_unit = 0.001 if orientation and orientation.get("units") == "mm" else None
         rec = workspace.read_sparse_model()
         views = load_views(workspace.images_dir, rec, workspace.masks_dir if workspace.masks_dir.is_dir() else None)
         task.advance()
-        model_tex = texture_mesh(mesh.vertices, mesh.triangles, views, config)
+        model_tex = texture_mesh(model_from_colmap.inverse().apply(mesh.vertices), mesh.triangles, views, config)
         task.advance()
+        vertices = model_from_colmap.apply(model_tex.vertices)  # back into the model frame
+        keep, _ = edge_manifold_faces(vertices, model_tex.triangles)  # a no-op on the mesh stage's meshes; a simplified copy may need it
+        triangles, corner_uvs = model_tex.triangles[keep], model_tex.corner_uvs[keep]
+        normals = vertex_normals(vertices, triangles)
         with atomic_dir(out_dir) as tmp:
-            write_obj(tmp, "model", model_tex.vertices, model_tex.triangles, model_tex.corner_uvs, model_tex.texture)
-            write_coloured_ply(tmp / "model.ply", model_tex.vertices, model_tex.triangles, model_tex.vertex_colours)
+            png = png_bytes(model_tex.texture, tmp / "model.png")
+            write_obj(tmp, "model", vertices, triangles, corner_uvs, model_tex.texture, normals=normals, png=png)
+            write_glb(tmp / "model.glb", vertices, triangles, corner_uvs, model_tex.texture, normals=normals, png=png,
+                      metres_per_unit=metres_per_unit)
+            write_coloured_ply(tmp / "model.ply", vertices, triangles, model_tex.vertex_colours)
         task.advance()
-    figures = {"seconds": round(time.perf_counter() - t0, 3), "mesh": workspace.rel(mesh_file), **model_tex.figures}
+    figures = {"seconds": round(time.perf_counter() - t0, 3), "mesh": workspace.rel(mesh_file), **model_tex.figures,
+               "faces_written": int(keep.sum()), "faces_removed_non_manifold": int((~keep).sum()), "frame": {"units": (orientation or {}).get("units", "colmap"), **model_from_colmap.as_dict()}}
     result = st.done(figures, path=out)
     logger.info("texture: %d faces (%d seen) in a %d px atlas in %.1f s -> %s", len(model_tex.triangles), model_tex.figures["faces_seen"],
                 model_tex.figures["texture_size"], figures["seconds"], out)

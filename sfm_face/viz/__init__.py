@@ -48,6 +48,7 @@ from sfm_face.viz.scene import (
     SparseScene,
     TriMesh,
     find_artifacts,
+    in_sparse_frame,
     load_cloud,
     load_matches,
     load_mesh,
@@ -58,7 +59,7 @@ from sfm_face.viz.views import cloud_renders, mesh_renders, viewpoints
 __all__ = [
     "Artifacts", "DenseCloud", "MatchMatrix", "SparseScene", "TriMesh",
     "camera_layout_figure", "cloud_fields_figure", "cloud_renders", "cloud_sliders", "display_mesh", "figure_to_png", "filter_cloud",
-    "find_artifacts", "have_ipywidgets", "have_plotly", "image_to_png", "interactive_frontend", "load_cloud", "load_dense_cloud",
+    "find_artifacts", "have_ipywidgets", "in_sparse_frame", "have_plotly", "image_to_png", "interactive_frontend", "load_cloud", "load_dense_cloud",
     "load_matches", "load_mesh", "load_sparse", "look_at", "matches_figure", "mesh_renders", "orbit_views", "read_csv_table",
     "render_mesh", "render_points", "renders_figure", "reprojection_figure", "scene_figure", "show", "show_cloud", "subject_box",
     "table_figure", "thumbnails_figure", "timing_figure", "viewpoints",

@@ -196,8 +196,24 @@ def load_cloud(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.float6
     return pts, cols
 
 
-def load_mesh(path: str | Path) -> TriMesh | None:
-    """A triangle mesh (.ply/.obj) with its vertex colours when it has them; None if absent or empty."""
+def in_sparse_frame(mesh: TriMesh, workspace: Workspace | str | Path) -> TriMesh:
+    """``mesh`` of the workspace's mesh/ or texture/ (in the model frame: upright, centred, maybe mm) brought to
+    sparse/0's frame, that of the cameras; unchanged when the workspace has no ``orientation.json``."""
+    from sfm_face.geometry import frame
+
+    ws = workspace if isinstance(workspace, Workspace) else Workspace(Path(workspace))
+    model_from_colmap = frame.load(ws)
+    if model_from_colmap is None:
+        return mesh
+    return TriMesh(vertices=model_from_colmap.inverse().apply(mesh.vertices), triangles=mesh.triangles, colours=mesh.colours)
+
+
+def load_mesh(path: str | Path, workspace: Workspace | str | Path | None = None) -> TriMesh | None:
+    """A triangle mesh (.ply/.obj) with its vertex colours when it has them; None if absent or empty.
+
+    With ``workspace`` (the one the mesh belongs to), the vertices are in sparse/0's frame, where the
+    cameras are (:func:`in_sparse_frame`); without it, as in the file.
+    """
     path = Path(path)
     if not path.exists():
         return None
@@ -208,7 +224,8 @@ def load_mesh(path: str | Path) -> TriMesh | None:
         logger.warning("%s: no triangles", path)
         return None
     cols = np.asarray(m.vertex_colors, np.float64) if m.has_vertex_colors() else None
-    return TriMesh(vertices=np.asarray(m.vertices, np.float64), triangles=np.asarray(m.triangles, np.int64), colours=cols)
+    mesh = TriMesh(vertices=np.asarray(m.vertices, np.float64), triangles=np.asarray(m.triangles, np.int64), colours=cols)
+    return mesh if workspace is None else in_sparse_frame(mesh, workspace)
 
 
 @dataclass(frozen=True)
