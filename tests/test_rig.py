@@ -115,7 +115,7 @@ def test_rig_mode_beats_the_single_instant(rig_run: tuple[Workspace, dict], spot
 
 
 def test_still_head_says_rig_mode_adds_nothing(tmp_path: Path) -> None:
-    capture = _render(tmp_path / "still", turn=0.0, nod=0.0, size=(640, 360), duration=2.0)
+    capture = _render(tmp_path / "still", turn=0.0, nod=0.0, size=(480, 270), duration=1.5)
     ws = Workspace(tmp_path / "ws")
     cfg = pipeline.PipelineConfig(keyframes=KeyframeConfig(num_keyframes=4), until=pipeline.Stage.SPARSE, video_mode=pipeline.VideoMode.RIG)
     pipeline.run(_videos(capture), ws, cfg)
