@@ -55,9 +55,7 @@ def scores(ws: Workspace, capture: Path, instants: list[str] | None, icp: bool, 
     rec = pycolmap.Reconstruction(str(ws.sparse_model_dir(0)))
     if geometry == "mesh":
         xyz = read_mesh_ply(latest_mesh(ws)).vertices
-        model_from_colmap = frame.load(ws)  # the mesh is in the model frame: back to sparse/0's
-        if model_from_colmap is not None:
-            xyz = model_from_colmap.inverse().apply(xyz)
+        xyz = frame.in_colmap(ws, xyz)  # the mesh is in the model frame: back to sparse/0's
     else:
         pts = read_points_ply(ws.root / "dense" / "points.ply")
         xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=1)

@@ -103,9 +103,7 @@ def figures(root: Path, cfg: TextureConfig) -> dict[str, Any]:
 
     ws = Workspace(root)
     mesh = read_mesh_ply(latest_mesh(ws))  # type: ignore[arg-type]
-    model_from_colmap = frame.load(ws)  # WS/mesh is in the model frame: back to the cameras' (what the stage does)
-    if model_from_colmap is not None:
-        mesh = dataclasses.replace(mesh, vertices=model_from_colmap.inverse().apply(mesh.vertices))
+    mesh = dataclasses.replace(mesh, vertices=frame.in_colmap(ws, mesh.vertices))  # WS/mesh is in the model frame: back to the cameras'
     rec = pycolmap.Reconstruction(str(ws.sparse_model_dir(0)))
     views = load_views(ws.images_dir, rec, ws.masks_dir if ws.masks_dir.is_dir() else None)
     t0 = time.perf_counter()
@@ -164,9 +162,7 @@ def pair_png(root: Path, out: Path, view: int = 1, height: int = 320) -> None:
 
     ws = Workspace(root)
     vertices, triangles, uvs = read_obj(ws.texture_dir / "model.obj")
-    model_from_colmap = frame.load(ws)
-    if model_from_colmap is not None:
-        vertices = model_from_colmap.inverse().apply(vertices)
+    vertices = frame.in_colmap(ws, vertices)
     atlas = cv2.imread(str(ws.texture_dir / "model.png"))[:, :, ::-1].astype(np.float32) / 255.0
     v = load_views(ws.images_dir, pycolmap.Reconstruction(str(ws.sparse_model_dir(0))))[view]
     img, hit = render_textured(vertices, triangles, uvs, atlas, v)

@@ -37,9 +37,7 @@ def main() -> None:
     ws = Workspace(args.workspace)
     textured = ws.root / "texture" / "model.ply"
     mesh = read_mesh_ply(textured if textured.exists() else latest_mesh(ws))  # type: ignore[arg-type]
-    model_from_colmap = frame.load(ws)  # mesh/ and texture/ are in the model frame: back to the cameras' frame
-    if model_from_colmap is not None:
-        mesh = dataclasses.replace(mesh, vertices=model_from_colmap.inverse().apply(mesh.vertices))
+    mesh = dataclasses.replace(mesh, vertices=frame.in_colmap(ws, mesh.vertices))  # mesh/ and texture/: the model frame
     rec = pycolmap.Reconstruction(str(ws.sparse_model_dir(0)))
     images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
     rows = []

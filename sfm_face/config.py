@@ -13,12 +13,28 @@ import enum
 import hashlib
 import json
 import math
+import os
 import types
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, TypeVar
 
-from sfm_face.errors import ConfigError
+from sfm_face.errors import ConfigError, InputError
+
+
+def read_json_file(path: str | os.PathLike[str], *, what: str, option: str, form: str) -> Any:
+    """The JSON a user gives with ``option`` (a landmarks or points file, ...), parsed.
+
+    Raises:
+        InputError: a missing file ("no such {what}; give {option} with {form}") or one that is not JSON.
+    """
+    try:
+        return json.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such {what}; give {option} with {form}") from None
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not readable JSON ({exc}); give {form}") from None
 
 
 def check_value(config: Any, name: str, *, lo: float | None = None, hi: float | None = None, integer: bool = False,

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from sfm_face.config import read_json_file
 from sfm_face.errors import InputError
 from sfm_face.workspace import Workspace
 
@@ -140,12 +141,7 @@ def read_landmarks(path: Path) -> tuple[dict[str, NDArray[np.float64]], list[tup
         InputError: a missing or malformed file, naming what is wrong and the form.
     """
     form = '{"name": [x, y, z], ...} (2 or more points) or {"points": {...}, "pairs": [["a", "b"], ...]}'
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such landmarks file; give --landmarks L.json with {form}") from None
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: not readable JSON ({exc}); give {form}") from None
+    data = read_json_file(path, what="landmarks file", option="--landmarks L.json", form=form)
     if not isinstance(data, dict):
         raise InputError(f"{path}: expected a JSON object, {form}")
     raw = data.get("points") if isinstance(data.get("points"), dict) else data

@@ -158,13 +158,6 @@ class _Report:
         if self.art.sparse is None and self.stages.get("mapping") is not None:
             self.warnings.append("report.json has a mapping stage but sparse/0 is missing")
 
-    def in_colmap(self, mesh: Any) -> Any:
-        """``mesh`` (a ``viz.TriMesh`` of mesh/ or texture/, in the model frame) in sparse/0's frame, that of the phones
-        the renders are framed from (unchanged without ``WS/orientation.json``)."""
-        from sfm_face import viz
-
-        return viz.in_sparse_frame(mesh, self.ws)
-
     # -- sections --------------------------------------------------------------------------------
     def summary(self) -> str:
         m, mt = self.stages.get("mapping", {}), self.stages.get("matching", {})
@@ -289,8 +282,7 @@ class _Report:
         if self.art.mesh is None:
             parts.append(_not_run("mesh", "`sfm-face mesh WS` writes WS/mesh/poisson_d10.ply"))
         else:
-            mesh = viz.load_mesh(self.art.mesh)
-            mesh = None if mesh is None else self.in_colmap(mesh)
+            mesh = viz.load_mesh(self.art.mesh, self.ws)  # in sparse/0's frame, that of the cameras the renders are framed from
             if mesh is None:
                 parts.append(_not_run("mesh", f"{self.art.mesh.name} has no triangles"))
             else:
@@ -301,9 +293,8 @@ class _Report:
         if self.art.textured is None:
             parts.append(_not_run("texture", "`sfm-face texture WS` writes WS/texture/model.obj"))
         else:
-            tm = viz.load_mesh(self.art.textured)
+            tm = viz.load_mesh(self.art.textured, self.ws)
             if tm is not None:
-                tm = self.in_colmap(tm)
                 renders = viz.mesh_renders(tm, self.scene, size=self.render_size, use_colours=True)
                 fig = viz.renders_figure([r for _, r in renders], [t for t, _ in renders])
                 parts.append(f"<p>textured mesh {_esc(self.art.textured.name)} (vertex colours of the atlas).</p>")

@@ -153,22 +153,17 @@ def write_thumbnail(workspace: Workspace, path: Path, *, size: int = THUMBNAIL_P
     orientation.json to sparse/0's, where the phones are). Rendered again only when the textured
     mesh is newer than ``path``.
     """
-    import dataclasses
 
     from sfm_face import viz
-    from sfm_face.geometry import frame
 
     art = viz.find_artifacts(workspace)
     if art.textured is None:
         return None
     if path.exists() and path.stat().st_mtime_ns >= art.textured.stat().st_mtime_ns:
         return path
-    mesh = viz.load_mesh(art.textured)
+    mesh = viz.load_mesh(art.textured, workspace)  # in sparse/0's frame, where the cameras it is rendered from are
     if mesh is None:
         return None
-    model_from_colmap = frame.load(workspace)
-    if model_from_colmap is not None:
-        mesh = dataclasses.replace(mesh, vertices=model_from_colmap.inverse().apply(mesh.vertices))
     scene = viz.load_sparse(art.sparse) if art.sparse is not None else None
     _, image = viz.mesh_renders(mesh, scene, size=size, use_colours=True)[0]
     with atomic_path(path, suffix=".png") as tmp:

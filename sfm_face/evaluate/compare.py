@@ -463,11 +463,10 @@ def _in_sparse_frame(geometry: Geometry, path: Path) -> Geometry:
     folder = path.resolve().parent
     if folder.name not in ("mesh", "texture"):
         return geometry
-    model_from_colmap = frame.load(folder.parent)
-    if model_from_colmap is None:
+    if frame.read(folder.parent) is None:
         return geometry
     logger.info("%s: in the model frame of %s/orientation.json; compared in sparse/0's frame", path, folder.parent)
-    return replace(geometry, points=model_from_colmap.inverse().apply(geometry.points))
+    return replace(geometry, points=frame.in_colmap(folder.parent, geometry.points))
 
 
 def run(cloud_path: str | Path, reference_path: str | Path, config: CompareConfig, *, output: str | Path | None = None,

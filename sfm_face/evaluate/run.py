@@ -78,8 +78,7 @@ def _geometry_points(ws: Workspace, which: str, rec: Any) -> tuple[str, np.ndarr
         raise InputError(f"{dense}: no dense cloud; run `sfm-face dense {ws.root}` first")
     if which in ("auto", "mesh") and meshes:
         pts = np.asarray(o3d.io.read_triangle_mesh(str(meshes[-1])).vertices, np.float64)
-        model_from_colmap = frame.load(ws)  # the mesh is in the model frame: back to sparse/0's, as the cameras are
-        return "mesh", pts if model_from_colmap is None else model_from_colmap.inverse().apply(pts)
+        return "mesh", frame.in_colmap(ws, pts)  # the mesh is in the model frame: back to sparse/0's, as the cameras are
     if which == "mesh":
         raise InputError(f"{ws.root / 'mesh'}: no mesh; run `sfm-face mesh {ws.root}` first")
     pts = np.array([p.xyz for p in rec.points3D.values()], np.float64).reshape(-1, 3)

@@ -448,5 +448,16 @@ def load(source: _HasOrientationPath | str | os.PathLike[str]) -> Similarity | N
     return None if data is None else Similarity.from_dict(data)
 
 
+def in_colmap(source: _HasOrientationPath | str | os.PathLike[str], points: NDArray[np.floating]) -> NDArray[np.float64]:
+    """(N, 3) points of the workspace's mesh/ or texture/ (in the model frame) in sparse/0's frame, where the
+    cameras are; as they are (float64) when the workspace has no ``orientation.json``.
+
+    Raises:
+        InputError: as :func:`read`.
+    """
+    model_from_colmap = load(source)
+    return np.asarray(points, np.float64) if model_from_colmap is None else model_from_colmap.inverse().apply(points)
+
+
 __all__ = ["FORMAT", "ORIENTATION_NAME", "FloorPlane", "FrameConfig", "Orientation", "Similarity", "angle_deg", "estimate_orientation",
-           "find_floor", "identity_orientation", "load", "read", "up_from_cameras"]
+           "find_floor", "identity_orientation", "in_colmap", "load", "read", "up_from_cameras"]

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from sfm_face.config import read_json_file
 from sfm_face.errors import InputError
 from sfm_face.geometry.camera import Camera
 from sfm_face.scale.triangulate import normalised_points, reprojection_errors, triangulate
@@ -108,12 +109,7 @@ def read_points(path: Path) -> dict[str, Any]:
         InputError: a missing or malformed file, naming what is wrong.
     """
     form = 'two entries, each [x, y, z] in sparse/0\'s frame or {"image.png": [u, v], ...} in 2+ images'
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such points file; give --scale-points P.json with {form}") from None
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: not readable JSON ({exc}); give {form}") from None
+    data = read_json_file(path, what="points file", option="--scale-points P.json", form=form)
     if not isinstance(data, dict) or len(data) != 2:
         raise InputError(f"{path}: expected a JSON object with {form}; it has {len(data) if isinstance(data, dict) else type(data).__name__}")
     out: dict[str, Any] = {}

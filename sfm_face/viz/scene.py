@@ -202,10 +202,7 @@ def in_sparse_frame(mesh: TriMesh, workspace: Workspace | str | Path) -> TriMesh
     from sfm_face.geometry import frame
 
     ws = workspace if isinstance(workspace, Workspace) else Workspace(Path(workspace))
-    model_from_colmap = frame.load(ws)
-    if model_from_colmap is None:
-        return mesh
-    return TriMesh(vertices=model_from_colmap.inverse().apply(mesh.vertices), triangles=mesh.triangles, colours=mesh.colours)
+    return TriMesh(vertices=frame.in_colmap(ws, mesh.vertices), triangles=mesh.triangles, colours=mesh.colours)
 
 
 def load_mesh(path: str | Path, workspace: Workspace | str | Path | None = None) -> TriMesh | None:
