@@ -142,6 +142,18 @@ def make_backdrop(
     )
 
 
+_STATIC_VIEWS_KEPT = 4  # cameras whose static part `RenderScene.render` keeps (a video renders one phone at a time)
+
+
+@dataclass(frozen=True, kw_only=True)
+class _StaticView:
+    """What one camera sees of the static scene."""
+
+    rays: NDArray[np.float32]  # (H * W, 6) its pixel rays (`pixel_rays`)
+    t_hit: NDArray[np.float32]  # (H * W,) distance to the backdrop or board along each ray; inf where none
+    colour: NDArray[np.float32]  # (H * W, 3) their shaded colour in [0, 1]; the background colour where none
+
+
 def pixel_rays(camera: Camera) -> NDArray[np.float32]:
     """One ray per pixel centre, in the world frame, row-major.
 
@@ -204,6 +216,12 @@ class RenderScene:
         self._tri_subject = o3c.Tensor(mesh.triangles.astype(np.uint32))
         self._world_from_subject: NDArray[np.float64] | None = None
         self._scene: o3d.t.geometry.RaycastingScene | None = None
+        # For `render`: the subject alone at its last pose, and each recent camera's static part
+        self._subject_pose: NDArray[np.float64] | None = None
+        self._subject_scene: o3d.t.geometry.RaycastingScene | None = None
+        self._subject_vertices: NDArray[np.float64] | None = None
+        self._subject_source: NDArray[np.float64] | None = None  # the mesh vertices they were posed from
+        self._static_views: dict[bytes, _StaticView] = {}
 
     def set_pose(self, world_from_subject: NDArray[np.float64]) -> None:
         """Move the subject; rebuilds the ray-casting scene if the pose changed.
@@ -256,6 +274,13 @@ class RenderScene:
     ) -> NDArray[np.uint8]:
         """Render one image.
 
+        The static part (backdrop and board: the phones stand still) is cast and shaded once per camera and
+        kept for the next frames (:meth:`_static_view`); each frame casts only the pixels inside the bounding
+        box of the subject's projected vertices against the subject alone, and the subject wins where its hit
+        is nearer than the static one. That is the first hit of the whole scene, at about a third of the cost
+        of casting every pixel against it (a 960x540 video frame: 0.18 s of rays and 0.13 s of backdrop shading
+        per frame before).
+
         Args:
             camera: The camera.
             world_from_subject: (4, 4) pose of the subject.
@@ -265,36 +290,24 @@ class RenderScene:
         Returns:
             (H, W, 3) uint8 RGB image.
         """
-        self.set_pose(world_from_subject)
-        rays = pixel_rays(camera)
-        hit = self.cast(rays)
-        n = rays.shape[0]
-        gid = hit["geometry_ids"]
-        prim = hit["primitive_ids"]
-        bary = hit["primitive_uvs"]
-        out = np.empty((n, 3), np.float32)
-        out[:] = np.asarray(self.config.background_rgb, np.float32)
-
-        subj = np.flatnonzero(gid == SUBJECT_GEOMETRY)
-        if subj.size:
-            f = prim[subj].astype(np.int64)
-            b = bary[subj].astype(np.float64)
-            alb = albedo_at(self.mesh, f, b)
-            nrm = interpolate_normals(self.normals_in_subject, self.mesh.triangles, f, b)
-            nrm = nrm @ world_from_subject[:3, :3].T
-            out[subj] = lambert(alb, nrm, self.config)
-
-        if self.backdrop is not None:
-            back = np.flatnonzero(gid == SUBJECT_GEOMETRY + 1)
-            if back.size:
-                out[back] = self._shade_backdrop(prim[back].astype(np.int64), bary[back])
-
-        if self.board is not None:
-            on_board = np.flatnonzero(gid == self.board_geometry)
-            if on_board.size:
-                alb = self.board.shade_pixels(camera, on_board, self.board_supersample)
-                normal = np.broadcast_to(self.board.normal_in_world, (on_board.size, 3))
-                out[on_board] = lambert(alb, normal, self.config)
+        static = self._static_view(camera)
+        out = static.colour.copy()
+        box = self._subject_box(camera, world_from_subject)
+        if box is not None:
+            (c0, r0), (c1, r1) = box
+            idx = (np.arange(r0, r1, dtype=np.int64)[:, None] * camera.width + np.arange(c0, c1)[None, :]).ravel()
+            scene = self._posed_subject(world_from_subject)
+            res = scene.cast_rays(o3c.Tensor(static.rays[idx]))
+            t_hit = res["t_hit"].numpy()
+            near = np.flatnonzero(t_hit < static.t_hit[idx])
+            if near.size:
+                subj = idx[near]
+                f = res["primitive_ids"].numpy()[near].astype(np.int64)
+                b = res["primitive_uvs"].numpy()[near].astype(np.float64)
+                alb = albedo_at(self.mesh, f, b)
+                nrm = interpolate_normals(self.normals_in_subject, self.mesh.triangles, f, b)
+                nrm = nrm @ world_from_subject[:3, :3].T
+                out[subj] = lambert(alb, nrm, self.config)
 
         img = out.reshape(camera.height, camera.width, 3)
         img *= 255.0 * gain
@@ -305,6 +318,93 @@ class RenderScene:
         img += 0.5
         np.clip(img, 0.0, 255.0, out=img)
         return img.astype(np.uint8)
+
+    def _static_view(self, camera: Camera) -> _StaticView:
+        """The camera's rays, and the first hit and shaded colour of the static scene (backdrop, board) along
+        them: computed once per camera, the last few kept."""
+        key = b"".join(
+            np.ascontiguousarray(a, np.float64).tobytes()
+            for a in (camera.K, camera.R, camera.t, np.asarray([camera.width, camera.height], np.float64))
+        )
+        view = self._static_views.get(key)
+        if view is not None:
+            return view
+        rays = pixel_rays(camera)
+        n = rays.shape[0]
+        colour = np.empty((n, 3), np.float32)
+        colour[:] = np.asarray(self.config.background_rgb, np.float32)
+        t_hit = np.full(n, np.inf, np.float32)
+        if self.backdrop is not None or self.board is not None:
+            scene = o3d.t.geometry.RaycastingScene()
+            board_id = -1
+            if self.backdrop is not None:
+                scene.add_triangles(
+                    o3c.Tensor(self.backdrop.vertices.astype(np.float32)),
+                    o3c.Tensor(self.backdrop.triangles.astype(np.uint32)),
+                )
+            if self.board is not None:
+                bv, bt = self.board.triangles_in_world()
+                board_id = scene.add_triangles(o3c.Tensor(bv.astype(np.float32)), o3c.Tensor(bt.astype(np.uint32)))
+            res = scene.cast_rays(o3c.Tensor(rays))
+            t_hit = res["t_hit"].numpy().astype(np.float32)
+            gid = res["geometry_ids"].numpy()
+            prim = res["primitive_ids"].numpy()
+            bary = res["primitive_uvs"].numpy()
+            if self.backdrop is not None:
+                back = np.flatnonzero(gid == 0)
+                if back.size:
+                    colour[back] = self._shade_backdrop(prim[back].astype(np.int64), bary[back])
+            if self.board is not None:
+                on_board = np.flatnonzero(gid == board_id)
+                if on_board.size:
+                    alb = self.board.shade_pixels(camera, on_board, self.board_supersample)
+                    normal = np.broadcast_to(self.board.normal_in_world, (on_board.size, 3))
+                    colour[on_board] = lambert(alb, normal, self.config)
+        view = _StaticView(rays=rays, t_hit=t_hit, colour=colour)
+        while len(self._static_views) >= _STATIC_VIEWS_KEPT:
+            self._static_views.pop(next(iter(self._static_views)))
+        self._static_views[key] = view
+        return view
+
+    def _posed_subject(self, world_from_subject: NDArray[np.float64]) -> o3d.t.geometry.RaycastingScene:
+        """A ray-casting scene of the subject alone at this pose (rebuilt when the pose or the mesh changes)."""
+        v = self._posed_vertices(world_from_subject)
+        if self._subject_scene is None:
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(o3c.Tensor(v.astype(np.float32)), self._tri_subject)
+            self._subject_scene = scene
+        return self._subject_scene
+
+    def _posed_vertices(self, world_from_subject: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(V, 3) subject vertices in the world at this pose (cached with the pose)."""
+        if (
+            self._subject_vertices is None
+            or self._subject_pose is None
+            or self._subject_source is not self.mesh.vertices
+            or not np.array_equal(self._subject_pose, world_from_subject)
+        ):
+            self._subject_vertices = transform_points(world_from_subject, self.mesh.vertices)
+            self._subject_pose = np.array(world_from_subject, np.float64)
+            self._subject_source = self.mesh.vertices
+            self._subject_scene = None
+        return self._subject_vertices
+
+    def _subject_box(self, camera: Camera, world_from_subject: NDArray[np.float64]) -> tuple[tuple[int, int], tuple[int, int]] | None:
+        """The pixels whose centres can see the subject: ((col0, row0), (col1, row1)), end-exclusive, from the
+        bounding box of its projected vertices (a triangle in front of the camera projects inside its vertices'
+        box); the whole image when a vertex is behind the camera; None when the box misses the image."""
+        p_cam = self._posed_vertices(world_from_subject) @ camera.R.T + camera.t
+        z = p_cam[:, 2]
+        if not np.all(z > 0):
+            return (0, 0), (camera.width, camera.height)
+        uv = (p_cam[:, :2] / z[:, None]) @ camera.K[:2, :2].T + camera.K[:2, 2]  # pinhole, as the rays
+        lo = np.floor(uv.min(axis=0) - 1.0)
+        hi = np.ceil(uv.max(axis=0) + 1.0)
+        c0, r0 = int(max(lo[0], 0)), int(max(lo[1], 0))
+        c1, r1 = int(min(hi[0], camera.width)), int(min(hi[1], camera.height))
+        if c1 <= c0 or r1 <= r0:
+            return None
+        return (c0, r0), (c1, r1)
 
     def _shade_backdrop(
         self, face_ids: NDArray[np.int64], bary: NDArray[np.float32]
