@@ -395,6 +395,8 @@ def synth(
     board: Annotated[str | None, typer.Option(help="Stand a printed ChArUco board beside the subject: charuco,SQUARES_X,SQUARES_Y,SQUARE_MM,MARKER_MM[,DICT] "
                                               "(the --scale board: grammar); its corners go to gt/board.json (docs/scale.md).")] = None,
     mm_per_unit: Annotated[float, typer.Option(help="Millimetres per mesh unit, for --board (1000: the mesh is in metres).")] = 1000.0,
+    deform: Annotated[str, typer.Option(help="With --videos: a deforming sample head, comma-separated parts: jaw (opens), ears (turn); "
+                                             "a known motion of each vertex over time, in gt/deform.json (docs/fit.md).")] = "",
 ) -> None:
     """Render a synthetic multi-phone capture of a textured mesh with exact ground truth."""
     _setup_logging(_state["verbose"])
@@ -411,6 +413,11 @@ def synth(
         det = DetailConfig(seed=seed) if detail else None
         tex = str(texture) if texture else None
         brd = None if board is None else BoardConfig(spec=parse_board(board, option="--board"), mm_per_unit=mm_per_unit)
+        from sfm_face.synthetic.deform import parse_deform
+
+        motion = parse_deform(deform)
+        if motion is not None and not videos:
+            raise ConfigError(f"--deform {deform!r}: a deforming subject needs --videos (stills are one instant)")
         if not videos:
             return render_stills(mesh, output, StillsConfig(rig=rig, detail=det, texture=tex, seed=seed, board=brd))
         try:
@@ -418,7 +425,7 @@ def synth(
         except ValueError:
             raise ConfigError(f"--no-audio {no_audio!r}: expected phone numbers like '2,4'") from None
         cfg = VideoConfig(rig=rig, detail=det, texture=tex, duration_s=duration, fps=fps, turn_deg=turn, nod_deg=nod,
-                          drop_audio_phones=dropped, variable_frame_rate=vfr, flash=flash, seed=seed, board=brd)
+                          drop_audio_phones=dropped, variable_frame_rate=vfr, flash=flash, seed=seed, board=brd, deform=motion)
         return render_videos(mesh, output, cfg)
 
     with console.status("rendering"):
@@ -793,6 +800,43 @@ def _print_scale(result: StageResult | None) -> None:
         f"from {_e(fig.get('source', '?'))}{views}; {_e(result.path)}, {_took(result)}",
         highlight=False,
     )
+
+
+@app.command("fit")
+def fit_cmd(
+    workspace: Annotated[Path, typer.Argument(help="Workspace with a mesh (`sfm-face mesh`).")],
+    template: Annotated[str, typer.Option(help="Template mesh T.obj / T.ply with its landmarks (T.landmarks.json or landmarks.json "
+                                               "beside it), or 'sample': the procedural cow's head, 1680 triangles, 11 landmarks.")] = "sample",
+    landmarks: Annotated[Path | None, typer.Option(help='JSON of the scan\'s landmarks: name -> [x, y, z] in the mesh\'s frame, or '
+                                                        '{"image.png": \\[u, v], ...} in 2+ registered images; default: found automatically.')] = None,
+    iterations: Annotated[int | None, typer.Option(help="Most refinement steps (default 40; it stops earlier when the energy settles).")] = None,
+    template_landmarks: Annotated[Path | None, typer.Option(help="JSON of the template's landmarks, name -> vertex index "
+                                                                 "(default: beside the template).")] = None,
+    auto_landmarks: Annotated[bool, typer.Option("--auto-landmarks", help="With --landmarks: find the template's other landmarks "
+                                                                           "automatically too (the file's points win).")] = False,
+    texture: Annotated[bool, typer.Option("--texture/--no-texture", help="Texture the fitted mesh from the registered images.")] = True,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo even if WS/fit is current.")] = False,
+) -> None:
+    """Fit a template (one topology for every animal) to the mesh: landmarks, RBF morph, E_dis + E_spring, texture -> WS/fit (seed 001)."""
+    from sfm_face import fit as fit_stage
+
+    def build() -> Any:
+        refine = fit_stage.NonrigidConfig() if iterations is None else fit_stage.NonrigidConfig(iterations=iterations)
+        return fit_stage.FitConfig(template=template, template_landmarks=None if template_landmarks is None else str(template_landmarks),
+                                   landmarks=None if landmarks is None else str(landmarks), auto_landmarks=auto_landmarks,
+                                   refine=refine, texture=fit_stage.FitConfig().texture if texture else None)
+
+    cfg = _guard(build)
+    ws = _open(workspace, create=False)
+    with RichProgress(console) as progress:
+        out = _guard(fit_stage.run, ws, cfg, overwrite=overwrite, progress=progress)
+    fig = out.figures
+    src = ", ".join(f"{v} {k}" for k, v in fig.get("landmark_sources", {}).items() if v)
+    console.print(f"[bold green]fit[/] {_e(out.path)}: {fig.get('vertices')} vertices, {fig.get('faces')} faces, {fig.get('landmarks')} "
+                  f"landmarks ({src}); {fig.get('iterations')} steps; distance to the mesh p90 {fig.get('distance_p90', float('nan')):.4g} "
+                  f"{fig.get('units')} ({100 * fig.get('distance_p90_rel', float('nan')):.3f}% of its diagonal), landmark residual max "
+                  f"{fig.get('landmark_residual_max', float('nan')):.4g}; {_took(out)}", highlight=False)
+    console.print(f"figures: {_e(ws.fit_json_path)}", highlight=False)
 
 
 @app.command("measure")

@@ -51,6 +51,7 @@ class Workspace:
           logs/              pycolmap's log and our own
           manifests/         <stage>.json: config hash, format version, timestamps of each stage
           report.json        per stage: wall seconds and the stage's figures
+          fit/               fitted.obj (+ .mtl, .png): the template fitted to the mesh; fit.json (`fit`, docs/fit.md)
     """
 
     def __init__(self, root: str | os.PathLike[str]) -> None:
@@ -149,6 +150,21 @@ class Workspace:
     def texture_dir(self) -> Path:
         """``texture/``: model.obj + .mtl + .png, model.glb and model.ply (`texture`)."""
         return self.root / "texture"
+
+    @property
+    def fit_dir(self) -> Path:
+        """``fit/``: fitted.obj (+ .mtl + .png when textured) and fit.json (`fit`; docs/fit.md)."""
+        return self.root / "fit"
+
+    @property
+    def fitted_mesh_path(self) -> Path:
+        """``fit/fitted.obj``: the template fitted to the mesh, the template's topology (`fit`)."""
+        return self.fit_dir / "fitted.obj"
+
+    @property
+    def fit_json_path(self) -> Path:
+        """``fit/fit.json``: per-vertex distance to the scan, landmark residuals, the fit's figures (`fit`)."""
+        return self.fit_dir / "fit.json"
 
     @property
     def orientation_path(self) -> Path:

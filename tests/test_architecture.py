@@ -10,7 +10,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 PKG = REPO / "sfm_face"
 STAGES = ("capture", "features", "sfm", "subject", "dense", "surface", "texture", "stereo", "scale", "geometry", "images", "sparse",
-          "config", "workspace", "errors", "progress")  # what a reconstruction runs; cli, demo, pipeline, report, viz, batch, measure sit on top
+          "config", "workspace", "errors", "progress")  # what a reconstruction runs; cli, demo, pipeline, report, viz, batch, measure, fit sit on top
 TOOLS = ("evaluate", "synthetic")  # ground truth and test data: they may use the stages, never the other way round
 
 

@@ -14,6 +14,7 @@ inward-facing box (barn walls, straw floor) shaded with |n . l|. Gaussian sensor
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 
@@ -206,6 +207,7 @@ class RenderScene:
             board_supersample: Rays per pixel side on the board.
         """
         self.mesh = mesh
+        self._rest_mesh = mesh  # what set_subject_vertices(None) goes back to
         self.config = config
         self.backdrop = backdrop
         self.board = board
@@ -222,6 +224,14 @@ class RenderScene:
         self._subject_vertices: NDArray[np.float64] | None = None
         self._subject_source: NDArray[np.float64] | None = None  # the mesh vertices they were posed from
         self._static_views: dict[bytes, _StaticView] = {}
+
+    def set_subject_vertices(self, vertices: NDArray[np.float64] | None) -> None:
+        """Deform the subject: (V, 3) its vertices in its own frame at this instant (`sfm_face.synthetic.deform`), the
+        normals recomputed; None: back to the rest mesh. The next render or pose rebuilds the subject's scene."""
+        rest = self._rest_mesh
+        self.mesh = rest if vertices is None else dataclasses.replace(rest, vertices=np.asarray(vertices, np.float64))
+        self.normals_in_subject = vertex_normals(self.mesh.vertices, self.mesh.triangles)
+        self._world_from_subject = None  # set_pose caches by pose only
 
     def set_pose(self, world_from_subject: NDArray[np.float64]) -> None:
         """Move the subject; rebuilds the ray-casting scene if the pose changed.

@@ -63,6 +63,7 @@ from sfm_face.errors import ConfigError, InputError
 from sfm_face.geometry.camera import Camera
 from sfm_face.synthetic.board import BoardConfig, write_board_json
 from sfm_face.synthetic.camera import PhoneRigConfig, write_colmap_model
+from sfm_face.synthetic.deform import DeformConfig, deform_sample_head
 from sfm_face.synthetic.mesh import DetailConfig, write_ply
 from sfm_face.synthetic.render import RenderConfig
 from sfm_face.synthetic.stills import (
@@ -111,6 +112,8 @@ class VideoConfig:
     crf: int = 18  # x264 constant rate factor (18: visually lossless)
     preset: str = "veryfast"  # x264 speed preset
     seed: int = 0  # seed of offsets, clap time, jitter, noise
+    deform: DeformConfig | None = None  # a deforming sample head (`--deform jaw,ears`, sfm_face.synthetic.deform): its
+    # vertices at each frame's world time; None: the rigid subject (renders byte-identical to before)
 
 
 def subject_pose(t: float, config: VideoConfig, rest: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -384,7 +387,10 @@ def render_videos(mesh_path: Path | str, out_dir: Path | str, config: VideoConfi
             pose_list: list[NDArray[np.float64]] = pose_list,
             noise_rng: np.random.Generator = noise_rng,
             gains: NDArray[np.float64] = gains,
+            world_t: NDArray[np.float64] = world_t,
         ) -> NDArray[np.uint8]:
+            if config.deform is not None:
+                setup.scene.set_subject_vertices(deform_sample_head(setup.mesh.vertices, float(world_t[j]), config.deform))
             return setup.scene.render(cam, pose_list[j], rng=noise_rng, gain=float(gains[j]))
 
         ts = time.perf_counter()
@@ -418,6 +424,12 @@ def render_videos(mesh_path: Path | str, out_dir: Path | str, config: VideoConfi
     write_scene_json(gt / "scene.json", setup, rest, config)
     if setup.board is not None:
         write_board_json(gt / "board.json", setup.board)
+    if config.deform is not None:
+        setup.scene.set_subject_vertices(None)
+        (gt / "deform.json").write_text(json.dumps({
+            "function": "sfm_face.synthetic.deform.deform_sample_head(vertices of gt/mesh_subject.ply, world_time_s, config)",
+            "world_time_s": "subject_poses.json's world_time_s of each frame", "parts": [str(p) for p in config.deform.parts],
+            "jaw_deg": config.deform.jaw_deg, "ear_deg": config.deform.ear_deg, "period_s": config.deform.period_s}, indent=1))
     logger.info(
         "rendered %d videos x %d frames in %.1f s (total %.1f s)",
         n,

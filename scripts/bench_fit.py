@@ -1,0 +1,221 @@
+"""Benchmark of `sfm-face fit` against truth (issue 20, docs/fit.md): the template is the ground-truth mesh decimated
+to ~1700 faces (Open3D's quadric decimation) and moved by a seeded random smooth field
+(`sfm_face.synthetic.deform.smooth_field`: 2% RMS of the diagonal plus a rotation up to 8 degrees, a scale within
+8%, a shift up to 3%), so each template vertex's true position is its decimated position. It is fitted to
+
+- ``gt``: the ground-truth mesh with Gaussian noise on its vertices (``--noise``, a share of the diagonal), and
+- ``ws``: a workspace's reconstructed mesh (``--workspace WS``, e.g. `sfm-face demo -o WS` for the sample head;
+  ``--spot-workspace WS`` for Spot, `sfm-face synth cow.obj -o CAP` then `sfm-face run CAP/images -o WS`):
+  the truth is then carried into the workspace's frame through the capture's ground truth (the rest pose, the
+  similarity of the true camera centres onto the reconstructed ones, orientation.json), so the error includes the
+  reconstruction's own and that alignment's; only the
+  fitted-surface-to-scan distance is exact there. Both are over the vertices the scan covers (matched in the
+  refinement and off the scan's open rim: the phones' side of the head; the share is printed as ``cov%``).
+
+Landmarks: the sample head's 11 named vertices; on Spot, 12 vertices by farthest-point sampling from the top
+(names lm00..lm11). The scan's landmarks are their true positions (on the noisy scan: with the noise).
+Printed per subject and seed: mean and 90th-percentile distance of the fitted vertices to their true positions
+(% of the ground truth's diagonal; after the morph alone too), the landmark residuals, accuracy90 of the fitted
+vertices to the scan surface (%), refinement steps and the time of the morph + refinement.
+
+    python scripts/bench_fit.py                     # sample head and Spot, seeds 0 1 2, noise 0.1%
+    python scripts/bench_fit.py --subjects sample --seeds 0 --workspace /tmp/demo
+    python scripts/bench_fit.py --track 6           # the deforming head tracked over 6 instants (rest to open)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+REPO = Path(__file__).resolve().parents[1]
+SPOT = REPO.parent / "shared" / "data" / "spot_cow" / "cow.obj"
+
+
+def ground_truth(subject: str) -> tuple[NDArray[np.float64], NDArray[np.int64], dict[str, NDArray[np.float64]] | None]:
+    """(V, 3) vertices, (F, 3) triangles and the named landmark points (None for Spot) of a subject."""
+    import open3d as o3d
+
+    from sfm_face.synthetic.mesh import load_mesh
+    from sfm_face.synthetic.sample import make_sample_head
+
+    if subject == "sample":
+        with tempfile.TemporaryDirectory() as tmp:
+            obj = make_sample_head(tmp)
+            mesh = load_mesh(obj)
+            lm = json.loads((Path(tmp) / "landmarks.json").read_text())
+        named = {k: mesh.vertices[v] for k, v in lm.items()}
+    else:
+        mesh = load_mesh(SPOT)
+        named = None
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.triangles))
+    m.merge_close_vertices(1e-9)  # the UV seam's copies
+    m.remove_unreferenced_vertices()
+    return np.asarray(m.vertices), np.asarray(m.triangles, np.int64), named
+
+
+def make_template(vertices: NDArray[np.float64], triangles: NDArray[np.int64], named: dict[str, NDArray[np.float64]] | None,
+                  faces: int) -> tuple[NDArray[np.float64], NDArray[np.int64], dict[str, int]]:
+    """The decimated ground truth (the template's true positions), its triangles and its landmark vertices."""
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
+    dec = m.simplify_quadric_decimation(faces)
+    tv, tf = np.asarray(dec.vertices), np.asarray(dec.triangles, np.int64)
+    if named is not None:
+        return tv, tf, {k: int(np.argmin(np.linalg.norm(tv - p, axis=1))) for k, p in named.items()}
+    idx = [int(np.argmax(tv[:, 1]))]
+    d = np.linalg.norm(tv - tv[idx[0]], axis=1)
+    for _ in range(11):
+        idx.append(int(np.argmax(d)))
+        d = np.minimum(d, np.linalg.norm(tv - tv[idx[-1]], axis=1))
+    return tv, tf, {f"lm{k:02d}": i for k, i in enumerate(idx)}
+
+
+def align_truth(truth: NDArray[np.float64], workspace: Path, gt_dir: Path) -> NDArray[np.float64]:
+    """(V, 3) the truth (in the mesh file's frame) in the workspace's model frame: the capture's rest pose
+    (``gt/mesh_subject.ply`` -> ``mesh_world.ply``), the similarity of the ground-truth camera centres onto the
+    reconstructed ones (Umeyama; as `sfm-face evaluate`), then ``orientation.json``'s ``model_from_colmap``."""
+    import open3d as o3d
+
+    from sfm_face.evaluate.poses import poses_from_reconstruction, read_gt_poses
+    from sfm_face.geometry import frame
+    from sfm_face.geometry.transforms import umeyama
+    from sfm_face.workspace import Workspace
+
+    ws = Workspace(workspace)
+    est = poses_from_reconstruction(ws.read_sparse_model())
+    gt = {Path(k).name: v for k, v in read_gt_poses(gt_dir).items()}
+    names = sorted(n for n in est if Path(n).name in gt)
+    s, R, t = umeyama(np.array([gt[Path(n).name].centre for n in names]), np.array([est[n].centre for n in names]))  # colmap_from_world
+    subj = np.asarray(o3d.io.read_triangle_mesh(str(gt_dir / "mesh_subject.ply")).vertices)
+    world = np.asarray(o3d.io.read_triangle_mesh(str(gt_dir / "mesh_world.ply")).vertices)
+    s0, R0, t0 = umeyama(subj, world)  # world_from_subject (rigid)
+    in_colmap = s * (s0 * truth @ R0.T + t0) @ R.T + t
+    model_from_colmap = frame.load(ws) or frame.Similarity.identity()
+    return model_from_colmap.apply(in_colmap)
+
+
+def bench(subject: str, seed: int, noise: float, faces: int, workspace: Path | None, config: Any,
+          gt_dir: Path | None = None) -> list[dict[str, float | str | int]]:
+    from sfm_face.fit.stage import distance_to_surface, fit_mesh
+    from sfm_face.fit.template import Template
+    from sfm_face.synthetic.deform import smooth_field
+
+    gv, gf, named = ground_truth(subject)
+    tv, tf, lms = make_template(gv, gf, named, faces)
+    diag = float(np.linalg.norm(gv.max(axis=0) - gv.min(axis=0)))
+    template = Template(vertices=smooth_field(tv, amplitude=0.02, seed=seed), triangles=tf, landmarks=lms, source=f"{subject}-gt",
+                        landmarks_source="bench")
+    scans: list[tuple[str, NDArray[np.float64], NDArray[np.int64], NDArray[np.float64], float]] = []
+    rng = np.random.default_rng([seed, 7])
+    scans.append(("gt", gv + rng.normal(0.0, noise * diag, gv.shape), gf, tv, diag))
+    if workspace is not None:  # a reconstruction of this subject (`sfm-face demo` / `synth` + `run`)
+        from sfm_face.surface.poisson import read_mesh_ply
+        from sfm_face.surface.stage import latest_mesh
+        from sfm_face.workspace import Workspace
+
+        ws = Workspace(workspace)
+        mesh_file = latest_mesh(ws)
+        if mesh_file is None:
+            raise SystemExit(f"{workspace}: no mesh; run `sfm-face demo -o {workspace}` first")
+        rec = read_mesh_ply(mesh_file)
+        truth = align_truth(tv, workspace, gt_dir or workspace / "capture" / "gt")
+        scale = float(np.linalg.norm(truth.max(axis=0) - truth.min(axis=0))) / float(np.linalg.norm(tv.max(axis=0) - tv.min(axis=0)))
+        scans.append(("ws", rec.vertices, rec.triangles, truth, diag * scale))
+    rows: list[dict[str, float | str | int]] = []
+    for kind, sv, sf, truth, d in scans:
+        targets = {n: truth[i] for n, i in lms.items()}
+        res = fit_mesh(template, sv, sf, targets, config=config)
+        # on a reconstruction only the side the phones see has a scan: measure the covered vertices there
+        on = res.covered if kind == "ws" else np.ones(len(truth), bool)
+        err = np.linalg.norm(res.vertices - truth, axis=1)[on] / d
+        err0 = np.linalg.norm(res.morphed - truth, axis=1)[on] / d
+        acc = distance_to_surface(res.vertices, sv, sf)[on] / d
+        lres = np.array(list(res.landmark_residuals.values())) / d
+        rows.append({"subject": subject, "scan": kind, "seed": seed, "faces": len(tf), "mean_pct": 100 * err.mean(),
+                     "p90_pct": 100 * np.percentile(err, 90), "morph_p90_pct": 100 * np.percentile(err0, 90),
+                     "lm_mean_pct": 100 * lres.mean(), "lm_max_pct": 100 * lres.max(), "acc90_pct": 100 * np.percentile(acc, 90),
+                     "steps": res.refined.iterations, "seconds": res.seconds, "cov_pct": 100 * on.mean()})
+    return rows
+
+
+def bench_track(seed: int, instants: int, noise: float, faces: int) -> list[tuple[float, float, float]]:
+    """The 4D part on the deforming sample head (`synth --deform jaw,ears`'s motion): per instant from rest to fully
+    open, the scan is the moved ground truth with noise; the template is fitted to the first instant (landmarks) and
+    tracked (`sfm_face.fit.track`). Returns (time, p90 %, mean %) of the vertex error per instant; the truth is the
+    decimated mesh moved by the same pure function of (vertex, time)."""
+    from sfm_face.fit.stage import fit_mesh
+    from sfm_face.fit.template import Template
+    from sfm_face.fit.track import track
+    from sfm_face.synthetic.deform import DeformConfig, DeformPart, deform_sample_head, smooth_field
+
+    gv, gf, named = ground_truth("sample")
+    tv, tf, lms = make_template(gv, gf, named, faces)
+    diag = float(np.linalg.norm(gv.max(axis=0) - gv.min(axis=0)))
+    motion = DeformConfig(parts=(DeformPart.JAW, DeformPart.EARS))
+    times = np.linspace(0.0, motion.period_s / 2, instants)
+    rng = np.random.default_rng([seed, 11])
+    scans = [(deform_sample_head(gv, float(t), motion) + rng.normal(0.0, noise * diag, gv.shape), gf) for t in times]
+    template = Template(vertices=smooth_field(tv, amplitude=0.02, seed=seed), triangles=tf, landmarks=lms, source="sample-gt",
+                        landmarks_source="bench")
+    first = fit_mesh(template, scans[0][0], gf, {n: tv[i] for n, i in lms.items()})
+    rows = []
+    for t, x in zip(times, track(first.vertices, tf, scans), strict=True):
+        e = np.linalg.norm(x - deform_sample_head(tv, float(t), motion), axis=1) / diag
+        rows.append((float(t), 100 * float(np.percentile(e, 90)), 100 * float(e.mean())))
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--subjects", nargs="+", default=["sample", "spot"], choices=["sample", "spot"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    ap.add_argument("--noise", type=float, default=0.001, help="vertex noise on the ground-truth scan, share of the diagonal")
+    ap.add_argument("--faces", type=int, default=1700, help="faces of the decimated template")
+    ap.add_argument("--workspace", type=Path, default=None, help="also fit to this workspace's mesh (the sample head's demo)")
+    ap.add_argument("--spot-workspace", type=Path, default=None,
+                    help="also fit to this reconstruction of Spot (`sfm-face synth cow.obj -o CAP`, `sfm-face run CAP/images -o WS`)")
+    ap.add_argument("--spot-gt", type=Path, default=None, help="the Spot capture's gt/ (default: SPOT_WORKSPACE/capture/gt)")
+    ap.add_argument("--spring", type=float, default=None, help="the springs' weight (default: NonrigidConfig's)")
+    ap.add_argument("--track", type=int, default=0, metavar="N", help="instead: track the deforming sample head over N instants")
+    args = ap.parse_args(argv)
+    from sfm_face.fit.nonrigid import NonrigidConfig
+
+    if args.track:
+        print(f"{'seed':>4} {'t s':>5} {'p90%':>6} {'mean%':>6}")
+        for seed in args.seeds:
+            for t, p90, mean in bench_track(seed, args.track, args.noise, args.faces):
+                print(f"{seed:>4} {t:5.2f} {p90:6.3f} {mean:6.3f}", flush=True)
+        print("bound: p90 <= 1.5% at every instant")
+        return 0
+
+    config = NonrigidConfig() if args.spring is None else NonrigidConfig(spring=args.spring)
+    if "spot" in args.subjects and not SPOT.exists():
+        print(f"{SPOT}: not found; run with --subjects sample", file=sys.stderr)
+        return 2
+    head = f"{'subject':8} {'scan':4} {'seed':>4} {'faces':>5} {'mean%':>6} {'p90%':>6} {'morph90%':>8} {'lm mean%':>8} {'lm max%':>7} " \
+           f"{'acc90%':>6} {'cov%':>5} {'steps':>5} {'s':>5}"
+    print(head)
+    t0 = time.perf_counter()
+    for subject in args.subjects:
+        for seed in args.seeds:
+            ws = args.workspace if subject == "sample" else args.spot_workspace
+            for r in bench(subject, seed, args.noise, args.faces, ws, config, args.spot_gt if subject == "spot" else None):
+                print(f"{r['subject']:8} {r['scan']:4} {r['seed']:>4} {r['faces']:>5} {r['mean_pct']:6.3f} {r['p90_pct']:6.3f} "
+                      f"{r['morph_p90_pct']:8.3f} {r['lm_mean_pct']:8.3f} {r['lm_max_pct']:7.3f} {r['acc90_pct']:6.3f} {r['cov_pct']:5.1f} "
+                      f"{r['steps']:>5} {r['seconds']:5.2f}", flush=True)
+    print(f"bounds: p90 <= 1%, acc90 <= 0.5%, time <= 10 s for ~1700 faces; total {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,246 @@
+"""Non-rigid refinement of a morphed template onto a scan: E = E_dis + E_spring (seed 001), one sparse solve a step.
+
+Seed 001 (Enciso et al., section III) refines the landmark morph by minimising ``E = E_dis + E_spring``: the
+distances between the scan and the prototype, plus zero-rest-length springs on the prototype's edges (Hoppe et
+al., "Mesh optimization", 1993). Here, with every length divided by the scan's bounding-box diagonal:
+
+    E(X) = sum_i w_i [ (n_i . (x_i - p_i))^2 + beta |x_i - p_i|^2 ]          template -> scan (point to plane + point)
+         + gamma V / S sum_k min(|x_j(k) - s_k|^2, tau^2)                  scan -> template (the seed's E_dis)
+         + alpha sum_(i,j) in edges |(x_i - x_j) - (x0_i - x0_j)|^2         springs (E_spring)
+         + lambda sum_l |x_l - q_l|^2                                         landmarks
+
+``p_i`` is the scan point nearest the template vertex ``x_i`` (a KD-tree on the scan's points, ``n_i`` its
+normal); ``w_i`` is 1 when it is nearer than ``tau`` and faces the same way as the template there, else 0
+(the term is then the constant ``tau^2``); ``s_k`` are scan points (a seeded sample) and ``j(k)`` the template
+vertex nearest each. The springs have rest length zero on the *displacement* from the morph ``x0``, not on the
+positions: springs on positions pull every vertex towards its neighbours and shrink the mesh by its curvature
+(a Laplacian flow); on the displacement they keep the morph's shape and only resist bending it.
+
+Each step fixes the correspondences and solves the quadratic in X exactly: a (3V, 3V) sparse symmetric positive
+definite system (SuperLU, scipy.sparse). With ``plane = 0`` every step lowers E (the closest points minimise each
+term for fixed X, the solve for fixed correspondences; the truncation at ``tau`` keeps it so); the plane term
+converges faster along the surface normal and lowers E in practice. The loop stops when E's relative change is
+below ``tolerance``, when ``patience`` steps in a row did not lower it, or after ``iterations`` steps; the
+vertices of the lowest E are returned. Deterministic: no threads, one seeded sample.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from sfm_face.config import check_value
+from sfm_face.errors import InputError
+
+logger = logging.getLogger(__name__)
+
+_ANCHOR = 1e-6  # weight of every vertex's pull to its morphed position (against 1 for a matched vertex)
+
+
+@dataclass(frozen=True, kw_only=True)
+class NonrigidConfig:
+    """Weights and stopping rule of :func:`refine` (lengths are shares of the scan's diagonal)."""
+
+    iterations: int = 40  # most steps (`--iterations`); the sample head and Spot stop after 10-25 on the tolerance
+    tolerance: float = 1e-4  # stop when E changes by less than this share of itself in one step
+    patience: int = 3  # or when this many steps in a row did not lower the lowest E by that share (a partial scan's
+    # rim: vertices flip between matched and not, E wobbles by ~0.5% and never settles); the lowest-E vertices are kept
+    spring: float = 0.3  # alpha: the springs' weight per edge against one vertex's distance (scripts/bench_fit.py: 2 keeps
+    # the morph's shape where a reconstruction differs from the template, 0.8% accuracy90 on the demo's mesh; 0.3 gives
+    # 0.4% there and p90 vertex errors of 0.4-0.8% against truth; lower follows the scan's noise)
+    plane: float = 1.0  # weight of the point-to-plane distance (0: point to point only, E then provably decreases)
+    point: float = 0.1  # beta: weight of the point-to-point distance (keeps a vertex from sliding off along a flat scan)
+    coverage: float = 0.5  # gamma: weight of the scan -> template distance, the seed's E_dis, per template vertex
+    landmark: float = 10.0  # lambda: weight of a landmark's distance to its scan point, against one vertex's
+    reject: float = 0.05  # tau: a correspondence further than this is dropped (its term the constant tau^2)
+    min_cos: float = 0.0  # a template vertex whose normal makes a cosine below this with its scan point's normal is
+    # not matched (the other side of an ear)
+    samples: int = 20000  # scan points in the scan -> template term (a seeded subsample)
+    seed: int = 0  # seed of that subsample
+
+    def __post_init__(self) -> None:
+        check_value(self, "iterations", lo=0, hi=10000, integer=True, flag="--iterations", why="refinement steps")
+        check_value(self, "tolerance", lo=0.0, hi=1.0, why="relative change of the energy")
+        check_value(self, "patience", lo=1, integer=True, why="steps without a lower energy")
+        for name in ("spring", "plane", "point", "coverage", "landmark"):
+            check_value(self, name, lo=0.0, hi=1e6, why="a weight")
+        check_value(self, "reject", lo=1e-6, hi=10.0, why="share of the scan's diagonal")
+        check_value(self, "min_cos", lo=-1.0, hi=1.0, why="a cosine")
+        check_value(self, "samples", lo=1, integer=True, why="scan points")
+        if self.spring <= 0 and self.point <= 0 and self.coverage <= 0:
+            raise InputError("NonrigidConfig: spring, point and coverage are all 0; the system is singular, give spring > 0")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Refined:
+    """What :func:`refine` gives back."""
+
+    vertices: NDArray[np.float64]  # (V, 3) the refined template at the lowest E, in the scan's frame and unit
+    energies: list[float]  # E before the first step, then after each (in diagonal units)
+    iterations: int  # steps taken
+    converged: bool  # stopped on the tolerance (not on the step limit)
+    matched: NDArray[np.bool_]  # (V,) the vertices matched to the scan at the lowest E (the scan covers them)
+
+
+def edges_of(triangles: NDArray[np.int64]) -> NDArray[np.int64]:
+    """(E, 2) unique undirected edges (i < j) of (F, 3) triangles."""
+    e = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
+    return np.unique(e, axis=0)
+
+
+def vertex_normals(vertices: NDArray[np.float64], triangles: NDArray[np.int64]) -> NDArray[np.float64]:
+    """(V, 3) unit area-weighted vertex normals (zero for a vertex without faces)."""
+    fn = np.cross(vertices[triangles[:, 1]] - vertices[triangles[:, 0]], vertices[triangles[:, 2]] - vertices[triangles[:, 0]])
+    n = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(n, triangles[:, k], fn)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+
+
+def laplacian(edges: NDArray[np.int64], n: int) -> sp.csr_matrix:
+    """(V, V) graph Laplacian D - A of the edges: x^T L x = sum over edges |x_i - x_j|^2."""
+    i, j = edges[:, 0], edges[:, 1]
+    A = sp.coo_matrix((np.ones(len(edges)), (i, j)), shape=(n, n))
+    A = A + A.T
+    return (sp.diags(np.asarray(A.sum(axis=1)).ravel()) - A).tocsr()
+
+
+class _Problem:
+    """The fixed parts of E: the scan's trees, the springs, the landmarks (all in diagonal units)."""
+
+    def __init__(self, x0: NDArray[np.float64], triangles: NDArray[np.int64], scan_points: NDArray[np.float64],
+                 scan_normals: NDArray[np.float64], landmark_index: NDArray[np.int64], landmark_points: NDArray[np.float64],
+                 config: NonrigidConfig) -> None:
+        self.cfg = config
+        self.triangles = triangles
+        self.n = len(x0)
+        self.x0 = x0
+        self.scan = scan_points
+        self.scan_normals = scan_normals
+        self.tree = cKDTree(scan_points)
+        rng = np.random.default_rng(config.seed)
+        take = rng.choice(len(scan_points), size=min(config.samples, len(scan_points)), replace=False)
+        self.samples = scan_points[np.sort(take)]
+        self.lm_index = landmark_index
+        self.lm_points = landmark_points
+        self.L = laplacian(edges_of(triangles), self.n)
+        self.spring_rhs = self.L @ x0  # (V, 3): the springs' rest displacements
+        self.tau2 = config.reject**2
+        self.cov_scale = config.coverage * self.n / len(self.samples)
+
+    def correspond(self, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
+                                                          NDArray[np.int64], NDArray[np.bool_]]:
+        """Closest points: (V, 3) p, (V, 3) n, (V,) w; (S,) j(k) and (S,) which samples are within tau."""
+        d, idx = self.tree.query(x)
+        p, nrm = self.scan[idx], self.scan_normals[idx]
+        tn = vertex_normals(x, self.triangles)
+        w = ((d**2 < self.tau2) & (np.einsum("ij,ij->i", tn, nrm) >= self.cfg.min_cos)).astype(np.float64)
+        dk, jk = cKDTree(x).query(self.samples)
+        return p, nrm, w, jk.astype(np.int64), dk**2 < self.tau2
+
+    def energy(self, x: NDArray[np.float64], p: NDArray[np.float64], nrm: NDArray[np.float64], w: NDArray[np.float64],
+               jk: NDArray[np.int64], near: NDArray[np.bool_]) -> float:
+        c = self.cfg
+        r = x - p
+        rn = np.einsum("ij,ij->i", r, nrm)
+        data = np.sum(w * (c.plane * rn**2 + c.point * np.einsum("ij,ij->i", r, r)) + (1 - w) * (c.plane + c.point) * self.tau2)
+        rk = np.einsum("ij,ij->i", x[jk] - self.samples, x[jk] - self.samples)
+        cover = self.cov_scale * np.sum(np.where(near, rk, self.tau2))
+        disp = x - self.x0
+        spring = c.spring * float(np.einsum("ij,ij->", disp, self.L @ disp))
+        lm = c.landmark * float(np.sum((x[self.lm_index] - self.lm_points) ** 2))
+        return float(data + cover + spring + lm + _ANCHOR * np.sum(disp**2))
+
+    def solve(self, p: NDArray[np.float64], nrm: NDArray[np.float64], w: NDArray[np.float64], jk: NDArray[np.int64],
+              near: NDArray[np.bool_]) -> NDArray[np.float64]:
+        """The X minimising E for these correspondences: (3V, 3V) sparse SPD system, one SuperLU solve."""
+        c, n = self.cfg, self.n
+        diag = c.point * w
+        rhs = (c.point * w)[:, None] * p
+        nnT = (c.plane * w)[:, None, None] * nrm[:, :, None] * nrm[:, None, :]  # (V, 3, 3)
+        rhs += np.einsum("vab,vb->va", nnT, p)
+        cnt = np.bincount(jk[near], minlength=n).astype(np.float64)
+        acc = np.zeros((n, 3))
+        np.add.at(acc, jk[near], self.samples[near])
+        diag = diag + self.cov_scale * cnt
+        rhs += self.cov_scale * acc
+        lm_diag = np.bincount(self.lm_index, minlength=n).astype(np.float64) * c.landmark
+        diag = diag + lm_diag
+        np.add.at(rhs, self.lm_index, c.landmark * self.lm_points)
+        rhs += c.spring * self.spring_rhs
+        I3 = sp.identity(3, format="csr")
+        H = sp.kron(c.spring * self.L + sp.diags(diag), I3, format="csr")
+        rows = (3 * np.arange(n)[:, None, None] + np.arange(3)[None, :, None]).repeat(3, axis=2)
+        cols = (3 * np.arange(n)[:, None, None] + np.arange(3)[None, None, :]).repeat(3, axis=1)
+        H = H + sp.csr_matrix((nnT.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * n, 3 * n))
+        # a faint pull to the morph: a vertex of no face (no spring, no match) stays where the morph put it
+        H = H + _ANCHOR * sp.identity(3 * n)
+        rhs += _ANCHOR * self.x0
+        return np.asarray(spla.spsolve(H.tocsc(), rhs.ravel()), np.float64).reshape(n, 3)
+
+
+def refine(start: NDArray[np.float64], triangles: NDArray[np.int64], scan_points: NDArray[np.float64], scan_normals: NDArray[np.float64],
+           landmark_index: NDArray[np.int64], landmark_points: NDArray[np.float64], config: NonrigidConfig,
+           *, diagonal: float | None = None) -> Refined:
+    """Refine the morphed template ``start`` onto the scan (see the module docstring).
+
+    Args:
+        start: (V, 3) the morphed template (x0; the springs' rest shape), in the scan's frame.
+        triangles: (F, 3) the template's triangles.
+        scan_points: (S, 3) points of the scan surface (its vertices).
+        scan_normals: (S, 3) their unit normals (outward).
+        landmark_index: (L,) template vertices with a scan landmark.
+        landmark_points: (L, 3) those landmarks on the scan.
+        config: weights and stopping rule.
+        diagonal: the length every distance is divided by; None: the scan's bounding-box diagonal.
+    Returns:
+        The refined vertices and the energy of every step.
+    Raises:
+        InputError: arrays of the wrong shapes.
+    """
+    x0 = np.asarray(start, np.float64)
+    scan = np.asarray(scan_points, np.float64)
+    if x0.ndim != 2 or x0.shape[1] != 3 or scan.ndim != 2 or scan.shape[1] != 3 or np.shape(scan_normals) != scan.shape:
+        raise InputError(f"refine: (V, 3) start, (S, 3) scan points and normals expected, got {x0.shape}, {scan.shape}, {np.shape(scan_normals)}")
+    lm_i = np.asarray(landmark_index, np.int64).reshape(-1)
+    lm_p = np.asarray(landmark_points, np.float64).reshape(-1, 3)
+    if len(lm_i) != len(lm_p):
+        raise InputError(f"refine: {len(lm_i)} landmark indices but {len(lm_p)} landmark points")
+    diag = float(diagonal) if diagonal is not None else float(np.linalg.norm(scan.max(axis=0) - scan.min(axis=0)))
+    origin = scan.mean(axis=0)
+
+    def norm(a: NDArray[np.float64]) -> NDArray[np.float64]:
+        return (a - origin) / diag
+
+    prob = _Problem(norm(x0), np.asarray(triangles, np.int64), norm(scan), np.asarray(scan_normals, np.float64), lm_i, norm(lm_p), config)
+    x = prob.x0.copy()
+    corr = prob.correspond(x)
+    energies = [prob.energy(x, *corr)]
+    best_x, best_e, best_w, stale = x, energies[0], corr[2], 0
+    converged = False
+    steps = 0
+    for steps in range(1, config.iterations + 1):  # noqa: B007 (steps is read after the loop)
+        x = prob.solve(*corr)
+        corr = prob.correspond(x)
+        energies.append(prob.energy(x, *corr))
+        change = abs(energies[-2] - energies[-1]) / max(energies[-2], 1e-300)
+        if energies[-1] < best_e:
+            stale = 0 if energies[-1] < best_e * (1 - config.tolerance) else stale + 1
+            best_x, best_e, best_w = x, energies[-1], corr[2]
+        else:
+            stale += 1
+        # settled: E changes by less than the tolerance, or flips between matchings without getting lower
+        if change < config.tolerance or stale >= config.patience:
+            converged = True
+            break
+    else:
+        steps = config.iterations
+    logger.debug("refine: %d steps, E %.6g -> %.6g (lowest %.6g)", steps, energies[0], energies[-1], best_e)
+    return Refined(vertices=best_x * diag + origin, energies=energies, iterations=steps, converged=converged, matched=best_w > 0)

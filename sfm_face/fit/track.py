@@ -1,0 +1,139 @@
+"""Tracking a fitted template from instant to instant (issue 20, part 2), and its glTF animation (pure maths + I/O).
+
+Each instant's scan is fitted starting from the previous instant's fit: :func:`sfm_face.fit.nonrigid.refine` with
+the previous vertices as the start and as the springs' rest shape (so a still subject stays where it is, and a
+moving one is followed by the smallest bend that meets its scan), and no landmarks. One topology throughout.
+
+:func:`write_animation_glb` writes the frames as one binary glTF 2.0 mesh with one morph target per frame after
+the first (``POSITION`` displacements from frame 0) and an animation whose ``weights`` channel switches frame k's
+target on at its time (``STEP`` interpolation; glTF 2.0 specification, "Morph targets" and "Animations").
+
+Not built yet: the per-instant dense clouds of rig videos (each synchronized instant's 3-4 phones with the rig's
+poses held fixed) and the `fit` command's ``WS/fit/frames/`` (docs/fit.md, "Not done yet").
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sfm_face.errors import InputError
+from sfm_face.fit.nonrigid import NonrigidConfig, refine, vertex_normals
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrackConfig:
+    """How each instant is fitted from the previous one."""
+
+    # the per-instant refinement: no scan -> template term and no point-to-point pull (both slide vertices along a
+    # still scan towards its points: +14% p90 error in 8 instants with the fit's weights, +4% with point 0.05), stiffer
+    # springs (0.6): on the deforming head (scripts/bench_fit.py --track 6) p90 <= 1.39% of the diagonal at every
+    # instant, a still one +0% in 8 instants
+    refine: NonrigidConfig = field(default_factory=lambda: NonrigidConfig(iterations=20, coverage=0.0, point=0.0, spring=0.6))
+
+
+def track(start: NDArray[np.float64], triangles: NDArray[np.int64], scans: Sequence[tuple[NDArray[np.float64], NDArray[np.int64]]],
+          config: TrackConfig | None = None) -> list[NDArray[np.float64]]:
+    """(V, 3) vertices of the template at every instant, each fitted from the previous one.
+
+    Args:
+        start: (V, 3) the template fitted to the first instant (`fit_mesh`).
+        triangles: (F, 3) its triangles.
+        scans: per instant, the scan's (S, 3) vertices and (G, 3) triangles (the first instant's included).
+        config: the per-instant refinement.
+    Returns:
+        One (V, 3) array per scan.
+    """
+    cfg = config or TrackConfig()
+    x = np.asarray(start, np.float64)
+    out = []
+    no_index = np.zeros(0, np.int64)
+    no_points = np.zeros((0, 3))
+    for sv, sf in scans:  # one refinement per instant (each a vectorised sparse solve)
+        sv = np.asarray(sv, np.float64)
+        x = refine(x, triangles, sv, vertex_normals(sv, np.asarray(sf, np.int64)), no_index, no_points, cfg.refine).vertices
+        out.append(x)
+    return out
+
+
+_FLOAT, _UINT32, _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 5126, 5125, 34962, 34963
+
+
+def write_animation_glb(path: Path, frames: Sequence[NDArray[np.float64]], triangles: NDArray[np.int64], times_s: Sequence[float],
+                        *, metres_per_unit: float | None = None) -> Path:
+    """Write ``frames`` (each (V, 3), one topology) as a morph-target animation in binary glTF 2.0 (module docstring).
+
+    Args:
+        path: the ``.glb``.
+        frames: per instant, (V, 3) vertices.
+        triangles: (F, 3).
+        times_s: the instants' times in seconds, increasing.
+        metres_per_unit: the node's scale (0.001 for a model in mm), or None.
+    Raises:
+        InputError: frames of different shapes, or times that do not match or do not increase.
+    """
+    f0 = np.asarray(frames[0], np.float64)
+    if any(np.shape(f) != f0.shape for f in frames) or f0.ndim != 2 or f0.shape[1] != 3:
+        raise InputError(f"{path}: every frame must be (V, 3) with one V, got {[np.shape(f) for f in frames][:4]}")
+    t = np.asarray(times_s, np.float32)
+    if len(t) != len(frames) or (len(t) > 1 and np.any(np.diff(t) <= 0)):
+        raise InputError(f"{path}: {len(t)} times for {len(frames)} frames, or times not increasing; give one time per frame")
+    n_t = len(frames) - 1
+    pos = np.ascontiguousarray(f0, np.float32)
+    targets = [np.ascontiguousarray(np.asarray(f, np.float64) - f0, np.float32) for f in frames[1:]]
+    weights = np.zeros((len(frames), n_t), np.float32)
+    weights[np.arange(1, len(frames)), np.arange(n_t)] = 1.0  # frame k shows target k - 1 alone
+    idx = np.ascontiguousarray(np.asarray(triangles, np.int64).ravel(), np.uint32)
+    blobs: list[bytes] = []
+    views: list[dict[str, Any]] = []
+    offset = 0
+
+    def add(data: bytes, target: int | None) -> int:
+        nonlocal offset
+        view: dict[str, Any] = {"buffer": 0, "byteOffset": offset, "byteLength": len(data)}
+        if target is not None:
+            view["target"] = target
+        views.append(view)
+        pad = (-len(data)) % 4
+        blobs.append(data + b"\0" * pad)
+        offset += len(data) + pad
+        return len(views) - 1
+
+    def vec3(a: NDArray[np.float32]) -> dict[str, Any]:
+        return {"bufferView": add(a.tobytes(), _ARRAY_BUFFER), "componentType": _FLOAT, "count": len(a), "type": "VEC3",
+                "min": [float(v) for v in a.min(0)], "max": [float(v) for v in a.max(0)]}
+
+    accessors = [vec3(pos), {"bufferView": add(idx.tobytes(), _ELEMENT_ARRAY_BUFFER), "componentType": _UINT32,
+                             "count": int(idx.size), "type": "SCALAR"}]
+    accessors += [vec3(d) for d in targets]
+    primitive: dict[str, Any] = {"attributes": {"POSITION": 0}, "indices": 1, "mode": 4}
+    mesh: dict[str, Any] = {"name": "fitted", "primitives": [primitive]}
+    doc: dict[str, Any] = {"asset": {"version": "2.0", "generator": "sfm-face fit"}, "scene": 0, "scenes": [{"nodes": [0]}],
+                           "nodes": [{"mesh": 0, "name": "fitted", **({"scale": [float(metres_per_unit)] * 3} if metres_per_unit else {})}]}
+    if n_t:
+        primitive["targets"] = [{"POSITION": 2 + k} for k in range(n_t)]
+        mesh["weights"] = [0.0] * n_t
+        accessors.append({"bufferView": add(t.tobytes(), None), "componentType": _FLOAT, "count": len(t), "type": "SCALAR",
+                          "min": [float(t.min())], "max": [float(t.max())]})
+        accessors.append({"bufferView": add(weights.ravel().tobytes(), None), "componentType": _FLOAT, "count": int(weights.size),
+                          "type": "SCALAR"})
+        doc["animations"] = [{"name": "frames", "samplers": [{"input": len(accessors) - 2, "output": len(accessors) - 1,
+                                                              "interpolation": "STEP"}],
+                              "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}]}]
+    binary = b"".join(blobs)
+    doc.update(meshes=[mesh], accessors=accessors, bufferViews=views, buffers=[{"byteLength": len(binary)}])
+    js = json.dumps(doc, separators=(",", ":")).encode("utf-8")
+    js += b" " * ((-len(js)) % 4)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as fh:
+        fh.write(struct.pack("<III", 0x46546C67, 2, 12 + 8 + len(js) + 8 + len(binary)))
+        fh.write(struct.pack("<II", len(js), 0x4E4F534A) + js)
+        fh.write(struct.pack("<II", len(binary), 0x004E4942) + binary)
+    return path
