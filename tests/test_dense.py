@@ -394,6 +394,47 @@ def test_holes_of_a_plane_are_filled_on_the_plane() -> None:
     assert A.vstar.all()  # both other views match
 
 
+def test_rescue_brings_back_removed_patches_on_the_surface_in_empty_cells_only() -> None:
+    """`pmvs.rescue_removed`: kept patches on the true plane with a round hole in view 1; of the removed patches offered,
+    those on the plane inside the hole come back (one per cell), those 2 footprints off the plane, turned 40 degrees
+    from it, or in cells that already hold a patch stay out."""
+    from sfm_face.dense.patches import Grid, Patches, footprint
+    from sfm_face.dense.photo import project
+    from sfm_face.dense.pmvs import rescue_removed
+
+    views = plane_views()
+    cams = Cameras.of(views)
+    cfg = DenseConfig(level=0, cell_size=2)
+    grid = Grid(views, cfg)
+    u, v = np.meshgrid(np.arange(50, 110, 2.0) + 1, np.arange(30, 90, 2.0) + 1)
+    uv = np.stack([u.ravel(), v.ravel()], axis=1)
+    hole_centre = np.array([80.0, 60.0])
+    in_hole = np.linalg.norm(uv - hole_centre, axis=1) <= 6
+
+    def patches(points: np.ndarray, normal: np.ndarray) -> Patches:
+        return Patches(centre=points, normal=np.repeat(normal[None], len(points), axis=0), ref=np.ones(len(points), np.int64),
+                       vstar=np.ones((len(points), 3), bool), score=np.full(len(points), 0.8))
+
+    on_plane = np.stack([_plane_point_seen_from(cams, 1, p, PLANE_NORMAL) for p in uv])
+    P = patches(on_plane[~in_hole], PLANE_NORMAL)
+    grid.rebuild(cams, P)
+    foot = footprint(cams, 1, np.linalg.norm(on_plane - cams.C[1], axis=1), cfg)
+    e1 = np.cross(PLANE_NORMAL, [1.0, 0.0, 0.0])
+    turned = np.cos(np.radians(40.0)) * PLANE_NORMAL + np.sin(np.radians(40.0)) * e1 / np.linalg.norm(e1)
+    hole = on_plane[in_hole]
+    pool = [patches(hole, PLANE_NORMAL),  # on the plane, in the hole: back
+            patches(hole - 2 * foot[in_hole, None] * PLANE_NORMAL, PLANE_NORMAL),  # in front of the plane
+            patches(hole, turned),  # turned away from the surface around it
+            patches(on_plane[~in_hole][:40] + 0.1 * foot[~in_hole][:40, None] * PLANE_NORMAL, PLANE_NORMAL)]  # occupied cells
+    back = rescue_removed(cams, grid, P, pool, cfg)
+    assert len(back) == in_hole.sum()  # 32 cells of 2 x 2 pixels
+    np.testing.assert_allclose((back.centre - PLANE_POINT) @ PLANE_NORMAL, 0, atol=1e-9)
+    np.testing.assert_allclose(back.normal, np.repeat(PLANE_NORMAL[None], len(back), axis=0))
+    uvb, _ = project(cams, 1, back.centre)
+    assert (np.linalg.norm(uvb - hole_centre, axis=1) <= 7).all()
+    assert len(rescue_removed(cams, grid, P, pool[1:], cfg)) == 0
+
+
 def test_grazing_hole_candidates_are_kept_inside_the_outline_only() -> None:
     """`accept_filled` with `fill_grazing_deg`: sphere points that the reference sees frontally and the only other
     view sees at 78-86 degrees (its NCC cannot judge them) are kept without a match (score 0); without the waiver

@@ -78,6 +78,20 @@ class DenseConfig:
     contour_consistency_px: float = 0.75  # ... silhouette points off the median of their 9 neighbours' offsets by more are dropped
     contour_gap_cells: float = 1.0  # the paraboloid fitted to the nearby patches must come this close (cell footprints) to the silhouette ray
     contour_normal_deg: float = 20.0  # ... and its normal this close to the visual cone's
+    expand_zone_px: int = 0  # expansion and V(p) may go this far (px) beyond the (grown) masks; seeds, hole filling and the hull
+    # tests stay inside them
+    rescue: bool | None = None  # after the final filters, patches the visibility filter removed come back where their reference
+    # cell is still empty and the surface around them agrees (pmvs.rescue_removed); None: with 2-image patches
+    rescue_not_sharp: bool = True  # ... and so do the 2-image expansion patches that failed only the depth-peak test (the images
+    # leave their depth open, the surface around them fixes it; Spot seed 0: +0.2% completeness)
+    rescue_passes: int = 4  # rescue passes (a later pass counts the patches an earlier one brought back; Spot seed 0: 1 pass 0.3% less)
+    rescue_radius_cells: float = 6.0  # a removed patch comes back when at least `rescue_neighbours` kept patches lie within this
+    # many cell footprints (Spot seed 0: 3 footprints and 8 neighbours +0.2% completeness, 5 and 8 +1.0%) ...
+    rescue_neighbours: int = 10  # ...
+    rescue_share: float = 0.85  # ... and at least this share of them are n-adjacent to it (the neighbourhood filter asks 0.25 / 0.6;
+    # Spot seed 0: 0.8 and 0.9 within 0.1% of completeness and 0.003% of accuracy)
+    rescue_normal_deg: float = 30.0  # ... n-adjacent neighbours' normals must also lie within this angle of its normal (Spot seed 0:
+    # 30, 45 and 90 degrees within 0.03% of completeness and accuracy; a patch turned 40 degrees from a plane stays out)
     max_references: int = 0  # patches are reconstructed in at most this many images (their reference images), spread over the
     # viewing directions (pmvs.choose_references; PMVS2's target images), the others take part as views only; 0: every image
     # (PMVS2's default). Rig mode sets it (pipeline.rig_dense_config; docs/rig.md "Many views")
@@ -95,6 +109,12 @@ class DenseConfig:
             raise ConfigError(f"--min-images {self.min_images}: must be >= 2; use 3 (PMVS2) or 2 with --two-view")
         if self.mask_margin_px < 0:
             raise ConfigError(f"mask_margin_px={self.mask_margin_px}: must be >= 0; use 3")
+        if self.expand_zone_px < 0:
+            raise ConfigError(f"expand_zone_px={self.expand_zone_px}: must be >= 0 (0: off); use 0")
+        if self.rescue_neighbours < 1 or self.rescue_passes < 1 or self.rescue_radius_cells <= 0 or not 0.0 <= self.rescue_share <= 1.0:
+            raise ConfigError(f"rescue_neighbours={self.rescue_neighbours}, rescue_passes={self.rescue_passes}, rescue_radius_cells="
+                              f"{self.rescue_radius_cells}, rescue_share={self.rescue_share}: need integers >= 1, a radius > 0 and a share "
+                              "in [0, 1]; use 10, 4, 6 and 0.85")
         if self.rounds < 1:
             raise ConfigError(f"--rounds {self.rounds}: must be >= 1; use 3")
         if self.cell_size < 1 or self.optimise_iterations < 1:

@@ -95,6 +95,11 @@ class Grid:
                 h, w = self.shape[len(self.mask)]
                 m = cv2.resize(v.mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_AREA) > 0
                 self.mask.append(m)
+        # Where expansion may go and views may see a patch: the mask grown by `expand_zone_px` (parts of the subject
+        # coloured like the background, which the masks leave out; seeds, hole filling and the hull tests keep the mask).
+        r = int(np.ceil(cfg.expand_zone_px / self.cs))
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)) if r > 0 else None
+        self.zone = [m if m is None or k is None else cv2.dilate(m.astype(np.uint8), k) > 0 for m in self.mask]
 
     def outline(self, views: list[View], j: int, cfg: DenseConfig) -> tuple[cKDTree | None, NDArray[np.float64], NDArray[np.float64]]:
         """View j's refined silhouette (:func:`silhouette_edges`, computed once): KD-tree, points (M, 2), inward normals (M, 2)."""
@@ -165,8 +170,8 @@ def visible(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[np.flo
         facing = np.einsum("bi,bi->b", normal, to_cam) > cos_max * dist
         cx, cy, z, ok = grid.cells(cams, j, centre)
         ok &= facing
-        if grid.mask[j] is not None:
-            ok &= grid.mask[j][cy, cx]
+        if grid.zone[j] is not None:
+            ok &= grid.zone[j][cy, cx]
         if depth_test:
             d = grid.depth[j][cy, cx]
             ok &= ~(z > d + _margin(cams, j, centre, normal, z, cfg))
@@ -214,13 +219,15 @@ def _sharp_along_depth(views: list[View], cams: Cameras, ref: NDArray[np.int64],
 
 
 def refine(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[np.float64], normal: NDArray[np.float64],
-           ref: NDArray[np.int64], cfg: DenseConfig, *, tau: float, two_view: bool, depth_test: bool, stats: Stats) -> Patches:
+           ref: NDArray[np.int64], cfg: DenseConfig, *, tau: float, two_view: bool, depth_test: bool, stats: Stats,
+           not_sharp: list[Patches] | None = None) -> Patches:
     """Test, optimise and accept candidate patches (Furukawa & Ponce 2010, Sec. 4.1-4.2), in batches.
 
     A candidate keeps the views of V(p) with NCC > ncc_before, is optimised over them, and is
     accepted when at least ``min_images`` views (reference included) have NCC > tau after
     optimisation; with ``two_view`` also when one other view has NCC > tau and > ``two_view_ncc`` and
-    that NCC peaks sharply along the reference ray (:func:`_sharp_along_depth`).
+    that NCC peaks sharply along the reference ray (:func:`_sharp_along_depth`). ``not_sharp``, when given,
+    receives the 2-image patches that failed only that peak test (for ``pmvs.rescue_removed``).
     """
     V = len(views)
     out = Patches.empty(V)
@@ -265,6 +272,11 @@ def refine(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[np.floa
             if cfg.two_view_sharp_drop > 0 and len(two):
                 sharp = _sharp_along_depth(views, cams, r2[two], c2[two], n2[two], Vs[two], best[two], vis2[two], cfg)
                 stats.counts["two_view_not_sharp"] = stats.counts.get("two_view_not_sharp", 0) + int((~sharp).sum())
+                if not_sharp is not None and (~sharp).any():
+                    w = two[~sharp]
+                    vw = Vs[w].copy()
+                    vw[np.arange(len(w)), r2[w]] = True
+                    not_sharp.append(Patches(centre=c2[w], normal=n2[w], ref=r2[w], vstar=vw, score=best[w]))
                 two = two[sharp]
             ok[two] = True
         sc = mean_score(ncc1, Vs)

@@ -7,7 +7,8 @@ photo-consistency test they all go through are in :mod:`sfm_face.dense.patches`.
 
 With few views (2-image patches accepted) two priors fill in where two images leave the depth
 open (:mod:`sfm_face.dense.holes`, run by :func:`_fill`): holes of the surface get points on a paraboloid
-fitted to the patches around them, and the silhouettes give points on their contour generators.
+fitted to the patches around them, and the silhouettes give points on their contour generators; after the
+final filters, :func:`rescue_removed` brings back removed patches where the surface around them supports them.
 """
 
 from __future__ import annotations
@@ -174,8 +175,8 @@ def expand_candidates(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig) -
             inb = (x2 >= 0) & (x2 < w) & (y2 >= 0) & (y2 < h)
             x2c, y2c = np.clip(x2, 0, w - 1), np.clip(y2, 0, h - 1)
             empty = inb & (grid.count[j][y2c, x2c] == 0)
-            if grid.mask[j] is not None:
-                empty &= grid.mask[j][y2c, x2c]
+            if grid.zone[j] is not None:
+                empty &= grid.zone[j][y2c, x2c]
             nb_p.append(sel[empty])
             nb_x.append(x2[empty])
             nb_y.append(y2[empty])
@@ -219,7 +220,8 @@ def expand_candidates(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig) -
     return c, n, r
 
 
-def filter_patches(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, *, two_view: bool) -> tuple[Patches, dict[str, int]]:
+def filter_patches(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, *, two_view: bool,
+                   removed: list[Patches] | None = None) -> tuple[Patches, dict[str, int]]:
     """The filters of Furukawa & Ponce (2010, Sec. 4.3) plus small-component removal.
 
     1. Visibility consistency: p goes when |V*(p)| (score of p) < the summed scores of the
@@ -229,6 +231,8 @@ def filter_patches(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, *, t
     3. Neighbourhood: p goes when fewer than ``neighbour_share`` of the patches within three
        cell footprints are n-adjacent (|(c'-c).n| + |(c-c').n'| < 2 footprints).
     4. Connected groups of n-adjacent patches smaller than ``min_component`` go.
+
+    ``removed``, when given, receives the patches the visibility tests (1, 2) removed (for :func:`rescue_removed`).
     """
     info: dict[str, int] = {}
     if len(P) == 0:
@@ -264,6 +268,8 @@ def filter_patches(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, *, t
     info["filter_visibility"] = int((~keep).sum())
     info["filter_visibility_conflict"] = int((k * P.score < conflict).sum())  # of which: outvoted by patches in their cells
     info["filter_visibility_occluded"] = int((nvis < need).sum())  # of which: behind front-most patches in too many views
+    if removed is not None:
+        removed.append(P.take(~keep))
     P = P.take(keep)
     if len(P) == 0:
         return P, info
@@ -304,6 +310,7 @@ def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray
         cfg = dataclasses.replace(cfg, max_view_angle_deg=max(cfg.max_view_angle_deg, cfg.two_view_max_view_angle_deg),
                                   min_texture=min(cfg.min_texture, cfg.two_view_min_texture))
     fill = cfg.fill if cfg.fill is not None else two_view
+    pool: list[Patches] | None = [] if (cfg.rescue if cfg.rescue is not None else two_view) else None
     t0 = time.perf_counter()
     c, n, r = seed_candidates(views, cams, points, cfg, grid)
     stats.counts["references"] = int(grid.reference.sum())
@@ -332,7 +339,8 @@ def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray
             c, n, r = expand_candidates(cams, grid, frontier, cfg)
             if len(r) == 0:
                 break
-            new = refine(views, cams, grid, c, n, r, cfg, tau=tau, two_view=two_view, depth_test=True, stats=stats)
+            new = refine(views, cams, grid, c, n, r, cfg, tau=tau, two_view=two_view, depth_test=True, stats=stats,
+                         not_sharp=pool if cfg.rescue_not_sharp else None)
             new = keep_best_per_cell(cams, grid, new)
             grid.add(cams, new)
             P = P.concat(new)
@@ -342,7 +350,7 @@ def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray
         if fill and rnd + 1 >= cfg.fill_from_round:
             P = _fill(views, cams, grid, P, cfg, stats=stats)
         te = time.perf_counter()
-        P, info = filter_patches(cams, grid, P, cfg, two_view=two_view)
+        P, info = filter_patches(cams, grid, P, cfg, two_view=two_view, removed=pool)
         grid.rebuild(cams, P)
         tf = time.perf_counter()
         stats.rounds.append({"round": rnd + 1, "waves": waves, "added": added, "candidates_optimised": stats.optimised - opt0,
@@ -353,11 +361,68 @@ def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray
     if fill and cfg.fill_final:
         tr = time.perf_counter()
         P = _fill(views, cams, grid, P, cfg, stats=stats, contour=cfg.contour)
-        P, info = filter_patches(cams, grid, P, cfg, two_view=two_view)
+        P, info = filter_patches(cams, grid, P, cfg, two_view=two_view, removed=pool)
         grid.rebuild(cams, P)
         stats.seconds["fill_final"] = time.perf_counter() - tr
         stats.counts["fill_final_patches"] = len(P)
+    if pool:
+        tr = time.perf_counter()
+        added = 0
+        for _ in range(cfg.rescue_passes):
+            new = rescue_removed(cams, grid, P, pool, cfg)
+            if len(new) == 0:
+                break
+            grid.add(cams, new)
+            P = P.concat(new)
+            added += len(new)
+        stats.seconds["rescue"] = time.perf_counter() - tr
+        stats.counts["rescue_pool"] = sum(len(q) for q in pool)
+        stats.counts["rescue_added"] = added
     return P, stats
+
+
+def rescue_removed(cams: Cameras, grid: Grid, P: Patches, pool: list[Patches], cfg: DenseConfig) -> Patches:
+    """Patches the visibility filter removed that the final surface supports, where it left their cell empty.
+
+    With two images of a surface, one of them grazing, patches of that surface fall into one cell of the grazing
+    view at depths farther apart than the depth margin: they outvote or occlude each other and the visibility
+    filter removes both the wrong and the right ones (Spot, 4 phones: about half of the removed patches lie within
+    0.3% of the diagonal from the GT surface, and near 1261 of the 6119 GT points missed). A removed patch comes
+    back when its cell in its reference view holds no patch after the final filters and at least ``rescue_neighbours``
+    of the final patches within three cell footprints lie around it, ``rescue_share`` of them n-adjacent to it
+    (``|(c'-c).n| + |(c-c').n'| < 2`` footprints, as the neighbourhood filter, and normals within ``rescue_normal_deg``:
+    a wrong patch floats off the surface or turns away from it). One per cell, the best score first
+    (:func:`keep_best_per_cell`).
+
+    Args:
+        cams: the cameras; grid: the cells of the final patches ``P`` (rebuilt); pool: removed patches, per filter run.
+    Returns:
+        The patches to add (not yet in the grid).
+    """
+    Q = pool[0]
+    for q in pool[1:]:
+        Q = Q.concat(q)
+    if len(Q) == 0 or len(P) < cfg.rescue_neighbours:
+        return Patches.empty(len(grid.count))
+    empty = np.zeros(len(Q), bool)
+    for j in np.unique(Q.ref):
+        sel = np.nonzero(Q.ref == j)[0]
+        cx, cy, _, ok = grid.cells(cams, int(j), Q.centre[sel])
+        empty[sel] = ok & (grid.count[int(j)][cy, cx] == 0)
+    Q = Q.take(empty)
+    if len(Q) == 0:
+        return Q
+    foot = footprint(cams, Q.ref, np.linalg.norm(Q.centre - cams.C[Q.ref], axis=1), cfg)
+    k = min(4 * cfg.rescue_neighbours, len(P))
+    dist, idx = cKDTree(P.centre).query(Q.centre, k=k)
+    dist, idx = dist.reshape(len(Q), k), idx.reshape(len(Q), k)
+    near = dist <= cfg.rescue_radius_cells * foot[:, None]
+    dv = P.centre[idx] - Q.centre[:, None, :]  # (M, k, 3)
+    adj = (np.abs(np.einsum("mki,mi->mk", dv, Q.normal)) + np.abs(np.einsum("mki,mki->mk", dv, P.normal[idx]))) < 2 * foot[:, None]
+    adj &= np.einsum("mi,mki->mk", Q.normal, P.normal[idx]) > np.cos(np.radians(cfg.rescue_normal_deg))
+    n_near = near.sum(1)
+    ok = (n_near >= cfg.rescue_neighbours) & ((near & adj).sum(1) >= cfg.rescue_share * n_near)
+    return keep_best_per_cell(cams, grid, Q.take(ok))
 
 
 def _fill(views: list[View], cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, *, stats: Stats, contour: bool = False) -> Patches:
