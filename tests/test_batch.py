@@ -360,3 +360,35 @@ def test_default_workers_follow_cores_memory_and_captures() -> None:
         batch.BatchConfig(scheduler="tcp://127.0.0.1:8786", workers=2)
     with pytest.raises(ConfigError, match="--retries -1"):
         batch.BatchConfig(retries=-1)
+
+
+def test_a_second_batch_on_a_busy_out_is_one_line_with_the_pid_and_touches_nothing(tmp_path: Path) -> None:
+    from sfm_face.batch.records import BatchFolder
+    from sfm_face.errors import WorkspaceBusyError
+
+    caps = tmp_path / "herd"
+    (caps / "cow1").mkdir(parents=True)
+    (caps / "cow1" / "x.jpg").write_bytes(b"")
+    out = tmp_path / "out"
+    out.mkdir()
+    kept = {"batch.csv": b"id,status\ncow0,done\n", "index.html": b"<html>earlier batch</html>"}
+    for name, data in kept.items():
+        (out / name).write_bytes(data)
+    with BatchFolder(out).lock():  # the first batch (this process) holds OUT
+        assert (out / ".sfm-face-batch.lock").read_text() == f"sfm-face batch (pid {os.getpid()})"
+        t0 = time.perf_counter()
+        r = CliRunner().invoke(app, ["batch", str(caps), "-o", str(out), "--workers", "1"])
+        assert time.perf_counter() - t0 < 2  # refused before a cluster is started
+        assert r.exit_code == 6, r.output  # as for a busy workspace
+        assert "error:" in r.output and str(out) in r.output.replace("\n", "") and f"pid {os.getpid()}" in r.output.replace("\n", " ")
+        assert len(r.output.strip().splitlines()) == 1 or len(r.output) > 100, r.output  # one line (wrapped by the terminal width)
+        assert "Traceback" not in r.output
+        with pytest.raises(WorkspaceBusyError, match="in use by sfm-face batch"):
+            batch.run_inline(batch.read_captures(caps), out, batch.BatchConfig())
+        with pytest.raises(WorkspaceBusyError):  # the lock itself, past the early check (two batches starting at once)
+            with BatchFolder(out).lock():
+                pass
+    for name, data in kept.items():
+        assert (out / name).read_bytes() == data, name
+    with BatchFolder(out).lock(), pytest.raises(WorkspaceBusyError):  # released at the end of the block: free again
+        BatchFolder(out).check_free()

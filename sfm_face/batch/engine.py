@@ -15,6 +15,8 @@ resource too: ``dask worker ADDRESS --nthreads 4 --resources capture=1``). Each 
   (``distributed.scheduler.allowed-failures``, 3 by default on a cluster of one's own) is held to
   ``retries`` too; the LocalCluster's scheduler leaves every retry to this module (allowed-failures 0).
 - OUT/batch.csv and OUT/index.html (:mod:`sfm_face.batch.records`) are written after every finished capture.
+- One batch at a time on OUT: a batch holds OUT's lock (:meth:`BatchFolder.lock`) for its lifetime; a
+  second one is refused (WorkspaceBusyError naming OUT and the holder's pid) before it starts a cluster.
 """
 
 from __future__ import annotations
@@ -125,14 +127,15 @@ def run(captures: list[Capture], out: str | Path, config: BatchConfig, *, progre
 
     Raises:
         InputError: OUT is a file or a workspace.
+        WorkspaceBusyError: another batch runs on OUT (its pid in the message).
         ConfigError: a bad option of a capture; a scheduler that does not answer, or has no worker offering the resource.
     """
     t0 = time.perf_counter()
     folder = BatchFolder(out)
     folder.check()
+    folder.check_free()
     specs = _specs(captures, folder, config)
-    with _client(config, len(specs)) as (client, n_workers):
-        folder.create()
+    with _client(config, len(specs)) as (client, n_workers), folder.lock():
         records = _Records(folder, specs, f"{n_workers} workers" + (f" of {config.scheduler}" if config.scheduler else ""))
         with (progress or Progress()).task("captures", total=len(specs)) as task:
             _Driver(client, specs, config, records, task, on_result).run()
@@ -148,18 +151,19 @@ def run_inline(captures: list[Capture], out: str | Path, config: BatchConfig, *,
     t0 = time.perf_counter()
     folder = BatchFolder(out)
     folder.check()
+    folder.check_free()
     specs = _specs(captures, folder, config)
-    folder.create()
-    records = _Records(folder, specs, "in one process")
-    with (progress or Progress()).task("captures", total=len(specs)) as task:
-        try:
-            for spec in specs:
-                row = records.finish(run_capture(spec), attempts=1)
-                task.advance()
-                if on_result is not None:
-                    on_result(row)
-        finally:
-            records.close()
+    with folder.lock():
+        records = _Records(folder, specs, "in one process")
+        with (progress or Progress()).task("captures", total=len(specs)) as task:
+            try:
+                for spec in specs:
+                    row = records.finish(run_capture(spec), attempts=1)
+                    task.advance()
+                    if on_result is not None:
+                        on_result(row)
+            finally:
+                records.close()
     return records.result(t0, 1)
 
 

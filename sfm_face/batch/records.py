@@ -7,6 +7,7 @@ Layout (docs/batch.md)::
       index.html         a row per capture: thumbnail of its textured mesh, figures, link to its report
       thumbs/<id>.png    those thumbnails
       <id>/              the capture's workspace, an ordinary one (docs/workspace.md)
+      .sfm-face-batch.lock  held by the batch running on OUT ("sfm-face batch (pid N)")
 
 Rows of captures that an earlier batch ran into OUT and this one does not name are kept: OUT
 can grow a herd over several batches. Both files are written whole (atomically) after every
@@ -15,18 +16,20 @@ finished capture, so they can be opened while the batch runs.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import html
 import io
+import os
 import time
 import urllib.parse
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 from sfm_face.batch.worker import STAGES
-from sfm_face.errors import InputError
-from sfm_face.workspace import Workspace, atomic_path
+from sfm_face.errors import InputError, WorkspaceBusyError
+from sfm_face.workspace import Workspace, _try_lock, atomic_path
 
 #: batch.csv's columns, in order (docs/batch.md says what each holds).
 COLUMNS: tuple[str, ...] = (
@@ -86,6 +89,57 @@ class BatchFolder:
         if (self.root / "manifests").is_dir() or (self.root / "report.json").is_file():
             raise InputError(f"{self.root}: is a workspace of one capture, not a batch folder; give another folder with -o "
                              "(the batch makes a workspace per capture inside it)")
+
+    @property
+    def lock_path(self) -> Path:
+        """``.sfm-face-batch.lock``: locked (flock) by the batch that writes OUT, its pid inside."""
+        return self.root / ".sfm-face-batch.lock"
+
+    def _hold(self) -> int:
+        """The lock file's descriptor, locked by :func:`sfm_face.workspace._try_lock` (OUT exists).
+
+        Raises:
+            WorkspaceBusyError: another batch holds OUT.
+        """
+        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o666)
+        if not _try_lock(fd):
+            try:
+                other = os.read(fd, 200).decode(errors="replace").strip() or "another process"
+            finally:
+                os.close(fd)
+            raise WorkspaceBusyError(f"{self.root}: the batch folder is in use by {other}; wait for it to finish, "
+                                     "or give another folder with -o")
+        return fd
+
+    def check_free(self) -> None:
+        """Refuse an OUT that another batch holds now, before anything is written (see :meth:`lock`).
+
+        Raises:
+            WorkspaceBusyError: naming OUT and the other batch's pid.
+        """
+        if self.lock_path.is_file():
+            os.close(self._hold())
+
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[BatchFolder]:
+        """``with folder.lock():`` create OUT and hold it for the block: a second batch on OUT fails in one line.
+
+        Two batches on one OUT would overwrite each other's batch.csv and index.html (each
+        writes its own rows over the file it read at its start). The lock is released when the
+        block ends or the process dies; the captures' workspaces have their own locks.
+
+        Raises:
+            InputError: OUT is a file, a workspace, or cannot be created.
+            WorkspaceBusyError: another batch holds OUT.
+        """
+        self.create()
+        fd = self._hold()
+        try:
+            os.ftruncate(fd, 0)
+            os.write(fd, f"sfm-face batch (pid {os.getpid()})".encode())
+            yield self
+        finally:
+            os.close(fd)  # closing the descriptor drops the lock
 
     def create(self) -> BatchFolder:
         """Create OUT (and its parents).

@@ -338,7 +338,11 @@ def read_audio(path: Path | str) -> AudioTrack | None:
             return None
         st = c.streams.audio[0]
         rate = int(st.rate or st.codec_context.sample_rate)
-        chunks: list[NDArray[np.float32]] = []
+        # Samples go straight into one buffer sized from the stream's duration (+1 s), not into
+        # a list of chunks concatenated at the end: the track is held once, not twice.
+        duration = float(st.duration * st.time_base) if st.duration and st.time_base else (c.duration or 0) / av.time_base
+        samples = np.empty(int((duration + 1.0) * rate), np.float32)
+        used = 0
         start: float | None = None
         resampler = av.AudioResampler(format="fltp", layout="mono", rate=rate)
         try:
@@ -346,12 +350,22 @@ def read_audio(path: Path | str) -> AudioTrack | None:
                 if start is None and f.pts is not None:
                     start = float(f.pts * f.time_base)
                 for g in resampler.resample(f):
-                    chunks.append(g.to_ndarray().reshape(-1).astype(np.float32, copy=False))
+                    samples, used = _append(samples, used, g.to_ndarray().reshape(-1))
             for g in resampler.resample(None):
-                chunks.append(g.to_ndarray().reshape(-1).astype(np.float32, copy=False))
+                samples, used = _append(samples, used, g.to_ndarray().reshape(-1))
         except av.error.FFmpegError as exc:
             logger.warning("%s: audio is corrupt (%s); ignoring the audio track", path, exc)
             return None
-    if not chunks:
+    if used == 0:
         return None
-    return AudioTrack(samples=np.concatenate(chunks), rate=rate, start_s=start or 0.0)
+    return AudioTrack(samples=samples[:used], rate=rate, start_s=start or 0.0)
+
+
+def _append(buffer: NDArray[np.float32], used: int, chunk: NDArray[np.floating]) -> tuple[NDArray[np.float32], int]:
+    """Write ``chunk`` after ``buffer[:used]``, growing the buffer by half when it is full (a duration that lied)."""
+    if used + len(chunk) > len(buffer):
+        grown = np.empty(max(len(buffer) * 3 // 2, used + len(chunk)), np.float32)
+        grown[:used] = buffer[:used]
+        buffer = grown
+    buffer[used : used + len(chunk)] = chunk
+    return buffer, used + len(chunk)

@@ -7,9 +7,12 @@ event appears on a's clock minus the time it appears on b's clock. With
 
 from __future__ import annotations
 
+import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 from scipy import fft as sfft
 
@@ -52,6 +55,16 @@ def _peak(corr: NDArray[np.float64], lags: NDArray[np.int64], valid: NDArray[np.
     return Peak(lag=float(lags[i]) + d, value=float(c[i]), psr=psr, second_ratio=ratio)
 
 
+def _circular_range(r: NDArray[np.floating], first: int, last: int) -> NDArray[np.floating]:
+    """``r[l % len(r)]`` for l = first..last (< len(r) values), by slices (no index array)."""
+    n = len(r)
+    start = first % n
+    count = last - first + 1
+    if start + count <= n:
+        return r[start : start + count].copy()
+    return np.concatenate([r[start:], r[: count - (n - start)]])
+
+
 def gcc_phat(
     x: NDArray[np.floating],
     y: NDArray[np.floating],
@@ -61,6 +74,7 @@ def gcc_phat(
     lobe: int,
     band: tuple[float, float] | None = None,
     rate: float = 1.0,
+    dtype: type[np.floating] = np.float64,
 ) -> Peak:
     """Generalised cross-correlation with phase transform (Knapp & Carter 1976).
 
@@ -76,25 +90,202 @@ def gcc_phat(
         lobe: Half width (samples) of the main lobe excluded from the sidelobe statistics.
         band: (low, high) Hz kept after whitening; None: all frequencies.
         rate: Sample rate in Hz (for ``band``).
+        dtype: Precision of the transforms (float32 halves the memory; the whole-track
+            transforms take ~40 bytes per sample of ``len(x) + len(y)`` in float64).
 
     Returns:
         Peak with ``lag`` such that ``x[n] ~ y[n - lag]``.
     """
     n = len(x) + len(y)
     nfft = sfft.next_fast_len(n, real=True)
-    xf = sfft.rfft(np.asarray(x, np.float64) - np.mean(x), nfft)
-    yf = sfft.rfft(np.asarray(y, np.float64) - np.mean(y), nfft)
-    cross = xf * np.conj(yf)
+    xf = sfft.rfft(np.asarray(x, dtype) - np.mean(x, dtype=np.float64).astype(dtype), nfft)
+    cross = np.conj(sfft.rfft(np.asarray(y, dtype) - np.mean(y, dtype=np.float64).astype(dtype), nfft))
+    cross *= xf
+    del xf
     mag = np.abs(cross)
-    cross /= np.maximum(mag, 1e-12 * max(float(mag.max()), 1e-30))
+    cross /= np.maximum(mag, max(1e-12 * float(mag.max()), float(np.finfo(mag.dtype).tiny)))  # silence: 0, not 0 / 0
+    del mag
     if band is not None:
         freq = sfft.rfftfreq(nfft, 1.0 / rate)
         cross[(freq < band[0]) | (freq > band[1])] = 0.0
+        del freq
     r = sfft.irfft(cross, nfft)
+    del cross
     lags = np.arange(min_lag, max_lag + 1)
-    corr = r[lags % nfft]
+    corr = _circular_range(r, min_lag, max_lag)
+    del r
     valid = np.ones(len(lags), dtype=bool)
     return _peak(corr, lags, valid, lobe)
+
+
+#: Rate (Hz) of the coarse search of :func:`gcc_phat_two_stage`: one envelope sample per ms (48
+#: full-rate samples at 48 kHz), so the whole-window correlation is 48x smaller than at full rate.
+ENVELOPE_RATE_HZ = 1000.0
+
+#: Samples of ``x`` per segment of the fine, full-rate step of :func:`gcc_phat_two_stage`
+#: (0.68 s at 48 kHz: its memory, ~1 MB, is all the fine step needs, whatever the length).
+FINE_SEGMENT = 1 << 15
+
+
+def _frame_powers(x: NDArray[np.floating], hop: int, frame: int, *, frames_per_block: int = 512
+                  ) -> Iterator[tuple[int, NDArray[np.float64]]]:
+    """(first frame, (F, frame // 2 + 1) power spectra) of Hann-windowed frames ``x[f hop : f hop + frame]``, a block at a time."""
+    count = max(0, (len(x) - frame) // hop + 1)
+    win = np.hanning(frame)
+    for f0 in range(0, count, frames_per_block):
+        f1 = min(count, f0 + frames_per_block)
+        seg = np.asarray(x[f0 * hop : (f1 - 1) * hop + frame], np.float64)
+        yield f0, np.abs(sfft.rfft(sliding_window_view(seg, frame)[::hop] * win, axis=1)) ** 2
+
+
+def whitened_envelope(x: NDArray[np.floating], *, rate: float, hop: int, band: tuple[float, float] | None = None
+                      ) -> NDArray[np.float32]:
+    """Energy of ``x`` per ``hop`` samples after whitening by its own mean spectrum: a clap stands out whatever the room's noise colour.
+
+    Two passes over short frames (~5 ms, Hann, a power of two): the mean power spectrum
+    ``P(f)`` of the track (every 4th hop), then per frame ``e[m] = sum_f |X_m(f)|^2 / P(f)``
+    over the ``band``'s bins. Like PHAT's whitening, every frequency counts by how far it rises
+    above its own long-term level, so a transient that is broadband but weak beside a loud
+    low-frequency hum still dominates; unlike it, the memory is a block of frames plus the
+    output. ``e[m]`` covers ``x[m hop : m hop + frame]``: the same offset for every track.
+
+    Args:
+        x: (N,) signal.
+        rate: Sample rate in Hz.
+        hop: Samples per envelope sample.
+        band: (low, high) Hz counted; None: all.
+
+    Returns:
+        (max(0, (N - frame) // hop + 1),) float32.
+    """
+    frame = 1 << max(3, math.ceil(math.log2(max(2 * hop, 0.005 * rate))))
+    freq = sfft.rfftfreq(frame, 1.0 / rate)
+    keep = np.ones(len(freq), dtype=bool) if band is None else (freq >= band[0]) & (freq <= band[1])
+    psd = np.zeros(len(freq))
+    used = 0
+    for _, p in _frame_powers(x, 4 * hop, frame):
+        psd += p.sum(axis=0)
+        used += len(p)
+    psd /= max(used, 1)
+    weight = np.where(keep, 1.0 / np.maximum(psd, 1e-12 * max(float(psd.max()), 1e-30)), 0.0)
+    out = np.zeros(max(0, (len(x) - frame) // hop + 1), np.float32)
+    for f0, p in _frame_powers(x, hop, frame):
+        out[f0 : f0 + len(p)] = p @ weight
+    return out
+
+
+def gcc_phat_segmented(
+    x: NDArray[np.floating],
+    y: NDArray[np.floating],
+    *,
+    min_lag: int,
+    max_lag: int,
+    band: tuple[float, float] | None = None,
+    rate: float = 1.0,
+    segment: int = FINE_SEGMENT,
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """GCC-PHAT over a short lag range, from a cross spectrum averaged over segments of ``x``.
+
+    Knapp & Carter's (1976) estimate: the cross spectrum ``G = sum_s conj(X_s) Y_s`` of the
+    segments ``x_s = x[c : c + P]`` against the part of ``y`` that any lag of the range pairs
+    with them (``y[c - max_lag : c - min_lag + P]``), whitened (``G / |G|``) and transformed
+    back. Without the whitening this is exactly ``sum_n x[n] y[n - lag]`` (overlap-save, no
+    wrap-around within the range); memory is one segment's transforms whatever the length.
+
+    Args:
+        x: (N,) signal a.
+        y: (M,) signal b, same rate.
+        min_lag: Smallest lag (samples).
+        max_lag: Largest lag; the range should be short (a few ms) against ``segment``.
+        band: (low, high) Hz kept after whitening; None: all.
+        rate: Sample rate in Hz (for ``band``).
+        segment: Samples of ``x`` per segment (P).
+
+    Returns:
+        (L,) lags ``min_lag..max_lag`` and (L,) correlation; ``x[n] ~ y[n - lag]`` peaks.
+    """
+    span = max_lag - min_lag
+    nfft = sfft.next_fast_len(segment + span, real=True)
+    mx = float(np.mean(x, dtype=np.float64))
+    my = float(np.mean(y, dtype=np.float64))
+    g = np.zeros(nfft // 2 + 1, np.complex128)
+    for c in range(0, len(x), segment):
+        xs = np.asarray(x[c : c + segment], np.float64) - mx
+        y0, y1 = c - max_lag, c - min_lag + len(xs)
+        if y1 <= 0 or y0 >= len(y):
+            continue
+        ys = np.zeros(y1 - y0)
+        ys[max(0, -y0) : min(len(y), y1) - y0] = np.asarray(y[max(0, y0) : min(len(y), y1)], np.float64) - my
+        g += np.conj(sfft.rfft(xs, nfft)) * sfft.rfft(ys, nfft)
+    mag = np.abs(g)
+    g /= np.maximum(mag, 1e-12 * max(float(mag.max()), 1e-30))
+    if band is not None:
+        freq = sfft.rfftfreq(nfft, 1.0 / rate)
+        g[(freq < band[0]) | (freq > band[1])] = 0.0
+    r = sfft.irfft(g, nfft)
+    lags = np.arange(min_lag, max_lag + 1)
+    return lags, r[max_lag - lags]
+
+
+def gcc_phat_two_stage(
+    x: NDArray[np.floating],
+    y: NDArray[np.floating],
+    *,
+    min_lag: int,
+    max_lag: int,
+    band: tuple[float, float] | None = None,
+    rate: float,
+    lobe_s: float = 0.002,
+    envelope_rate: float = ENVELOPE_RATE_HZ,
+    segment: int = FINE_SEGMENT,
+) -> Peak:
+    """GCC-PHAT whose memory does not follow the tracks' full-rate length: envelope search, then full-rate refinement.
+
+    1. Coarse: :func:`gcc_phat` (float32) of the two tracks' :func:`whitened_envelope` (one
+       sample per ms) over the whole lag window. Its peak-to-sidelobe statistics over the whole
+       window are the confidence (``psr``, ``second_ratio``): the same measure as before, on a
+       correlation whose noise-only PSR is the same ~5 (``sqrt(2 ln L)`` of L lags) and whose
+       peak is higher for a clap (the whitened envelope keeps its high-frequency energy).
+    2. Fine: :func:`gcc_phat_segmented` of the full-rate tracks over +-4 envelope samples (at
+       least +-2 lobes) around the coarse lag, and a parabola through its highest sample:
+       the sub-sample ``lag`` and ``value``.
+
+    Memory: the envelopes and their transforms (~20 bytes per ms of both tracks: 120 s -> ~5 MB,
+    against ~1 GB for :func:`gcc_phat` of 120 s tracks at 48 kHz in float64) plus one block of
+    frames and one segment.
+
+    Args:
+        x: (N,) signal a.
+        y: (M,) signal b, same rate.
+        min_lag: Smallest lag searched (samples at ``rate``).
+        max_lag: Largest lag searched.
+        band: (low, high) Hz kept (envelope bins; after whitening in the fine step).
+        rate: Sample rate in Hz.
+        lobe_s: Half width of the main lobe excluded from the sidelobe statistics, seconds.
+        envelope_rate: Envelope samples per second of the coarse step.
+        segment: Samples per segment of the fine step.
+
+    Returns:
+        Peak: ``lag`` (full-rate samples, sub-sample) and ``value`` from the fine step,
+        ``psr`` and ``second_ratio`` from the coarse one; ``x[n] ~ y[n - lag]``.
+    """
+    hop = max(1, round(rate / envelope_rate))
+    lobe = max(2, int(lobe_s * rate))
+    xe = whitened_envelope(x, rate=rate, hop=hop, band=band)
+    ye = whitened_envelope(y, rate=rate, hop=hop, band=band)
+    if hop == 1 or min(len(xe), len(ye)) < 16:  # too short for an envelope: the whole-track transform is small
+        return gcc_phat(x, y, min_lag=min_lag, max_lag=max_lag, lobe=lobe, band=band, rate=rate)
+    coarse = gcc_phat(xe, ye, min_lag=math.floor(min_lag / hop), max_lag=math.ceil(max_lag / hop),
+                      lobe=max(2, round(lobe_s * rate / hop)), dtype=np.float32)
+    del xe, ye
+    centre = round(coarse.lag * hop)
+    half = max(4 * hop, 2 * lobe)
+    lo, hi = max(min_lag, centre - half), min(max_lag, centre + half)
+    if (coarse.psr == 0.0 and coarse.value == 0.0) or hi - lo < 2:  # no peak (silence), or at the window's edge
+        return Peak(lag=float(min(max(centre, min_lag), max_lag)), value=coarse.value, psr=coarse.psr, second_ratio=coarse.second_ratio)
+    lags, corr = gcc_phat_segmented(x, y, min_lag=lo, max_lag=hi, band=band, rate=rate, segment=segment)
+    fine = _peak(corr, lags, np.ones(len(lags), dtype=bool), lobe)
+    return Peak(lag=fine.lag, value=fine.value, psr=coarse.psr, second_ratio=coarse.second_ratio)
 
 
 @dataclass(frozen=True, kw_only=True)

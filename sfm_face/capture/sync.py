@@ -38,7 +38,7 @@ from sfm_face.capture.signals import (
     LightEvent,
     Peak,
     aggregate_peak,
-    gcc_phat,
+    gcc_phat_two_stage,
     light_events,
     masked_ncc_multi,
     match_light_events,
@@ -122,8 +122,9 @@ def _audio_pair(
     # delay = (sa - sb) + lag / rate
     lmin = int(math.floor((lo - (sa - sb)) * rate))
     lmax = int(math.ceil((hi - (sa - sb)) * rate))
-    lobe = max(2, int(0.002 * rate))
-    pk: Peak = gcc_phat(xa, xb, min_lag=lmin, max_lag=lmax, lobe=lobe, band=config.audio_band_hz, rate=rate)
+    # A 1 kHz whitened-envelope search over the whole window, then full rate around its peak:
+    # memory does not follow the tracks' length (docs/capture_sync.md, "Audio sync memory").
+    pk: Peak = gcc_phat_two_stage(xa, xb, min_lag=lmin, max_lag=lmax, lobe_s=0.002, band=config.audio_band_hz, rate=rate)
     delay = (sa - sb) + pk.lag / rate
     return PairResult(a=a, b=b, method="audio", delay_s=delay, confidence=pk.psr / config.audio_min_psr, psr=pk.psr, peak=pk.value)
 
