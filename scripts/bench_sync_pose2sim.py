@@ -2,13 +2,15 @@
 
 The four 60 fps videos are genlocked (frame k of each is one instant). Each is re-encoded without its
 first s_k frames (PTS from 0), so the true offsets are s_k - s_1 frames. Then ``sfm-face sync
---method visual`` runs twice on the copies: motion alone, and with ``--cameras`` (the Qualisys
+--method visual`` runs on the copies: motion alone, with ``--cameras`` (the Qualisys
 calibration, written as a cameras JSON for the videos' pixels: cam01/cam02 are 1080 px wide while the
 calibration is for 1088, so their K is mapped through the affine between each video's median frame and
-its 1088x1920 extrinsics still, as in ``bench_pose2sim.py``). Prints per trim set the recovered
+its 1088x1920 extrinsics still, as in ``bench_pose2sim.py``), and with ``--bootstrap`` also without a calibration (the
+rig calibrated from the videos, capture/bootstrap.py). Prints per trim set the recovered
 offsets in frames, their errors, confidences and seconds.
 
     python scripts/bench_sync_pose2sim.py [--sets 0,7,3,12 7,8,12,15 ...] [--random N --seed S] [--out /tmp/bench_sync]
+        [--bootstrap] [--skip-motion] [--skip-cameras]
 """
 
 from __future__ import annotations
@@ -37,7 +39,10 @@ def main() -> None:
     ap.add_argument("--sets", nargs="*", default=["0,7,3,12"], help="trim sets, frames per video, comma-separated")
     ap.add_argument("--random", type=int, default=0, help="this many more random sets (0..15 frames)")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--skip-motion", action="store_true", help="only the silhouette run")
+    ap.add_argument("--skip-motion", action="store_true", help="no motion-only run")
+    ap.add_argument("--skip-cameras", action="store_true", help="no run with the Qualisys calibration (--cameras)")
+    ap.add_argument("--bootstrap", action="store_true", help="also sync without --cameras, calibrating from the videos "
+                    "(capture/bootstrap.py, issue 17)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     out = args.out
@@ -58,8 +63,10 @@ def main() -> None:
             copies.append(p)
         true = np.array([s - trims[0] for s in trims], dtype=np.float64)
         for label, cfg in (("motion", SyncConfig(method=SyncMethod.VISUAL)),
-                           ("silhouette", SyncConfig(method=SyncMethod.VISUAL, cameras=str(cams)))):
-            if label == "motion" and args.skip_motion:
+                           ("silhouette", SyncConfig(method=SyncMethod.VISUAL, cameras=str(cams))),
+                           ("bootstrap", SyncConfig(method=SyncMethod.VISUAL, bootstrap=True))):
+            if (label == "motion" and args.skip_motion) or (label == "silhouette" and args.skip_cameras) or (
+                    label == "bootstrap" and not args.bootstrap):
                 continue
             t0 = time.perf_counter()
             res = sync.measure_offsets(copies, cfg)
@@ -69,11 +76,16 @@ def main() -> None:
             exact = bool((np.round(got) == true).all())
             rows.append({"trims": trims, "method": label, "frames": got.round(2).tolist(), "error": (got - true).round(2).tolist(),
                          "exact": exact, "confidence": conf, "seconds": round(sec, 1)})
+            if label == "bootstrap":
+                b = res.get("bootstrap", {})
+                rows[-1].update(path=b.get("path"), reason=b.get("reason"), bootstrap_seconds=b.get("seconds"))
+                print(f"  bootstrap path {b.get('path')}: {b.get('reason') or 'ok'}; {b.get('seconds')} s")
             print(f"trims {trims} {label:10s} offsets {np.round(got, 2).tolist()} error {np.round(got - true, 2).tolist()} "
                   f"exact after rounding: {exact}; confidence {[round(c, 2) for c in conf]}; {sec:.0f} s", flush=True)
     sil = [r for r in rows if r["method"] == "silhouette"]
-    print(f"silhouette coherence: {sum(r['exact'] for r in sil)} of {len(sil)} trim sets exact; "
-          f"largest |error| {max(abs(e) for r in sil for e in r['error']):.2f} frames")
+    if sil:
+        print(f"silhouette coherence: {sum(r['exact'] for r in sil)} of {len(sil)} trim sets exact; "
+              f"largest |error| {max(abs(e) for r in sil for e in r['error']):.2f} frames")
     (out / "results.json").write_text(json.dumps(rows, indent=1))
 
 

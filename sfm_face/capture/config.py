@@ -49,6 +49,23 @@ class SyncConfig:
     silhouette_shift_px: float = 8.0  # each view's projections may shift up to this many analysis pixels (2 px steps): calibration error, mask bias
     silhouette_window_s: float = 10.0  # at most this much common time is used (the middle of the common span)
     silhouette_contrast: float = 0.01  # confidence 1 = the score one frame off is this share worse than at the result (pose2sim: 1.2-2.2% worse)
+    bootstrap: bool = False  # no --cameras and phones synced by motion: calibrate the rig from the videos themselves (static
+    # background SfM, else rig SfM at the rough instants) and refine by silhouette coherence (capture/bootstrap.py, issue 17);
+    # opt-in (--bootstrap) until it meets the quarter-frame bound on the synthetic sweep (docs/capture_sync.md)
+    bootstrap_frames: int = 30  # frames spread over each clip whose median is the phone's background image (and whose masks
+    # tell whether the subject moves)
+    bootstrap_mask_dilate_px: int = 15  # the union of the subject's masks is grown by this (analysis px, 480 px frames) before
+    # the rest of the image counts as static background for the features
+    bootstrap_min_motion: float = 0.002  # below this share of the image changing silhouette between sampled frames (every
+    # phone), the subject is taken as still: silhouette coherence cannot time it and the motion estimate stands
+    bootstrap_focal_factor: float = 0.85  # prior focal length of the bootstrap SfM, x the longest image side: a 60-degree
+    # horizontal field of view, a phone's main camera filming video (COLMAP's 1.2 is 45 degrees); refined by the SfM
+    bootstrap_affine_tilt: int = 3  # ASIFT tilts (FeatureConfig.affine_max_tilt) of the background SfM: the phones see the walls
+    # from 30-90 degrees apart
+    bootstrap_instants: int = 8  # rough-instants fallback: instants of the common span at the current offsets whose frames
+    # enter a rig SfM on the subject (docs/rig.md: 8-10 hold the rig)
+    bootstrap_max_iterations: int = 3  # calibration -> silhouette coherence rounds at most, while the offsets still move
+    bootstrap_tolerance_frames: float = 0.1  # ... by more than this (frames) between rounds (issue 17)
 
 
 @dataclass(frozen=True, kw_only=True)

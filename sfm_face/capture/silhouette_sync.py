@@ -202,6 +202,12 @@ class _Hull:
         mid = C.mean(0)
         half = 1.5 * max(float(np.linalg.norm(C - mid, axis=1).max()), 1e-6)
         box = np.stack([mid - half, mid + half])
+        # Phones on a narrow arc (3 phones over 60 degrees) stand closer to each other than to the subject, which then
+        # lies outside that cube: grow it to hold the point the optical axes pass nearest (least squares) too.
+        A = np.stack([np.eye(3) - np.outer(c.axis, c.axis) for c in cams])  # (N, 3, 3) projectors off each axis
+        look = np.linalg.lstsq(A.sum(0), np.einsum("nij,nj->i", A, C), rcond=None)[0]
+        if not ((look > box[0]) & (look < box[1])).all():
+            box = np.stack([np.minimum(box[0], look - half), np.maximum(box[1], look + half)])
         for pass_ in range(3):  # two coarse carves shrink the box to the silhouettes' meeting region, then the grid
             ext = box[1] - box[0]
             step = float(ext.max()) / (40, 64)[pass_] if pass_ < 2 else float((np.prod(ext) / config.silhouette_voxels) ** (1 / 3))

@@ -14,7 +14,9 @@ video's own timestamps onto a fine common grid; every cell of one video is corre
 every cell of the other and the best-agreeing cell pairs pick the lag (Fisher z over the
 overlap, so short overlaps do not win).
 All pairs enter one weighted least-squares solve with Cauchy reweighting
-(:func:`sfm_face.capture.signals.solve_offsets`).
+(:func:`sfm_face.capture.signals.solve_offsets`). Motion offsets are then refined by silhouette coherence, with the
+calibration given (``cameras``) or, opt-in (``bootstrap``), one bootstrapped from the videos
+(:mod:`sfm_face.capture.bootstrap`).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import resample_poly
 
+from sfm_face.capture.bootstrap import BootstrapResult, bootstrap_offsets
 from sfm_face.capture.config import SyncConfig, SyncMethod
 from sfm_face.capture.decode import VideoInfo, iter_frames, probe, read_audio
 from sfm_face.capture.signals import (
@@ -273,6 +276,7 @@ def measure_offsets(
     warnings: list[str] = []
     pairs: list[PairResult] = []
     silhouette: SilhouetteResult | None = None
+    boot: BootstrapResult | None = None
     if method == SyncMethod.MANUAL:
         if len(config.offsets_s) != n:
             raise ConfigError(
@@ -346,6 +350,9 @@ def measure_offsets(
             for k in range(1, n):
                 if per_method[k] == "visual":
                     offsets[k], conf[k], per_method[k] = silhouette.offsets_s[k], silhouette.confidence[k], "silhouette"
+        elif rig is None and config.bootstrap and any(m == "visual" for m in per_method[1:]):
+            boot = _bootstrap_refine(videos, infos, offsets, conf, per_method, config, warnings, progress)
+            silhouette = boot.silhouette if boot.refined else None
     _check_overlap(videos, infos, offsets)
     for k in range(1, n):
         if conf[k] < config.warn_confidence:
@@ -356,15 +363,17 @@ def measure_offsets(
             warnings.append(msg)
             logger.warning(msg)
     methods_used = sorted(set(per_method[1:])) or ["none"]
-    extra = {} if silhouette is None else {"silhouette": {
-        "cameras": str(Path(config.cameras).absolute()),
-        "lattice_frames": silhouette.lattice_frames.tolist(),
-        "pair_lags_frames": [[names[a], names[b], lag] for a, b, lag in silhouette.pair_lags],
-        "shifts_px": [list(s) for s in silhouette.shifts_px],
-        "score": silhouette.score,
-        "num_voxels": silhouette.num_voxels,
-        "voxel_size": silhouette.voxel_m,
-    }}
+    extra: dict[str, Any] = {} if boot is None else {"bootstrap": boot.record}
+    if silhouette is not None:
+        extra["silhouette"] = {
+            "cameras": str(Path(config.cameras).absolute()) if config.cameras else f"bootstrap ({boot.path if boot else '-'})",
+            "lattice_frames": silhouette.lattice_frames.tolist(),
+            "pair_lags_frames": [[names[a], names[b], lag] for a, b, lag in silhouette.pair_lags],
+            "shifts_px": [list(s) for s in silhouette.shifts_px],
+            "score": silhouette.score,
+            "num_voxels": silhouette.num_voxels,
+            "voxel_size": silhouette.voxel_m,
+        }
     return {
         "format_version": FORMAT_VERSION,
         "convention": CONVENTION,
@@ -415,6 +424,30 @@ def _silhouette_refine(videos: list[Path], infos: list[VideoInfo], cams: list[Ca
     res = refine_offsets(videos, infos, cams, offsets, fixed, config, progress=progress)
     logger.info("silhouette coherence: lattice offsets %s frames, score %.4f, %d voxels of %.3f", res.lattice_frames.tolist(),
                 res.score, res.num_voxels, res.voxel_m)
+    return res
+
+
+def _bootstrap_refine(videos: list[Path], infos: list[VideoInfo], offsets: NDArray[np.float64], conf: NDArray[np.float64],
+                      per_method: list[str], config: SyncConfig, warnings: list[str], progress: Progress) -> BootstrapResult:
+    """No ``--cameras``: calibrate the rig from the videos and refine the motion-synced phones in place
+    (:mod:`sfm_face.capture.bootstrap`); a fallback is logged as a warning, so the result is low-confidence."""
+    fixed = {k for k in range(len(videos)) if per_method[k] != "visual"}
+    res = bootstrap_offsets(videos, infos, offsets, conf, fixed, config, progress=progress)
+    if res.refined:
+        for k in range(1, len(videos)):
+            if k not in fixed:
+                offsets[k], conf[k], per_method[k] = res.offsets_s[k], res.confidence[k], "silhouette"
+    if not res.refined:
+        msg = f"{videos[0]}: {res.reason}"
+        warnings.append(msg)
+        logger.warning(msg)
+    else:
+        # Measured (docs/capture_sync.md): bootstrapped calibrations can leave silhouette coherence confident and 1.5
+        # frames off, so these offsets are never reported as verified.
+        msg = (f"{videos[0]}: offsets refined by silhouette coherence with a calibration bootstrapped from the videos "
+               f"({res.path}{'; ' + res.reason if res.reason else ''}); not verified to a quarter frame: check them or give --cameras")
+        warnings.append(msg)
+        logger.warning(msg)
     return res
 
 
