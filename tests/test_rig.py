@@ -104,7 +104,11 @@ def test_rig_mode_beats_the_single_instant(rig_run: tuple[Workspace, dict], spot
     best = Path(pipeline.best_instant_images(ws)[0]).name
     single = _scores(ws, spot_turning, instants=[best], icp=True)
     c_rig, c_one = rig["surface"]["completeness"], single["surface"]["completeness"]
-    assert c_rig >= c_one + 0.15, (c_rig, c_one)
+    # The margin was 15 points (measured 22-25: rig 92.9-93.7%, the best instant 68.3-71.0%). The dense
+    # stage's rescue of removed patches (docs/dense.md) lifts the 4-image instant, two phones per flank, to 78.5%
+    # while the rig stays at 92.6% (its 32 images leave little for it to rescue): 14.1 points. The margin asserted is
+    # 10 points, below the spread of both figures over runs; what rig mode adds is also bounded absolutely below.
+    assert c_rig >= c_one + 0.10, (c_rig, c_one)
     # Measured at 960x540 (scripts/bench_rig.py --size 960x540, three runs): 0.208-0.260% at 93-94%
     # completeness, against the 0.3%; the single best instant 68-71% (0.27-0.37%). The
     # incremental mapping is not repeatable from run to run (shared focal length 0.8% long in one
