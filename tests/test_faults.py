@@ -112,6 +112,21 @@ def test_stale_lineage_is_named_and_run_redoes_it(tiny: dict[str, object]) -> No
     assert sfm("texture", str(ws)).returncode == 0
 
 
+def test_two_photos_skip_the_camera_refinement_and_finish_sparse(tiny: dict[str, object]) -> None:
+    """Two registered images: the refinement needs 3 camera centres to go back to the mapped frame, so it is skipped
+    with its reason (it stopped `sparse` and `run` with an umeyama shape error before)."""
+    two = Path(tiny["root"]) / "two"  # type: ignore[arg-type]
+    two.mkdir(exist_ok=True)
+    for p in sorted(Path(tiny["images"]).iterdir())[1:3]:  # type: ignore[arg-type]
+        shutil.copy2(p, two / p.name)
+    ws = Path(tiny["root"]) / "two_ws"  # type: ignore[arg-type]
+    r = sfm("sparse", str(two), "-o", str(ws))
+    assert r.returncode == 0, r.stdout + r.stderr
+    report = Workspace(ws).read_report()["stages"]
+    assert report["mapping"]["registered_images"] == 2, report["mapping"]
+    assert "2 registered images" in report["refine"]["skipped"], report["refine"]
+
+
 def test_truncated_outputs_are_never_used(tiny: dict[str, object]) -> None:
     """Defect 2: half a cloud is not meshed; a mesh cut to 90% is not textured; the truncated files are named."""
     ws = copy_ws(tiny, "trunc")

@@ -356,6 +356,8 @@ def run(workspace: Workspace, config: RefineConfig, dense: DenseConfig, mapper: 
         why = "rig mode (the rig adjustment ties the phones)"
     elif len(image_ids) > config.max_images:
         why = f"{len(image_ids)} images > max_images {config.max_images}"
+    elif len(image_ids) < 3:
+        why = f"{len(image_ids)} registered images (the refined cameras are put back in the mapped frame by their centres: 3 or more)"
     elif workspace.read_subject().get("masks_source") in (None, "none"):
         why = "no subject masks (the coarse pass would cover the whole frames)"
     if why is not None:
