@@ -30,7 +30,6 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from sfm_face.errors import InputError
-from sfm_face.geometry.camera import Camera
 from sfm_face.geometry.transforms import umeyama
 
 logger = logging.getLogger(__name__)
@@ -86,30 +85,6 @@ def read_landmarks(path: Path, template_names: list[str]) -> dict[str, Any]:
             raise InputError(f"{path}: landmark {name!r} is {json.dumps(value)[:80]}; give [x, y, z] or "
                              '{"image.png": [u, v], ...} in 2+ images')
     return out
-
-
-def triangulate_landmark(name: str, pixels: dict[str, NDArray[np.float64]], cameras: dict[str, Camera], *, path: Path,
-                         max_error_px: float) -> tuple[NDArray[np.float64], float]:
-    """(3,) the point in COLMAP's frame of one landmark's pixels in 2+ registered images, and its RMS reprojection (px).
-
-    Raises:
-        InputError: an image that is not registered, or pixels that do not meet in one point.
-    """
-    from sfm_face.scale.triangulate import normalised_points, reprojection_errors, triangulate
-
-    missing = [n for n in pixels if n not in cameras]
-    if missing:
-        raise InputError(f"{path}: landmark {name!r}: image {missing[0]!r} is not registered in sparse/0; pick it in registered images")
-    cams = [cameras[n] for n in pixels]
-    xy = np.concatenate([normalised_points(c, pixels[n].reshape(1, 2)) for c, n in zip(cams, pixels, strict=True)])
-    idx = np.zeros(len(cams), np.int64)
-    cam = np.arange(len(cams), dtype=np.int64)
-    X = triangulate(cams, idx, cam, xy, 1)
-    rms = float(np.sqrt(np.mean(reprojection_errors(cams, X, idx, cam, xy) ** 2)))
-    if not np.isfinite(rms) or rms > max_error_px:
-        raise InputError(f"{path}: landmark {name!r}: its pixels do not meet in one 3D point (reprojection {rms:.1f} px > "
-                         f"{max_error_px:g}); pick the same spot in every image")
-    return X[0], rms
 
 
 def similarity_to_scan(template: NDArray[np.float64], scan: NDArray[np.float64], *, iterations: int = 40,

@@ -39,12 +39,12 @@ from sfm_face.fit.landmarks import (
     ScanLandmark,
     auto_landmarks,
     read_landmarks,
-    triangulate_landmark,
 )
 from sfm_face.fit.nonrigid import NonrigidConfig, Refined, refine, vertex_normals
 from sfm_face.fit.rbf import Kernel, fit_rbf
 from sfm_face.fit.template import SAMPLE, Template, load_template
 from sfm_face.progress import Progress
+from sfm_face.scale.triangulate import picked_point
 from sfm_face.texture.config import TextureConfig
 from sfm_face.workspace import StageResult, Workspace, atomic_dir
 
@@ -181,7 +181,7 @@ def scan_landmarks(workspace: Workspace, config: FitConfig, template: Template, 
         model_from_colmap = frame.load(workspace) or frame.Similarity.identity()
         for name, value in given.items():
             if isinstance(value, dict):
-                X, rms = triangulate_landmark(name, value, cameras, path=path, max_error_px=config.max_point_reprojection_px)
+                X, rms, _ = picked_point(name, value, cameras, what="landmark", path=path, max_error_px=config.max_point_reprojection_px)
                 out[name] = ScanLandmark(point=model_from_colmap.apply(X[None])[0], source="triangulated", views=len(value),
                                          reprojection_px=rms)
     for name, value in given.items():

@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from sfm_face.config import read_json_file
 from sfm_face.errors import InputError
 from sfm_face.geometry.camera import Camera
-from sfm_face.scale.triangulate import normalised_points, reprojection_errors, triangulate
+from sfm_face.scale.triangulate import picked_point
 
 
 def _stem(name: str) -> str:
@@ -133,19 +133,7 @@ def point_from_pixels(name: str, pixels: dict[str, NDArray[np.float64]], cameras
     Raises:
         InputError: an image that is not registered, or pixels that do not meet in one point.
     """
-    missing = [n for n in pixels if n not in cameras]
-    if missing:
-        raise InputError(f"{path}: point {name!r}: image {missing[0]!r} is not registered in sparse/0; pick the point in registered images")
-    cams = [cameras[n] for n in pixels]
-    xy = np.concatenate([normalised_points(c, pixels[n].reshape(1, 2)) for c, n in zip(cams, pixels, strict=True)])
-    idx = np.zeros(len(cams), np.int64)
-    cam = np.arange(len(cams), dtype=np.int64)
-    X = triangulate(cams, idx, cam, xy, 1)
-    err = reprojection_errors(cams, X, idx, cam, xy)
-    rms = float(np.sqrt(np.mean(err**2)))
-    if not np.isfinite(rms) or rms > max_error_px:
-        raise InputError(f"{path}: point {name!r}: its pixels do not meet in one 3D point (reprojection {rms:.1f} px > {max_error_px:g}); "
-                         "pick the same spot in every image")
-    depth = float(np.mean([c.points_in_cam(X)[0, 2] for c in cams]))
+    X, rms, cams = picked_point(name, pixels, cameras, what="point", path=path, max_error_px=max_error_px)
+    depth = float(np.mean([c.points_in_cam(X[None])[0, 2] for c in cams]))
     focal = float(np.mean([c.focal for c in cams]))
-    return X[0], max(rms, 0.5) * depth / focal / math.sqrt(len(cams))
+    return X, max(rms, 0.5) * depth / focal / math.sqrt(len(cams))

@@ -11,6 +11,8 @@ dropped and the points triangulated again.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 from numpy.typing import NDArray
@@ -106,6 +108,39 @@ def reprojection_errors(cameras: list[Camera], X: NDArray[np.float64], point: ND
     with np.errstate(divide="ignore", invalid="ignore"):
         err = f * np.linalg.norm(xc[:, :2] / xc[:, 2:3] - xy, axis=1)
     return np.where((xc[:, 2] > 0) & np.isfinite(err), err, np.inf)
+
+
+def picked_point(name: str, pixels: dict[str, NDArray[np.float64]], cameras: dict[str, Camera], *, what: str, path: Path,
+                 max_error_px: float) -> tuple[NDArray[np.float64], float, list[Camera]]:
+    """One point a user picked in 2+ registered images (the scale's ``--scale-points``, the fit's landmarks).
+
+    Args:
+        name: The point's name (for messages).
+        pixels: image name -> (2,) pixel (COLMAP coordinates) in that image.
+        cameras: image name -> its registered camera.
+        what: What the point is called in messages (``point``, ``landmark``).
+        path: The file the pixels came from (for messages).
+        max_error_px: Largest RMS reprojection error accepted.
+
+    Returns:
+        (3,) the point in COLMAP's frame, its RMS reprojection error (px), and the cameras of ``pixels`` in order.
+
+    Raises:
+        InputError: an image that is not registered, or pixels that do not meet in one point.
+    """
+    missing = [n for n in pixels if n not in cameras]
+    if missing:
+        raise InputError(f"{path}: {what} {name!r}: image {missing[0]!r} is not registered in sparse/0; pick the {what} in registered images")
+    cams = [cameras[n] for n in pixels]
+    xy = np.concatenate([normalised_points(c, pixels[n].reshape(1, 2)) for c, n in zip(cams, pixels, strict=True)])
+    idx = np.zeros(len(cams), np.int64)
+    cam = np.arange(len(cams), dtype=np.int64)
+    X = triangulate(cams, idx, cam, xy, 1)
+    rms = float(np.sqrt(np.mean(reprojection_errors(cams, X, idx, cam, xy) ** 2)))
+    if not np.isfinite(rms) or rms > max_error_px:
+        raise InputError(f"{path}: {what} {name!r}: its pixels do not meet in one 3D point (reprojection {rms:.1f} px > "
+                         f"{max_error_px:g}); pick the same spot in every image")
+    return X[0], rms, cams
 
 
 def triangulate_robust(cameras: list[Camera], point: NDArray[np.int64], cam: NDArray[np.int64], xy: NDArray[np.float64], num_points: int,
