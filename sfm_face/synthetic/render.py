@@ -247,17 +247,22 @@ class RenderScene:
         v = transform_points(world_from_subject, self.mesh.vertices).astype(np.float32)
         gid = scene.add_triangles(o3c.Tensor(v), self._tri_subject)
         assert gid == SUBJECT_GEOMETRY
+        board_id = self._add_static(scene)
+        assert self.board is None or board_id == self.board_geometry
+        self._scene = scene
+        self._world_from_subject = np.array(world_from_subject, np.float64)
+
+    def _add_static(self, scene: o3d.t.geometry.RaycastingScene) -> int:
+        """Add the backdrop, then the board, to ``scene``; returns the board's geometry id (-1: no board)."""
         if self.backdrop is not None:
             scene.add_triangles(
                 o3c.Tensor(self.backdrop.vertices.astype(np.float32)),
                 o3c.Tensor(self.backdrop.triangles.astype(np.uint32)),
             )
-        if self.board is not None:
-            bv, bt = self.board.triangles_in_world()
-            gid = scene.add_triangles(o3c.Tensor(bv.astype(np.float32)), o3c.Tensor(bt.astype(np.uint32)))
-            assert gid == self.board_geometry
-        self._scene = scene
-        self._world_from_subject = np.array(world_from_subject, np.float64)
+        if self.board is None:
+            return -1
+        bv, bt = self.board.triangles_in_world()
+        return int(scene.add_triangles(o3c.Tensor(bv.astype(np.float32)), o3c.Tensor(bt.astype(np.uint32))))
 
     def cast(self, rays: NDArray[np.float32]) -> dict[str, NDArray]:
         """Cast rays into the current scene.
@@ -346,15 +351,7 @@ class RenderScene:
         t_hit = np.full(n, np.inf, np.float32)
         if self.backdrop is not None or self.board is not None:
             scene = o3d.t.geometry.RaycastingScene()
-            board_id = -1
-            if self.backdrop is not None:
-                scene.add_triangles(
-                    o3c.Tensor(self.backdrop.vertices.astype(np.float32)),
-                    o3c.Tensor(self.backdrop.triangles.astype(np.uint32)),
-                )
-            if self.board is not None:
-                bv, bt = self.board.triangles_in_world()
-                board_id = scene.add_triangles(o3c.Tensor(bv.astype(np.float32)), o3c.Tensor(bt.astype(np.uint32)))
+            board_id = self._add_static(scene)
             res = scene.cast_rays(o3c.Tensor(rays))
             t_hit = res["t_hit"].numpy().astype(np.float32)
             gid = res["geometry_ids"].numpy()
