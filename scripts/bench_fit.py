@@ -21,6 +21,17 @@ vertices to the scan surface (%), refinement steps and the time of the morph + r
     python scripts/bench_fit.py                     # sample head and Spot, seeds 0 1 2, noise 0.1%
     python scripts/bench_fit.py --subjects sample --seeds 0 --workspace /tmp/demo
     python scripts/bench_fit.py --track 6           # the deforming head tracked over 6 instants (rest to open)
+    python scripts/bench_fit.py --track-videos WS --track-gt CAP/gt --seeds 0   # `fit --frames` on a rig reconstruction
+
+``--track-videos WS``: the 4D part end to end on a reconstruction of a deforming video capture (`sfm-face synth
+head.obj --videos --deform jaw,ears -o CAP`, then `sfm-face run CAP/videos/phone*.mp4 -o WS --mode rig`): the template
+(the head's ground truth decimated and moved by the seed's smooth field) and its landmarks that the motion does not move
+(8 of 11: not the chin, not the ears) at their true places are written as files and `sfm-face fit WS --template T.obj --landmarks L.json --no-texture --frames` runs
+on them; each frame ``WS/fit/frames/frame_NNNN.obj`` is compared with the truth at its instant,
+``deform_sample_head(rest vertices, t, config)`` at the instant's true time (the capture's clock: phone 1's frame
+times in ``gt/subject_poses.json``, interpolated as the resampled image was), carried into the model frame by the
+similarity of the true camera centres in the subject frame onto the reconstructed ones (Umeyama) and
+``orientation.json``. Nothing else is given (no masks, no cameras): the alignment uses the true camera centres.
 """
 
 from __future__ import annotations
@@ -175,6 +186,113 @@ def bench_track(seed: int, instants: int, noise: float, faces: int) -> list[tupl
     return rows
 
 
+def _instant_truth_times(keyframes: dict[str, Any], gt_dir: Path, names: list[str]) -> list[float]:
+    """The capture's world time of each instant (phone 1's frame, interpolated to the resampled instant)."""
+    poses = json.loads((gt_dir / "subject_poses.json").read_text())["phones"]
+    by_name = {k["name"]: k for k in keyframes["keyframes"]}
+    out = []
+    for name in names:
+        phone, info = sorted(by_name[name]["phones"].items())[0]
+        t = float(poses[phone][int(info["frame_index"])]["world_time_s"])
+        if info.get("resampled"):
+            t += float(info["alpha"]) * (float(poses[phone][int(info["other_index"])]["world_time_s"]) - t)
+        out.append(t)
+    return out
+
+
+def seen_vertices(truth_vertices: NDArray[np.float64], triangles: NDArray[np.int64], gt_dir: Path, deformed_gt: NDArray[np.float64],
+                  cameras: list[Any], min_phones: int = 2) -> NDArray[np.bool_]:
+    """(V,) the template vertices whose true position (subject frame) ``min_phones`` of ``cameras`` see at that instant:
+    in the image, facing the phone and not hidden by the deformed ground truth (``deformed_gt``)."""
+    from sfm_face.fit.nonrigid import vertex_normals
+    from sfm_face.synthetic.mesh import load_mesh
+    from sfm_face.synthetic.render import RenderConfig, RenderScene, visibility
+
+    scene = RenderScene(load_mesh(gt_dir / "mesh_subject.ply"), RenderConfig(), backdrop=None)
+    scene.set_subject_vertices(deformed_gt)
+    scene.set_pose(np.eye(4))
+    vis = visibility(truth_vertices, vertex_normals(truth_vertices, triangles), cameras, scene, rel_eps=0.01)
+    return vis.sum(axis=1) >= min_phones
+
+
+def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, level: int | None) -> list[dict[str, Any]]:
+    """`sfm-face fit WS --frames` on a rig reconstruction of the deforming head, per instant against the truth (module
+    docstring). Returns one row per instant: its true time, p90 / mean vertex error over the vertices 2+ phones see at
+    that instant (:func:`seen_vertices`) and p90 over all (% of the diagonal), p90 of the first fit held still (not
+    tracked) over the same vertices, the seen and matched shares, the cloud's points and seconds."""
+    import dataclasses
+
+    from sfm_face.evaluate.poses import poses_from_reconstruction
+    from sfm_face.evaluate.rig import load_rig_ground_truth
+    from sfm_face.fit import frames as frames_stage
+    from sfm_face.fit.stage import FitConfig
+    from sfm_face.fit.stage import run as fit_run
+    from sfm_face.geometry import frame
+    from sfm_face.geometry.transforms import umeyama
+    from sfm_face.synthetic.deform import DeformConfig, DeformPart, deform_sample_head, smooth_field
+    from sfm_face.synthetic.mesh import load_mesh
+    from sfm_face.workspace import Workspace
+
+    gv, gf, named = ground_truth("sample")
+    tv, tf, lms = make_template(gv, gf, named, faces)
+    diag = float(np.linalg.norm(gv.max(axis=0) - gv.min(axis=0)))
+    rendered = np.asarray(load_mesh(gt_dir / "mesh_subject.ply").vertices, np.float64)  # the truth's own vertices, for visibility
+    deform = json.loads((gt_dir / "deform.json").read_text())
+    motion = DeformConfig(parts=tuple(DeformPart(p) for p in deform["parts"]), jaw_deg=deform["jaw_deg"], ear_deg=deform["ear_deg"],
+                          period_s=deform["period_s"])
+    ws = Workspace(workspace)
+    keyframes = json.loads(ws.keyframes_path.read_text())
+    rec = ws.read_sparse_model()
+    est = poses_from_reconstruction(rec)
+    truth = load_rig_ground_truth(gt_dir, keyframes, num_samples=100)
+    names = sorted(n for n in est if n in truth.cameras)
+    s, R, t = umeyama(np.array([truth.cameras[n].centre for n in names]), np.array([est[n].centre for n in names]))  # colmap_from_subject
+    model_from_colmap = frame.load(ws) or frame.Similarity.identity()
+
+    def in_model(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        return model_from_colmap.apply(s * x @ R.T + t)
+
+    instants = list(frames_stage.rig_instants(ws, rec))
+    times = _instant_truth_times(keyframes, gt_dir, instants)
+    scale = s * model_from_colmap.s
+    tmp = Path(tempfile.mkdtemp(prefix="bench_track_"))
+    moved = smooth_field(tv, amplitude=0.02, seed=seed)
+    lines = [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in moved] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in tf]
+    (tmp / "template.obj").write_text("\n".join(lines) + "\n")
+    (tmp / "template.landmarks.json").write_text(json.dumps(lms))
+    at_first = deform_sample_head(tv, times[0], motion)
+    first = in_model(at_first)
+    # the landmarks the motion leaves where they are: the workspace's mesh is made from every instant, so where the jaw
+    # and the ears move it holds none of them (given there, the chin and the ears bend the morph: 4.8% p90 on seed 0)
+    still = {k: i for k, i in lms.items() if np.linalg.norm(at_first[i] - tv[i]) < 1e-9}
+    (tmp / "lm.json").write_text(json.dumps({k: first[i].tolist() for k, i in still.items()}))
+    fcfg = FitConfig(template=str(tmp / "template.obj"), landmarks=str(tmp / "lm.json"), texture=None)
+    cfg = frames_stage.FramesConfig()
+    if level is not None:
+        cfg = dataclasses.replace(cfg, dense=dataclasses.replace(cfg.dense, level=level))
+    with ws.lock():
+        fit_run(ws, fcfg)
+        clouds, tracked = frames_stage.run(ws, cfg)
+    doc = json.loads((ws.fit_frames_dir / "frames.json").read_text())
+    fitted = np.array([ln.split()[1:4] for ln in ws.fitted_mesh_path.read_text().splitlines() if ln.startswith("v ")], np.float64)
+    rows = []
+    for name, t_true in zip(instants, times, strict=True):
+        if name not in doc["frames"]:
+            continue
+        x = np.array([ln.split()[1:4] for ln in ws.fit_frame_path(name).read_text().splitlines() if ln.startswith("v ")], np.float64)
+        at_t = deform_sample_head(tv, t_true, motion)
+        e = np.linalg.norm(x - in_model(at_t), axis=1) / (diag * scale)
+        cams = [truth.cameras[n] for n in truth.instants[name]]
+        on = seen_vertices(at_t, tf, gt_dir, deform_sample_head(rendered, t_true, motion), cams)
+        cf = clouds.figures["instants"][name]
+        held = np.linalg.norm(fitted - in_model(at_t), axis=1)[on] / (diag * scale)  # the first fit, not tracked
+        rows.append({"seed": seed, "instant": name, "t": t_true, "p90_seen": 100 * np.percentile(e[on], 90),
+                     "p90_held": 100 * np.percentile(held, 90),
+                     "mean_seen": 100 * e[on].mean(), "p90_all": 100 * np.percentile(e, 90), "seen": 100 * on.mean(),
+                     "matched": 100 * np.mean(doc["frames"][name]["matched_vertices"]), "points": cf["points"], "seconds": cf["seconds"]})
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--subjects", nargs="+", default=["sample", "spot"], choices=["sample", "spot"])
@@ -187,8 +305,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--spot-gt", type=Path, default=None, help="the Spot capture's gt/ (default: SPOT_WORKSPACE/capture/gt)")
     ap.add_argument("--spring", type=float, default=None, help="the springs' weight (default: NonrigidConfig's)")
     ap.add_argument("--track", type=int, default=0, metavar="N", help="instead: track the deforming sample head over N instants")
+    ap.add_argument("--track-videos", type=Path, nargs="+", default=None, metavar="WS",
+                    help="instead: `fit --frames` on these rig workspaces of deforming captures (one per seed, in --seeds order)")
+    ap.add_argument("--track-gt", type=Path, nargs="+", default=None, metavar="GT", help="their captures' gt/ folders (same order)")
+    ap.add_argument("--frames-level", type=int, default=None, help="the per-instant clouds' pyramid level (default: FramesConfig's)")
     args = ap.parse_args(argv)
     from sfm_face.fit.nonrigid import NonrigidConfig
+
+    if args.track_videos:
+        gts = args.track_gt or [w.parent / w.name.replace("ws", "cap") / "gt" for w in args.track_videos]
+        print(f"{'seed':>4} {'instant':15} {'t s':>5} {'p90%':>6} {'mean%':>6} {'p90all%':>7} {'held%':>6} {'seen%':>5} {'match%':>6} "
+              f"{'points':>6} {'cloud s':>7}")
+        worst = 0.0
+        for seed, ws, gt in zip(args.seeds, args.track_videos, gts, strict=False):
+            for r in bench_track_videos(ws, gt, seed, args.faces, args.frames_level):
+                worst = max(worst, r["p90_seen"])
+                print(f"{r['seed']:>4} {r['instant']:15} {r['t']:5.2f} {r['p90_seen']:6.3f} {r['mean_seen']:6.3f} {r['p90_all']:7.3f} "
+                      f"{r['p90_held']:6.3f} {r['seen']:5.1f} {r['matched']:6.1f} {r['points']:>6} {r['seconds']:7.1f}", flush=True)
+        print(f"bound: p90 <= 1.5% at every instant (over the vertices 2+ phones see at that instant); worst {worst:.3f}%")
+        return 0
 
     if args.track:
         print(f"{'seed':>4} {'t s':>5} {'p90%':>6} {'mean%':>6}")

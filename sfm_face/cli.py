@@ -818,9 +818,13 @@ def fit_cmd(
                                                                            "automatically too (the file's points win).")] = False,
     texture: Annotated[bool, typer.Option("--texture/--no-texture", help="Texture the fitted mesh from the registered images.")] = True,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo even if WS/fit is current.")] = False,
+    frames: Annotated[bool, typer.Option("--frames", help="Rig-mode videos: a dense cloud per synchronized instant (its phones, the rig's "
+                                                          "poses) and the fit tracked through them -> WS/fit/frames/frame_NNNN.obj "
+                                                          "(one topology) and WS/fit/animation.glb (docs/fit.md).")] = False,
 ) -> None:
     """Fit a template (one topology for every animal) to the mesh: landmarks, RBF morph, E_dis + E_spring, texture -> WS/fit (seed 001)."""
     from sfm_face import fit as fit_stage
+    from sfm_face.fit import frames as frames_stage
 
     def build() -> Any:
         refine = fit_stage.NonrigidConfig() if iterations is None else fit_stage.NonrigidConfig(iterations=iterations)
@@ -830,8 +834,12 @@ def fit_cmd(
 
     cfg = _guard(build)
     ws = _open(workspace, create=False)
+    frames_cfg = frames_stage.FramesConfig()
+    if frames:
+        _guard(frames_stage.check_rig, ws, frames_cfg)  # a workspace that is not rig mode: refused before anything is written
     with RichProgress(console) as progress:
         out = _guard(fit_stage.run, ws, cfg, overwrite=overwrite, progress=progress)
+        tracked = _guard(frames_stage.run, ws, frames_cfg, overwrite=overwrite, progress=progress) if frames else None
     fig = out.figures
     src = ", ".join(f"{v} {k}" for k, v in fig.get("landmark_sources", {}).items() if v)
     console.print(f"[bold green]fit[/] {_e(out.path)}: {fig.get('vertices')} vertices, {fig.get('faces')} faces, {fig.get('landmarks')} "
@@ -839,6 +847,12 @@ def fit_cmd(
                   f"{fig.get('units')} ({100 * fig.get('distance_p90_rel', float('nan')):.3f}% of its diagonal), landmark residual max "
                   f"{fig.get('landmark_residual_max', float('nan')):.4g}; {_took(out)}", highlight=False)
     console.print(f"figures: {_e(ws.fit_json_path)}", highlight=False)
+    if tracked is not None:
+        clouds, anim = tracked
+        per = clouds.figures.get("seconds_per_instant")
+        console.print(f"[bold green]frames[/] {_e(ws.fit_frames_dir)}: {anim.figures.get('frames')} instants, one topology; "
+                      f"{_e(anim.path)}; clouds {_e(ws.instant_clouds_dir)} ({clouds.figures.get('clouds')}"
+                      f"{f', {per:.1f} s per instant' if isinstance(per, int | float) else ''}); {_took(anim)}", highlight=False)
 
 
 @app.command("measure")

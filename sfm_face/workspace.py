@@ -52,6 +52,8 @@ class Workspace:
           manifests/         <stage>.json: config hash, format version, timestamps of each stage
           report.json        per stage: wall seconds and the stage's figures
           fit/               fitted.obj (+ .mtl, .png): the template fitted to the mesh; fit.json (`fit`, docs/fit.md)
+          dense/instants/    frame_NNNN.ply (+ .json): each rig instant's own dense cloud, its phones only (`fit --frames`)
+          fit/frames/        frame_NNNN.obj: the fit tracked to each instant, one topology; frames.json; fit/animation.glb
     """
 
     def __init__(self, root: str | os.PathLike[str]) -> None:
@@ -165,6 +167,29 @@ class Workspace:
     def fit_json_path(self) -> Path:
         """``fit/fit.json``: per-vertex distance to the scan, landmark residuals, the fit's figures (`fit`)."""
         return self.fit_dir / "fit.json"
+
+    @property
+    def instant_clouds_dir(self) -> Path:
+        """``dense/instants/``: one dense cloud per rig instant, from that instant's phones only (`fit --frames`; docs/fit.md)."""
+        return self.root / "dense" / "instants"
+
+    def instant_cloud_path(self, instant: str) -> Path:
+        """``dense/instants/frame_NNNN.ply``: the cloud of the instant ``frame_NNNN.png`` (COLMAP's frame, like dense/points.ply)."""
+        return self.instant_clouds_dir / f"{Path(instant).stem}.ply"
+
+    @property
+    def fit_frames_dir(self) -> Path:
+        """``fit/frames/``: frame_NNNN.obj per instant (the fitted template tracked, one topology) and frames.json (`fit --frames`)."""
+        return self.fit_dir / "frames"
+
+    def fit_frame_path(self, instant: str) -> Path:
+        """``fit/frames/frame_NNNN.obj``: the fitted template at the instant ``frame_NNNN.png`` (model frame)."""
+        return self.fit_frames_dir / f"{Path(instant).stem}.obj"
+
+    @property
+    def fit_animation_path(self) -> Path:
+        """``fit/animation.glb``: the tracked frames as one glTF 2.0 mesh with a morph target per frame (`fit --frames`)."""
+        return self.fit_dir / "animation.glb"
 
     @property
     def orientation_path(self) -> Path:
@@ -550,6 +575,7 @@ _STAGE_COMMANDS = {
     "features": "sfm-face sparse IMAGES -o WS", "matching": "sfm-face sparse IMAGES -o WS", "mapping": "sfm-face sparse IMAGES -o WS",
     "subject": "sfm-face sparse IMAGES -o WS", "refine": "sfm-face sparse IMAGES -o WS", "dense": "sfm-face dense WS",
     "mesh": "sfm-face mesh WS", "texture": "sfm-face texture WS", "scale": "sfm-face scale WS SPEC",
+    "instants": "sfm-face fit WS --frames", "frames": "sfm-face fit WS --frames",
 }
 
 

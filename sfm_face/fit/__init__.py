@@ -2,7 +2,8 @@
 
 ``rbf`` (the landmark morph) and ``nonrigid`` (E = E_dis + E_spring, sparse solves) are pure maths; ``template``
 (the template and its landmark vertices) and ``landmarks`` (the scan's: given, triangulated, automatic) read the
-inputs; ``stage`` is the stage (``run``) and its library form (``fit_mesh``).
+inputs; ``stage`` is the stage (``run``) and its library form (``fit_mesh``); ``track`` follows a fit from instant to
+instant and writes the glTF animation; ``frames`` is `fit --frames` (a dense cloud per rig instant, then the tracking).
 """
 
 from sfm_face.fit.nonrigid import NonrigidConfig

@@ -61,6 +61,9 @@ class NonrigidConfig:
     reject: float = 0.05  # tau: a correspondence further than this is dropped (its term the constant tau^2)
     min_cos: float = 0.0  # a template vertex whose normal makes a cosine below this with its scan point's normal is
     # not matched (the other side of an ear)
+    tangent: float = 0.0  # a template vertex further than this from its scan point along the scan's surface is not matched
+    # (its nearest point lies on the rim of a partial scan, a cloud seen from one side); 0: no such test (the fit: a trimmed
+    # mesh's rim is handled by `covered_vertices`)
     samples: int = 20000  # scan points in the scan -> template term (a seeded subsample)
     seed: int = 0  # seed of that subsample
 
@@ -72,6 +75,7 @@ class NonrigidConfig:
             check_value(self, name, lo=0.0, hi=1e6, why="a weight")
         check_value(self, "reject", lo=1e-6, hi=10.0, why="share of the scan's diagonal")
         check_value(self, "min_cos", lo=-1.0, hi=1.0, why="a cosine")
+        check_value(self, "tangent", lo=0.0, hi=10.0, why="share of the scan's diagonal (0: off)")
         check_value(self, "samples", lo=1, integer=True, why="scan points")
         if self.spring <= 0 and self.point <= 0 and self.coverage <= 0:
             raise InputError("NonrigidConfig: spring, point and coverage are all 0; the system is singular, give spring > 0")
@@ -141,7 +145,12 @@ class _Problem:
         d, idx = self.tree.query(x)
         p, nrm = self.scan[idx], self.scan_normals[idx]
         tn = vertex_normals(x, self.triangles)
-        w = ((d**2 < self.tau2) & (np.einsum("ij,ij->i", tn, nrm) >= self.cfg.min_cos)).astype(np.float64)
+        ok = (d**2 < self.tau2) & (np.einsum("ij,ij->i", tn, nrm) >= self.cfg.min_cos)
+        if self.cfg.tangent > 0:
+            r = x - p
+            along = r - np.einsum("ij,ij->i", r, nrm)[:, None] * nrm
+            ok &= np.einsum("ij,ij->i", along, along) < self.cfg.tangent**2
+        w = ok.astype(np.float64)
         dk, jk = cKDTree(x).query(self.samples)
         return p, nrm, w, jk.astype(np.int64), dk**2 < self.tau2
 
@@ -188,7 +197,7 @@ class _Problem:
 
 def refine(start: NDArray[np.float64], triangles: NDArray[np.int64], scan_points: NDArray[np.float64], scan_normals: NDArray[np.float64],
            landmark_index: NDArray[np.int64], landmark_points: NDArray[np.float64], config: NonrigidConfig,
-           *, diagonal: float | None = None) -> Refined:
+           *, diagonal: float | None = None, rest: NDArray[np.float64] | None = None) -> Refined:
     """Refine the morphed template ``start`` onto the scan (see the module docstring).
 
     Args:
@@ -200,6 +209,8 @@ def refine(start: NDArray[np.float64], triangles: NDArray[np.int64], scan_points
         landmark_points: (L, 3) those landmarks on the scan.
         config: weights and stopping rule.
         diagonal: the length every distance is divided by; None: the scan's bounding-box diagonal.
+        rest: (V, 3) the springs' rest shape when it is not ``start`` (tracking: the first instant's fit, started from
+            the previous instant's); None: ``start``.
     Returns:
         The refined vertices and the energy of every step.
     Raises:
@@ -219,8 +230,11 @@ def refine(start: NDArray[np.float64], triangles: NDArray[np.int64], scan_points
     def norm(a: NDArray[np.float64]) -> NDArray[np.float64]:
         return (a - origin) / diag
 
-    prob = _Problem(norm(x0), np.asarray(triangles, np.int64), norm(scan), np.asarray(scan_normals, np.float64), lm_i, norm(lm_p), config)
-    x = prob.x0.copy()
+    x_rest = x0 if rest is None else np.asarray(rest, np.float64)
+    if x_rest.shape != x0.shape:
+        raise InputError(f"refine: rest shape {x_rest.shape} but start {x0.shape}; give one (V, 3) array for both")
+    prob = _Problem(norm(x_rest), np.asarray(triangles, np.int64), norm(scan), np.asarray(scan_normals, np.float64), lm_i, norm(lm_p), config)
+    x = norm(x0)
     corr = prob.correspond(x)
     energies = [prob.energy(x, *corr)]
     best_x, best_e, best_w, stale = x, energies[0], corr[2], 0

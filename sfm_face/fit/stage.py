@@ -9,7 +9,8 @@
 4. the texture, through the texture stage's library form (:func:`sfm_face.texture.stage.texture_mesh`) onto the
    fitted topology.
 
-Writes, into a temporary folder that replaces ``WS/fit`` only on success (a failed fit loses nothing):
+Writes, into a temporary folder that replaces ``WS/fit`` only on success (a failed fit loses nothing; a new fit also
+drops the ``fit/frames/`` and ``fit/animation.glb`` that `fit --frames` tracked from the old one):
 
 - ``fit/fitted.obj`` (+ ``fitted.mtl``, ``fitted.png`` when textured): the template's vertices, in its order, and its
   triangles, in the model frame of ``WS/orientation.json`` (the mesh's frame and unit);
@@ -255,8 +256,9 @@ def run(workspace: Workspace, config: FitConfig, *, overwrite: bool = False, pro
         inputs += [model / f for f in ("cameras.bin", "images.bin", "cameras.txt", "images.txt")] + [workspace.masks_dir]
     inputs = [p for p in inputs if p.exists()]
     out_dir = workspace.fit_dir
-    st = workspace.stage(STAGE, config, FORMAT, inputs=inputs, after=["mesh"], outputs=[out_dir], overwrite=overwrite)
     out = workspace.fitted_mesh_path
+    # the files, not the folder: `fit --frames` writes fit/frames/ and fit/animation.glb beside them (sfm_face.fit.frames)
+    st = workspace.stage(STAGE, config, FORMAT, inputs=inputs, after=["mesh"], outputs=[out, workspace.fit_json_path], overwrite=overwrite)
     if st.current and out.exists() and workspace.fit_json_path.exists():
         return st.skipped(out)
     with progress.task("fit: landmarks, morph, refinement, texture", total=3) as task:
@@ -303,6 +305,8 @@ def run(workspace: Workspace, config: FitConfig, *, overwrite: bool = False, pro
             else:
                 _write_plain_obj(tmp / "fitted.obj", result.vertices, result.triangles)
             Workspace.write_json(tmp / "fit.json", doc)
+        if tex is not None:
+            st.outputs += [out_dir / "fitted.mtl", out_dir / "fitted.png"]
         task.advance()
     logger.info("fit: %d vertices, %d landmarks, %d steps, distance to the scan p90 %.3g (%.3f%% of the diagonal) -> %s",
                 len(result.vertices), len(found), result.refined.iterations, figures["distance_p90"], 100 * figures["distance_p90_rel"], out)

@@ -8,8 +8,8 @@ moving one is followed by the smallest bend that meets its scan), and no landmar
 the first (``POSITION`` displacements from frame 0) and an animation whose ``weights`` channel switches frame k's
 target on at its time (``STEP`` interpolation; glTF 2.0 specification, "Morph targets" and "Animations").
 
-Not built yet: the per-instant dense clouds of rig videos (each synchronized instant's 3-4 phones with the rig's
-poses held fixed) and the `fit` command's ``WS/fit/frames/`` (docs/fit.md, "Not done yet").
+The scans are meshes (:func:`track`: the ground-truth benchmark) or oriented point clouds (:func:`track_clouds`: the
+per-instant dense clouds of a rig workspace, :mod:`sfm_face.fit.frames`).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sfm_face.errors import InputError
-from sfm_face.fit.nonrigid import NonrigidConfig, refine, vertex_normals
+from sfm_face.fit.nonrigid import NonrigidConfig, Refined, refine, vertex_normals
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -37,6 +37,8 @@ class TrackConfig:
     # springs (0.6): on the deforming head (scripts/bench_fit.py --track 6) p90 <= 1.39% of the diagonal at every
     # instant, a still one +0% in 8 instants
     refine: NonrigidConfig = field(default_factory=lambda: NonrigidConfig(iterations=20, coverage=0.0, point=0.0, spring=0.6))
+    rest_first: bool = False  # the springs' rest shape is the first fit (``start``), not the previous instant's: each
+    # instant is started from the previous one but bends only from the fit, so noise does not add up over the instants
 
 
 def track(start: NDArray[np.float64], triangles: NDArray[np.int64], scans: Sequence[tuple[NDArray[np.float64], NDArray[np.int64]]],
@@ -51,15 +53,39 @@ def track(start: NDArray[np.float64], triangles: NDArray[np.int64], scans: Seque
     Returns:
         One (V, 3) array per scan.
     """
+    clouds = [(np.asarray(sv, np.float64), vertex_normals(np.asarray(sv, np.float64), np.asarray(sf, np.int64))) for sv, sf in scans]
+    return [r.vertices for r in track_clouds(start, triangles, clouds, config)]
+
+
+def track_clouds(start: NDArray[np.float64], triangles: NDArray[np.int64], clouds: Sequence[tuple[NDArray[np.float64], NDArray[np.float64]]],
+                 config: TrackConfig | None = None, *, diagonal: float | None = None) -> list[Refined]:
+    """:func:`track` on oriented point clouds: each instant's refinement, fitted from the previous one.
+
+    Args:
+        start: (V, 3) the template fitted to the first instant (or to the mesh of all instants).
+        triangles: (F, 3) its triangles (outward normals by their winding).
+        clouds: per instant, (S, 3) points and (S, 3) unit outward normals (a dense cloud: oriented patches).
+        config: the per-instant refinement.
+        diagonal: the length every weight's distance is a share of; None: each cloud's own bounding-box diagonal
+            (a partial cloud's box changes from instant to instant: give the mesh's to keep the weights fixed).
+    Returns:
+        One refinement per cloud (``vertices`` (V, 3), ``matched`` (V,), the energies).
+    Raises:
+        InputError: a cloud without points, or points and normals of different shapes.
+    """
     cfg = config or TrackConfig()
-    x = np.asarray(start, np.float64)
-    out = []
+    x = first = np.asarray(start, np.float64)
+    out: list[Refined] = []
     no_index = np.zeros(0, np.int64)
     no_points = np.zeros((0, 3))
-    for sv, sf in scans:  # one refinement per instant (each a vectorised sparse solve)
-        sv = np.asarray(sv, np.float64)
-        x = refine(x, triangles, sv, vertex_normals(sv, np.asarray(sf, np.int64)), no_index, no_points, cfg.refine).vertices
-        out.append(x)
+    for k, (pts, nrm) in enumerate(clouds):  # one refinement per instant (each a vectorised sparse solve)
+        pts = np.asarray(pts, np.float64)
+        if len(pts) == 0:
+            raise InputError(f"track: instant {k} has no scan points; give every instant a cloud (or leave the instant out)")
+        r = refine(x, triangles, pts, np.asarray(nrm, np.float64), no_index, no_points, cfg.refine, diagonal=diagonal,
+                   rest=first if cfg.rest_first else None)
+        x = r.vertices
+        out.append(r)
     return out
 
 

@@ -1,0 +1,330 @@
+"""A mesh per instant (issue 20, part 2): each rig instant's own dense cloud, and the fit tracked through them.
+
+In rig mode (docs/rig.md) ``sparse/0`` holds every synchronized instant as one pose of the phone rig in the subject's
+frame: the images ``phoneK/frame_NNNN.png`` of one file name are one instant. `sfm-face fit WS --frames`:
+
+1. **Per-instant clouds** (stage ``instants``, :func:`run_clouds`): for every instant with 2+ registered images, the
+   dense stage's own code (:func:`sfm_face.dense.pmvs.densify`, Furukawa & Ponce 2010) on that instant's images only,
+   with the rig's poses as they are in ``sparse/0`` (no new SfM, nothing adjusted), their subject masks, and as seeds
+   the sparse points that 2+ of those images observe. 3-4 views: 2-image patches, hole filling and the rescue are on
+   (the dense stage's choice for <= 4 views); ``FramesConfig.dense`` sets the level. Each cloud is
+   ``dense/instants/frame_NNNN.ply`` (COLMAP's frame, like ``dense/points.ply``) with a ``.json`` beside it (its
+   figures and the key it was made with): an interrupted run keeps the instants it finished, and the next one makes
+   only the others.
+2. **Tracking** (stage ``frames``, :func:`run_frames`): the fit of the workspace's mesh (``fit/fitted.obj``, the `fit`
+   stage) is refined onto the first instant's cloud, then each instant from the previous one
+   (:func:`sfm_face.fit.track.track_clouds`), the clouds brought into the model frame (``orientation.json``) and every
+   weight's length a share of the mesh's diagonal (fixed over the instants). Writes ``fit/frames/frame_NNNN.obj``
+   (the template's vertices and triangles, one topology), ``fit/frames/frames.json`` (per instant: time, points,
+   matched share, distance to the cloud) and ``fit/animation.glb`` (:func:`sfm_face.fit.track.write_animation_glb`: a
+   morph target per frame after the first, a STEP ``weights`` animation at the instants' times).
+
+A workspace that is not rig mode (photos, `--mode static`, or fewer than 2 instants with 2+ registered images) is
+refused in one line before anything is written (:func:`rig_instants`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sfm_face.dense.config import DenseConfig
+from sfm_face.errors import InputError
+from sfm_face.fit.track import TrackConfig, track_clouds, write_animation_glb
+from sfm_face.progress import Progress
+from sfm_face.workspace import StageResult, Workspace, atomic_dir, atomic_path
+
+logger = logging.getLogger(__name__)
+
+STAGE_CLOUDS = "instants"
+STAGE_FRAMES = "frames"
+FORMAT = 1  # format of dense/instants/*.ply + .json and of fit/frames/frames.json
+
+
+@dataclass(frozen=True, kw_only=True)
+class FramesConfig:
+    """How `sfm-face fit WS --frames` makes each instant's cloud and tracks the fit through them."""
+
+    dense: DenseConfig = field(default_factory=lambda: DenseConfig(level=1))  # each instant's dense cloud (3-4 images);
+    # level 1 (half size): scripts/bench_fit.py --track-videos, 640x360, measured 4-8 s per instant at level 1 against
+    # 15-30 s at level 0 on 2 loaded cores, the vertex error within 0.1% of the diagonal of level 0's (docs/fit.md)
+    track: TrackConfig = field(default_factory=lambda: TrackConfig(  # the per-instant refinement (sfm_face.fit.track)
+        refine=dataclasses.replace(TrackConfig().refine, tangent=0.01, spring=10.0), rest_first=True))
+    # a one-sided, noisy cloud: vertices beyond its rim (1% of the diagonal along it) unmatched, the springs resting on the
+    # first fit (not on the previous instant: the noise does not add up) and 10 x stiffer than on ground-truth scans.
+    # scripts/bench_fit.py --track-videos seed 0 (tuned on): worst instant p90 3.98% with TrackConfig() as on the
+    # ground-truth scans, 3.34% with the rim test, 2.74% with both, 3.07% with the stiff springs too; but springs of 0.6
+    # made tests/test_fit_frames.py's open instant worse than the fit not tracked (3.3% against 1.9%), 10 better (1.6%)
+    min_images: int = 2  # an instant needs this many registered images (phones) for a cloud; others are left out
+    min_points: int = 200  # an instant whose cloud has fewer points is left out of the tracking (named in the log)
+
+    def __post_init__(self) -> None:
+        from sfm_face.config import check_value
+
+        check_value(self, "min_images", lo=2, hi=100, integer=True, why="registered images of one instant")
+        check_value(self, "min_points", lo=1, integer=True, why="points of one instant's cloud")
+
+
+_FRAME = re.compile(r"^[^/]+/([^/]+)$")
+
+
+def rig_instants(workspace: Workspace, rec: Any, *, min_images: int = 2) -> dict[str, list[int]]:
+    """Instant name (``frame_NNNN.png``) -> the ids of its registered images (by phone), in time order of the names.
+
+    Raises:
+        InputError: not a rig-mode model: images outside phone folders, or fewer than 2 instants with
+            ``min_images`` registered images each.
+    """
+    groups: dict[str, list[tuple[str, int]]] = {}
+    loose = 0
+    for im in rec.images.values():
+        if not im.has_pose:
+            continue
+        m = _FRAME.match(im.name)
+        if m is None:
+            loose += 1
+            continue
+        groups.setdefault(m.group(1), []).append((im.name, int(im.image_id)))
+    kept = {name: [i for _, i in sorted(ims)] for name, ims in groups.items() if len(ims) >= min_images}
+    if len(kept) < 2:
+        why = (f"its {loose} registered images are not in phone folders" if loose and not groups else
+               f"{len(kept)} instant(s) with {min_images}+ registered images")
+        raise InputError(f"{workspace.root}: --frames needs a rig-mode workspace (synchronized videos: images/phoneK/frame_NNNN.png, "
+                         f"2+ instants), but {why}; run `sfm-face run VIDEO... -o {workspace.root} --mode rig`, or fit without --frames")
+    return dict(sorted(kept.items(), key=lambda kv: _natural(kv[0])))
+
+
+def _natural(s: str) -> tuple[Any, ...]:
+    return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s))
+
+
+def instant_times(workspace: Workspace, names: list[str]) -> list[float]:
+    """Seconds of each instant from the first (``keyframes.json``'s ``instant_s``; 0, 1, 2, ... without it)."""
+    kf = workspace.read_json(workspace.keyframes_path) or {}
+    by_name = {k.get("name"): k.get("instant_s") for k in kf.get("keyframes", []) if isinstance(k, dict)}
+    t = [by_name.get(n) for n in names]
+    if any(not isinstance(v, int | float) for v in t) or len(set(t)) != len(t):
+        return [float(k) for k in range(len(names))]
+    return [float(v) - float(t[0]) for v in t]  # type: ignore[arg-type]
+
+
+class _InstantModel:
+    """The registered images of one instant of a model, with its points: what the dense stage's loaders read
+    (``images``, ``points3D``; the poses are the model's, untouched)."""
+
+    def __init__(self, rec: Any, image_ids: list[int]) -> None:
+        self.images = {i: rec.images[i] for i in image_ids}
+        self.points3D = rec.points3D
+
+
+def instant_cloud(workspace: Workspace, rec: Any, image_ids: list[int], config: DenseConfig) -> dict[str, NDArray[Any]]:
+    """The dense cloud of one instant: the dense stage's patches on ``image_ids`` only (module docstring).
+
+    Returns:
+        {"points": (N, 3), "normals": (N, 3), "colours": (N, 3) uint8, "score": (N,), "support": (N,)}, COLMAP's frame.
+    """
+    from sfm_face.dense.pmvs import densify
+    from sfm_face.dense.stage import resolve_level
+    from sfm_face.dense.views import load_views
+
+    model = _InstantModel(rec, image_ids)
+    cfg = resolve_level(config, model)
+    views, index = load_views(workspace, model, levels=cfg.level + 3, mask_margin_px=cfg.mask_margin_px)  # type: ignore[operator]
+    ids = list(rec.points3D)
+    tracks_all = [np.array([index[e.image_id] for e in rec.points3D[p].track.elements if e.image_id in index], np.int64) for p in ids]
+    keep = [k for k, tr in enumerate(tracks_all) if len(np.unique(tr)) >= 2]  # seeds: points 2+ of this instant's images observe
+    points = np.array([rec.points3D[ids[k]].xyz for k in keep], np.float64).reshape(-1, 3)
+    tracks = [tracks_all[k] for k in keep]
+    P, _ = densify(views, points, tracks, cfg)
+    colours = np.zeros((len(P), 3), np.uint8)
+    for j in np.unique(P.ref):  # one pass per reference view (3-4), vectorised over its patches
+        sel = np.nonzero(P.ref == j)[0]
+        v = views[int(j)]
+        uv, _ = v.camera.project(P.centre[sel])
+        col = np.clip(np.floor(uv[:, 0]).astype(int), 0, v.width - 1)
+        row = np.clip(np.floor(uv[:, 1]).astype(int), 0, v.height - 1)
+        colours[sel] = v.rgb[row, col]
+    return {"points": P.centre, "normals": P.normal, "colours": colours, "score": P.score, "support": P.vstar.sum(1)}
+
+
+def _clouds_inputs(workspace: Workspace) -> list[Path]:
+    from sfm_face.dense.stage import stage_inputs
+
+    return stage_inputs(workspace)
+
+
+def run_clouds(workspace: Workspace, config: FramesConfig, *, overwrite: bool = False, progress: Progress | None = None) -> StageResult:
+    """Stage ``instants``: ``dense/instants/frame_NNNN.ply`` for every instant of the rig model (module docstring).
+
+    Returns:
+        ``dense/instants/``; figures: ``instants`` (per name: points, images, seconds, reused), ``seconds_per_instant``.
+    Raises:
+        InputError: no sparse model, or not a rig-mode one.
+    """
+    from sfm_face.dense.ply import write_points_ply
+    from sfm_face.geometry.ply import check_ply
+
+    progress = progress or Progress()
+    rec = workspace.read_sparse_model(min_registered=2, needed_by="the per-instant clouds (--frames)")
+    instants = rig_instants(workspace, rec, min_images=config.min_images)
+    out_dir = workspace.instant_clouds_dir
+    st = workspace.stage(STAGE_CLOUDS, config.dense, FORMAT, inputs=_clouds_inputs(workspace), after=["mapping", "subject", "refine"],
+                         outputs=[out_dir], overwrite=overwrite)
+    if st.current:
+        return st.skipped(out_dir)
+    # what each cloud is made from: an instant's cloud whose sidecar holds this key is reused (an interrupted run resumes)
+    key = json.dumps([st.config_hash, st.record], sort_keys=True, default=str)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in out_dir.glob("*.ply"):
+        if stale.stem not in {Path(n).stem for n in instants}:
+            stale.unlink()
+            stale.with_suffix(".json").unlink(missing_ok=True)
+    figures: dict[str, Any] = {}
+    with progress.task("fit --frames: a dense cloud per instant", total=len(instants)) as task:
+        for name, image_ids in instants.items():
+            ply = workspace.instant_cloud_path(name)
+            side = ply.with_suffix(".json")
+            prior = workspace.read_json(side) or {}
+            reused = False
+            if not overwrite and prior.get("key") == key and ply.exists():
+                try:
+                    check_ply(ply, shown=ply, fix="rerun `sfm-face fit WS --frames`")
+                    reused = True
+                except InputError:
+                    reused = False
+            if reused:
+                fig = {k: prior[k] for k in ("points", "images", "seconds") if k in prior}
+            else:
+                t0 = time.perf_counter()
+                c = instant_cloud(workspace, rec, image_ids, config.dense)
+                write_points_ply(ply, c["points"], c["normals"], c["colours"], c["score"], c["support"])
+                fig = {"points": len(c["points"]), "images": len(image_ids), "seconds": round(time.perf_counter() - t0, 3)}
+                Workspace.write_json(side, {"format_version": FORMAT, "key": key, **fig,
+                                            "images_used": [rec.images[i].name for i in image_ids]})
+                logger.info("fit --frames: %s: %d points from %d images in %.1f s", name, fig["points"], len(image_ids), fig["seconds"])
+            figures[name] = {**fig, "reused": reused}
+            task.advance()
+    made = [f["seconds"] for f in figures.values() if not f["reused"]]
+    return st.done({"instants": figures, "clouds": len(figures),
+                    "seconds_per_instant": round(float(np.median(made)), 3) if made else None}, path=out_dir)
+
+
+def _read_fitted(path: Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    from sfm_face.fit.template import _read_obj
+
+    return _read_obj(path)
+
+
+def run_frames(workspace: Workspace, config: FramesConfig, *, overwrite: bool = False, progress: Progress | None = None) -> StageResult:
+    """Stage ``frames``: the fit tracked through the per-instant clouds -> ``fit/frames/``, ``fit/animation.glb``.
+
+    Needs the ``fit`` stage's ``fit/fitted.obj`` and the ``instants`` stage's clouds (:func:`run_clouds`).
+
+    Returns:
+        ``fit/animation.glb``.
+    Raises:
+        InputError: no fit (run `sfm-face fit WS` first), fewer than 2 instants with a cloud of ``min_points``.
+    """
+    from sfm_face.dense.ply import read_points_ply
+    from sfm_face.fit.nonrigid import vertex_normals
+    from sfm_face.fit.stage import STAGE as FIT_STAGE
+    from sfm_face.geometry import frame
+
+    progress = progress or Progress()
+    fitted = workspace.fitted_mesh_path
+    if not fitted.exists():
+        raise InputError(f"{fitted}: no fit to track; run `sfm-face fit {workspace.root}` first")
+    folder = workspace.instant_clouds_dir
+    names = sorted((f"{p.stem}.png" for p in folder.glob("*.ply") if p.with_suffix(".json").exists()) if folder.is_dir() else [],
+                   key=_natural)
+    st = workspace.stage(STAGE_FRAMES, config.track, config.min_points, FORMAT, inputs=[workspace.orientation_path],
+                         after=[FIT_STAGE, STAGE_CLOUDS], outputs=[workspace.fit_frames_dir, workspace.fit_animation_path],
+                         overwrite=overwrite)
+    if st.current:
+        return st.skipped(workspace.fit_animation_path)
+    t0 = time.perf_counter()
+    vertices, triangles = _read_fitted(fitted)
+    model_from_colmap = frame.load(workspace) or frame.Similarity.identity()
+    fit_doc = workspace.read_json(workspace.fit_json_path) or {}
+    diag = float(fit_doc.get("scan_diagonal") or np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+    clouds, used, left_out = [], [], []
+    for name in names:
+        pts = read_points_ply(workspace.instant_cloud_path(name))
+        if len(pts) < config.min_points:
+            left_out.append(name)
+            continue
+        xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=1).astype(np.float64)
+        nrm = np.stack([pts["nx"], pts["ny"], pts["nz"]], axis=1).astype(np.float64)
+        clouds.append((model_from_colmap.apply(xyz), model_from_colmap.apply_directions(nrm)))
+        used.append(name)
+    if left_out:
+        logger.warning("fit --frames: %d instant(s) with fewer than %d cloud points left out: %s", len(left_out), config.min_points,
+                       ", ".join(left_out))
+    if len(clouds) < 2:
+        raise InputError(f"{workspace.instant_clouds_dir}: {len(clouds)} instant(s) with a cloud of {config.min_points}+ points; "
+                         "tracking needs 2 or more (check the masks of the instants, WS/masks)")
+    # the template's winding may be inside out for the clouds' normals: turn it for the refinement when most disagree
+    from scipy.spatial import cKDTree
+
+    tris = triangles
+    _, near = cKDTree(clouds[0][0]).query(vertices)
+    if np.median(np.einsum("ij,ij->i", vertex_normals(vertices, tris), clouds[0][1][near])) < 0:
+        tris = tris[:, [0, 2, 1]]
+    with progress.task("fit --frames: tracking", total=1) as task:
+        results = track_clouds(vertices, tris, clouds, config.track, diagonal=diag)
+        task.advance()
+    times = instant_times(workspace, used)
+    from sfm_face.fit.stage import _write_plain_obj, distance_to_surface
+
+    per: dict[str, Any] = {}
+    for name, (pts, _), r, t in zip(used, clouds, results, times, strict=True):
+        # the distance of each cloud point to the tracked surface, over the points near it (the cloud's own outliers
+        # and the parts the template lacks left out at the refinement's rejection distance)
+        d = distance_to_surface(pts, r.vertices, triangles) / diag
+        near_pts = d[d < config.track.refine.reject]
+        per[name] = {"time_s": round(t, 6), "points": len(pts), "matched": float(r.matched.mean()), "iterations": r.iterations,
+                     "cloud_to_fit_p90_rel": float(np.percentile(near_pts, 90)) if len(near_pts) else None,
+                     "matched_vertices": r.matched.astype(np.int8)}
+    frames = [r.vertices for r in results]
+    with atomic_dir(workspace.fit_frames_dir) as tmp:
+        for name, x in zip(used, frames, strict=True):
+            _write_plain_obj(tmp / f"{Path(name).stem}.obj", x, triangles)
+        Workspace.write_json(tmp / "frames.json", {"format_version": FORMAT, "frames": per, "left_out": left_out,
+                                                  "vertices": len(vertices), "faces": len(triangles), "diagonal": diag})
+    orientation = frame.read(workspace) or {}
+    mpu = 0.001 if orientation.get("units") == "mm" else None
+    with atomic_path(workspace.fit_animation_path, suffix=".glb") as tmp_glb:
+        write_animation_glb(tmp_glb, frames, triangles, times, metres_per_unit=mpu)
+    rel = [f["cloud_to_fit_p90_rel"] for f in per.values() if f["cloud_to_fit_p90_rel"] is not None]
+    figures = {"frames": len(frames), "left_out": left_out, "vertices": len(vertices), "faces": len(triangles),
+               "instants": {n: {k: v for k, v in f.items() if k != "matched_vertices"} for n, f in per.items()},
+               "matched_min": min(f["matched"] for f in per.values()),
+               "cloud_to_fit_p90_rel_max": max(rel) if rel else None, "seconds_tracking": round(time.perf_counter() - t0, 3)}
+    logger.info("fit --frames: %d frames of %d vertices -> %s, %s", len(frames), len(vertices), workspace.fit_frames_dir,
+                workspace.fit_animation_path)
+    return st.done(figures, path=workspace.fit_animation_path)
+
+
+def check_rig(workspace: Workspace, config: FramesConfig) -> dict[str, list[int]]:
+    """Refuse a workspace that is not rig mode before anything is written (:func:`rig_instants`)."""
+    rec = workspace.read_sparse_model(min_registered=2, needed_by="the per-instant clouds (--frames)")
+    return rig_instants(workspace, rec, min_images=config.min_images)
+
+
+def run(workspace: Workspace, config: FramesConfig, *, overwrite: bool = False, progress: Progress | None = None) -> tuple[StageResult, StageResult]:
+    """Both stages: the per-instant clouds, then the tracking (module docstring)."""
+    clouds = run_clouds(workspace, config, overwrite=overwrite, progress=progress)
+    return clouds, run_frames(workspace, config, overwrite=overwrite, progress=progress)
+
+
+__all__ = ["STAGE_CLOUDS", "STAGE_FRAMES", "FramesConfig", "check_rig", "instant_cloud", "instant_times", "rig_instants", "run",
+           "run_clouds", "run_frames"]

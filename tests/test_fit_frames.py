@@ -1,0 +1,207 @@
+"""`sfm-face fit WS --frames` (issue 20, part 2; docs/fit.md): per-instant dense clouds of a rig workspace and the fit
+tracked through them, against the true motion of the deforming sample head.
+
+The workspace is built small and exact: the sample head (64 x 96 grid) rendered by 4 phones at 3 instants of its
+`--deform jaw,ears` motion (rest, fully open) at 640x360 (the per-instant clouds at half of it, level 1), the rig's poses written as sparse/0 in the rig
+layout (GT cameras, the subject still: what a rig model holds up to a similarity), the subjects' silhouettes as masks and
+the rest mesh as the workspace's mesh. The dense clouds, the fit and the tracking are the command's own.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from sfm_face.cli import app
+from sfm_face.synthetic.deform import DeformConfig, DeformPart, deform_sample_head
+
+runner = CliRunner()
+TIMES = (0.0, 1.0)  # s: rest, fully open (period 2 s)
+MOTION = DeformConfig(parts=(DeformPart.JAW, DeformPart.EARS))
+
+
+def _decimated(vertices: np.ndarray, triangles: np.ndarray, faces: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
+    m.merge_close_vertices(1e-9)
+    m.remove_unreferenced_vertices()
+    dec = m.simplify_quadric_decimation(faces)
+    return np.asarray(m.vertices), np.asarray(m.triangles, np.int64), np.asarray(dec.vertices), np.asarray(dec.triangles, np.int64)
+
+
+def build_rig_workspace(root: Path, head_obj: Path, times: tuple[float, ...] = TIMES, size: tuple[int, int] = (640, 360)) -> Path:
+    """A rig-layout workspace of the deforming head with exact cameras (module docstring); the subject frame is the mesh's."""
+    import open3d as o3d
+    import pycolmap
+
+    from sfm_face.synthetic.camera import PhoneRigConfig
+    from sfm_face.synthetic.mesh import DetailConfig
+    from sfm_face.synthetic.render import RenderConfig, pixel_rays
+    from sfm_face.synthetic.stills import prepare_subject
+
+    setup = prepare_subject(head_obj, rig=PhoneRigConfig(num_phones=4, width=size[0], height=size[1]), render=RenderConfig(backdrop=False),
+                            detail=DetailConfig(seed=0, min_texture_px=1024), subject_yaw_deg=None)
+    pose = setup.world_from_subject_rest
+    rec = pycolmap.Reconstruction()
+    rng = np.random.default_rng(0)
+    for k, cam in enumerate(setup.cameras):
+        K = cam.K
+        rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=cam.width, height=cam.height, camera_id=k + 1,
+                                                        params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]))
+    image_id = 0
+    for i, t in enumerate(times):
+        setup.scene.set_subject_vertices(deform_sample_head(setup.mesh.vertices, t, MOTION))
+        setup.scene.set_pose(pose)
+        for k, cam in enumerate(setup.cameras):
+            name = f"phone{k + 1}/frame_{i + 1:04d}.png"
+            img = setup.scene.render(cam, pose, rng=rng)
+            (root / "images" / name).parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(root / "images" / name), img[:, :, ::-1])
+            hit = np.isfinite(setup.scene.cast(pixel_rays(cam))["t_hit"]).reshape(cam.height, cam.width)
+            (root / "masks" / name).parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(root / "masks" / f"{name}.png"), hit.astype(np.uint8) * 255)
+            cam_from_subject = np.eye(4)
+            cam_from_subject[:3, :3], cam_from_subject[:3, 3] = cam.R, cam.t
+            cam_from_subject = cam_from_subject @ pose
+            image_id += 1
+            rec.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=k + 1, image_id=image_id),
+                                             pycolmap.Rigid3d(pycolmap.Rotation3d(cam_from_subject[:3, :3]), cam_from_subject[:3, 3]))
+    setup.scene.set_subject_vertices(None)
+    (root / "sparse" / "0").mkdir(parents=True)
+    rec.write(str(root / "sparse" / "0"))
+    (root / "keyframes.json").write_text(json.dumps({"keyframes": [{"name": f"frame_{i + 1:04d}.png", "instant_s": 10.0 + t}
+                                                                   for i, t in enumerate(times)]}))
+    (root / "mesh").mkdir()
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(setup.mesh.vertices), o3d.utility.Vector3iVector(setup.mesh.triangles))
+    o3d.io.write_triangle_mesh(str(root / "mesh" / "poisson_d8.ply"), mesh)
+    return root
+
+
+@pytest.fixture(scope="module")
+def head_obj(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from sfm_face.synthetic.sample import SampleHeadConfig, make_sample_head
+
+    return make_sample_head(tmp_path_factory.mktemp("frames_head"), SampleHeadConfig(n_lat=64, n_lon=96, texture_width=512))
+
+
+@pytest.fixture(scope="module")
+def rig_ws(tmp_path_factory: pytest.TempPathFactory, head_obj: Path) -> tuple[Path, np.ndarray, np.ndarray, float]:
+    """The workspace, and the template's truth: its rest vertices (the decimated head), triangles, the head's diagonal."""
+    from sfm_face.synthetic.mesh import load_mesh
+
+    root = build_rig_workspace(tmp_path_factory.mktemp("frames_ws") / "ws", head_obj)
+    mesh = load_mesh(head_obj)
+    gv, _, tv, tf = _decimated(mesh.vertices, mesh.triangles, 1700)
+    names = {k: int(np.argmin(np.linalg.norm(tv - mesh.vertices[i], axis=1)))
+             for k, i in json.loads((head_obj.parent / "landmarks.json").read_text()).items()}
+    from sfm_face.synthetic.deform import smooth_field
+
+    moved = smooth_field(tv, amplitude=0.02, seed=0)  # a template whose true correspondence is known: tv
+    lines = [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in moved] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in tf]
+    (root.parent / "template.obj").write_text("\n".join(lines) + "\n")
+    (root.parent / "template.landmarks.json").write_text(json.dumps(names))
+    (root.parent / "lm.json").write_text(json.dumps({k: tv[i].tolist() for k, i in names.items()}))
+    return root, tv, tf, float(np.linalg.norm(gv.max(axis=0) - gv.min(axis=0)))
+
+
+def _run(*args: str) -> tuple[int, str]:
+    result = runner.invoke(app, list(args))
+    return result.exit_code, result.output
+
+
+def test_frames_track_the_jaw_one_topology_and_the_glb_loads(rig_ws: tuple[Path, np.ndarray, np.ndarray, float]) -> None:
+    import pygltflib
+
+    root, tv, tf, diag = rig_ws
+    code, out = _run("fit", str(root), "--template", str(root.parent / "template.obj"), "--landmarks", str(root.parent / "lm.json"),
+                     "--no-texture", "--frames")
+    assert code == 0, out
+    frames = sorted((root / "fit" / "frames").glob("frame_*.obj"))
+    assert [p.name for p in frames] == ["frame_0001.obj", "frame_0002.obj"]
+    errors, held = [], []
+    fitted = np.array([ln.split()[1:4] for ln in (root / "fit" / "fitted.obj").read_text().splitlines() if ln.startswith("v ")], np.float64)
+    for p, t in zip(frames, TIMES, strict=True):
+        lines = p.read_text().splitlines()
+        v = np.array([ln.split()[1:4] for ln in lines if ln.startswith("v ")], np.float64)
+        f = np.array([ln.split()[1:4] for ln in lines if ln.startswith("f ")], np.int64) - 1
+        assert np.array_equal(f, tf) and len(v) == len(tv)  # one topology: the template's
+        truth = deform_sample_head(tv, t, MOTION)
+        errors.append(np.percentile(np.linalg.norm(v - truth, axis=1), 90) / diag)
+        held.append(np.percentile(np.linalg.norm(fitted - truth, axis=1), 90) / diag)  # the fit not tracked
+    # measured (all vertices, the unseen back included): p90 0.54% at rest, 1.57-1.68% fully open (the jaw and the ears
+    # move the truth by up to 7.5%), where the fit not tracked is 0.53% and 1.90%: the tracking follows a little of the
+    # motion (its jaw and ears: 6.3% against 7.0%); the issue's 1.5% at every instant is not met (docs/fit.md)
+    assert errors[0] < 0.01 and errors[1] < 0.025, errors
+    assert errors[1] < held[1], (errors, held)  # never worse than the fit held still (measured 0.83-0.89 of it)
+    g = pygltflib.GLTF2().load(str(root / "fit" / "animation.glb"))
+    prim = g.meshes[0].primitives[0]
+    assert len(prim.targets) == len(TIMES) - 1  # a morph target per frame after the first
+    times = g.accessors[g.animations[0].samplers[0].input]
+    assert times.count == len(TIMES) and abs(times.max[0] - TIMES[-1]) < 1e-5  # keyframes.json's instants, from the first
+    doc = json.loads((root / "fit" / "frames" / "frames.json").read_text())
+    assert list(doc["frames"]) == ["frame_0001.png", "frame_0002.png"] and not doc["left_out"]
+    report = json.loads((root / "report.json").read_text())["stages"]
+    assert report["instants"]["clouds"] == 2 and report["frames"]["frames"] == 2
+    # a rerun is up to date: nothing redone, the files as they were
+    before = (root / "fit" / "animation.glb").read_bytes()
+    code, out = _run("fit", str(root), "--template", str(root.parent / "template.obj"), "--landmarks", str(root.parent / "lm.json"),
+                     "--no-texture", "--frames")
+    assert code == 0 and "up to date" in out, out
+    assert (root / "fit" / "animation.glb").read_bytes() == before
+
+
+def test_an_interrupted_cloud_run_resumes(rig_ws: tuple[Path, np.ndarray, np.ndarray, float], tmp_path: Path) -> None:
+    """The instants whose cloud was written are kept; a lost one is made again, the same as before."""
+    import shutil
+
+    from sfm_face.fit.frames import FramesConfig, run_clouds
+    from sfm_face.workspace import Workspace
+
+    root = rig_ws[0]
+    if not (root / "dense" / "instants").is_dir():
+        pytest.skip("needs the command's run above")
+    shutil.copytree(root, tmp_path / "ws", symlinks=True)
+    ws = Workspace(tmp_path / "ws")
+    lost = ws.instant_cloud_path("frame_0002.png")
+    kept = ws.instant_cloud_path("frame_0001.png").read_bytes()
+    truth = lost.read_bytes()
+    lost.unlink()  # as if killed while the second instant was made
+    ws.invalidate_stage("instants")
+    res = run_clouds(ws, FramesConfig())
+    assert res.figures["instants"]["frame_0001.png"]["reused"] and not res.figures["instants"]["frame_0002.png"]["reused"]
+    assert ws.instant_cloud_path("frame_0001.png").read_bytes() == kept and lost.read_bytes() == truth  # the same outputs
+
+
+def test_frames_of_a_workspace_that_is_not_rig_mode(rig_ws: tuple[Path, np.ndarray, np.ndarray, float], tmp_path: Path) -> None:
+    """Photos (images outside phone folders) or one instant: one line, exit != 0, nothing written or lost."""
+    import pycolmap
+
+    root = rig_ws[0]
+    ws = tmp_path / "static"
+    (ws / "sparse" / "0").mkdir(parents=True)
+    rec = pycolmap.Reconstruction(str(root / "sparse" / "0"))
+    one = pycolmap.Reconstruction()
+    for cam in rec.cameras.values():
+        one.add_camera_with_trivial_rig(cam)
+    for im in rec.images.values():
+        if im.name.endswith("frame_0001.png"):  # one instant only: a static-mode model of the rig layout
+            one.add_image_with_trivial_frame(pycolmap.Image(name=im.name, camera_id=im.camera_id, image_id=im.image_id), im.cam_from_world())
+    one.write(str(ws / "sparse" / "0"))
+    (ws / "fit").mkdir()
+    (ws / "fit" / "fitted.obj").write_text("v 0 0 0\n")
+    def files() -> list[str]:  # the lock and the log a command leaves aside
+        return sorted(p.relative_to(ws).as_posix() for p in ws.rglob("*") if p.is_file() and not p.name.startswith(".") and "logs" not in p.parts)
+
+    before = files()
+    code, out = _run("fit", str(ws), "--no-texture", "--frames")
+    assert code != 0 and "Traceback" not in out and "error:" in out, out
+    flat = out.replace("\n", "")
+    assert "--frames needs a rig-mode workspace" in flat and "1 instant(s)" in flat and "--mode rig" in flat, out
+    after = files()
+    assert after == before and (ws / "fit" / "fitted.obj").read_text() == "v 0 0 0\n"  # nothing written, nothing lost
