@@ -421,16 +421,29 @@ def refine_offsets(videos: list[Path], infos: list[VideoInfo], cams: list[Camera
     rad = config.silhouette_shift_px
     grid = np.arange(-rad, rad + 1e-9, 2.0)
 
-    def fit_shifts(m: NDArray[np.int64]) -> None:
+    def fit_shifts(m: NDArray[np.int64], *, full: bool) -> None:
+        """Coordinate descent over the views' shifts: the whole grid once per view when ``full``, then 3 x 3 steps of
+        2 px around each view's shift until none moves (at most 3 rounds). A shift that moves after the first sweep moves
+        by a step or two (the other views' shifts moved it), so the local rounds find what a second full sweep did."""
         sh = [tuple(s) for s in hull.shifts]
-        for _ in range(2):
+        for round_ in range(4 if full else 3):
+            moved = False
             for k in range(1, n):
                 def f(s: tuple[float, float], k: int = k) -> float:
                     trial = list(sh)
                     trial[k] = s
                     hull.set_shifts(trial)
                     return score(m, step=4)
-                sh[k] = min(itertools.product(grid, grid), key=f)
+                if full and round_ == 0:
+                    cands = list(itertools.product(grid, grid))
+                else:
+                    near = [float(np.clip(sh[k][i] + d, -rad, rad)) for i in (0, 1) for d in (-2.0, 0.0, 2.0)]
+                    cands = [sh[k], *sorted(set(itertools.product(near[:3], near[3:])) - {sh[k]})]  # ties keep the shift
+                best = min(cands, key=f)
+                moved |= best != sh[k]
+                sh[k] = best
+            if not moved and (round_ > 0 or not full):
+                break
         hull.set_shifts(sh)
 
     def local(m: NDArray[np.int64], r: int, step: int) -> NDArray[np.int64]:
@@ -457,10 +470,10 @@ def refine_offsets(videos: list[Path], infos: list[VideoInfo], cams: list[Camera
         return m
 
     with progress.task("sync: silhouette refinement", total=2) as task:
-        fit_shifts(m)
+        fit_shifts(m, full=True)
         m = local(m, 2, 2)
         task.advance()
-        fit_shifts(m)
+        fit_shifts(m, full=False)
         m = local(m, 1, 1)
         task.advance()
     s0 = score(m)

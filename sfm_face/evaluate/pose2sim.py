@@ -14,7 +14,7 @@ import av
 import cv2
 import numpy as np
 
-from sfm_face.capture.decode import iter_frames
+from sfm_face.capture.decode import iter_frames, probe
 
 CAMS = ("cam01", "cam02", "cam03", "cam04")  # the four video cameras, phone1..phone4 in that order
 
@@ -59,12 +59,13 @@ def qualisys_cameras_json(data: Path, out: Path) -> Path:
     src = json.loads((data / "calibration" / "cameras_opencv_derived.json").read_text())
     cams = {}
     for k, cam in enumerate(CAMS):
-        frames = [f.image for f in iter_frames(data / "videos" / f"{cam}.mp4") if f.index % 5 == 0]
-        median = np.median(np.stack(frames), axis=0).astype(np.uint8)
-        h, w = median.shape[:2]
+        video = data / "videos" / f"{cam}.mp4"
+        info = probe(video)
+        h, w = info.height, info.width
         K = np.array(src[cam]["K"], dtype=np.float64)
         still = cv2.imread(str(data / "calibration" / "extrinsics" / f"{cam}_ext.png"))
-        if still.shape[:2] != (h, w):
+        if still.shape[:2] != (h, w):  # the still was taken at another crop: map it onto the video's median frame
+            median = np.median(np.stack([f.image for f in iter_frames(video) if f.index % 5 == 0]), axis=0).astype(np.uint8)
             A = video_from_still(median, still)  # x_still = a x_video + b  =>  K_video = diag(1/a) (K_still - b)
             K[0] = [K[0, 0] / A[0, 0], 0.0, (K[0, 2] - A[0, 2]) / A[0, 0]]
             K[1] = [0.0, K[1, 1] / A[1, 1], (K[1, 2] - A[1, 2]) / A[1, 1]]
