@@ -13,7 +13,8 @@ registered images (the library form of ``sfm-face texture``) and the script prin
 
 * PSNR (dB) of the textured mesh re-rendered from every input camera against that photo, inside the subject's
   GT silhouette where the mesh is hit (per view; mean and min); and the same over the pixels whose ray meets a face
-  from its front (what a single-sided glTF viewer draws; the rest look into the mesh through a hole in it);
+  from its front (what a single-sided glTF viewer draws; the rest look into the mesh through a hole in it); and over
+  the rim (those pixels within ``RIM_PX`` of the silhouette's border), with the rim's share of the squared error;
 * the share of faces no view sees and of faces left grey (neither seen nor reached by the colour diffusion);
 * atlas fill (share of texels the surface reads, ``texture.quality.atlas_fill``), number of charts;
 * seam visibility: mean RGB jump (8-bit levels) across the chart borders in the atlas, before and after the
@@ -32,6 +33,7 @@ from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 import sfm_face  # noqa: F401 - before pycolmap (zlib / PNG writer clash)
@@ -45,6 +47,7 @@ from sfm_face.texture.quality import atlas_fill, seam_jump
 from sfm_face.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]
+RIM_PX = 3.0  # the rim: silhouette pixels within this many pixels of its border (distance transform)
 
 
 def build(name: str, work: Path) -> Path:
@@ -111,11 +114,16 @@ def figures(root: Path, cfg: TextureConfig) -> dict[str, Any]:
     seconds = time.perf_counter() - t0
     sil = gt_silhouettes(root / "capture" / "gt")
     scene = raycasting_scene(model.vertices, model.triangles)
-    per_view, front_view, back_share = {}, {}, {}
+    per_view, front_view, back_share, rim_view, rim_sse = {}, {}, {}, {}, {}
     normals, _ = face_normals(model.vertices, model.triangles)
     for v in views:
         img, hit = render_textured(model.vertices, model.triangles, model.corner_uvs, model.texture, v, scene=scene)
         per_view[v.name] = psnr(img, v.rgb, hit & sil[v.name])
+        inner = cv2.distanceTransform(sil[v.name].astype(np.uint8), cv2.DIST_L2, 5)
+        rim = hit & sil[v.name] & (inner <= RIM_PX)
+        rim_view[v.name] = psnr(img, v.rgb, rim)
+        sq = ((img - v.rgb) ** 2).sum(-1)
+        rim_sse[v.name] = float(sq[rim].sum() / max(sq[hit & sil[v.name]].sum(), 1e-30))
         front = front_facing(scene, normals, v) & hit & sil[v.name]
         front_view[v.name] = psnr(img, v.rgb, front)
         back_share[v.name] = 1.0 - front.sum() / max((hit & sil[v.name]).sum(), 1)
@@ -129,6 +137,8 @@ def figures(root: Path, cfg: TextureConfig) -> dict[str, Any]:
         "psnr_front_db": front_view,
         "psnr_front_mean_db": float(np.mean(list(front_view.values()))),
         "backfacing_share": back_share,
+        "psnr_rim_db": rim_view,
+        "rim_sse_share": rim_sse,
         "unseen_share": fig["faces_unseen_share"],
         "grey_share": (fig["faces"] - fig["faces_seen"] - fig["faces_filled"]) / fig["faces"],
         "atlas_fill": fig["atlas_fill"] if "atlas_fill" in fig else atlas_fill(model.corner_uvs, model.texture.shape[0]),
@@ -213,8 +223,10 @@ def main() -> None:
             views = " / ".join(f"{v:.2f}" for v in f["psnr_db"].values())
             front = " / ".join(f"{v:.2f}" for v in f["psnr_front_db"].values())
             back = " / ".join(f"{100 * v:.0f}%" for v in f["backfacing_share"].values())
+            rim = " / ".join(f"{v:.1f} dB, {100 * f['rim_sse_share'][k]:.0f}%" for k, v in f["psnr_rim_db"].items())
             print(f"{name} run {run + 1}: PSNR {f['psnr_mean_db']:.2f} dB mean, {f['psnr_min_db']:.2f} min ({views}); "
                   f"front-facing hits only {f['psnr_front_mean_db']:.2f} dB ({front}; hits seeing a face from behind: {back}); "
+                  f"the {RIM_PX:.0f} px rim: {rim} of the squared error; "
                   f"unseen {100 * f['unseen_share']:.1f}%, grey {100 * f['grey_share']:.2f}%; atlas {f['texture_size']} px, "
                   f"fill {100 * f['atlas_fill']:.1f}%, {f['charts']} charts; seam jump {f['seam_jump_before']:.2f} -> "
                   f"{f['seam_jump_after']:.2f} (8-bit RGB); {f['faces']} faces in {f['seconds']:.2f} s", flush=True)

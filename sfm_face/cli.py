@@ -976,7 +976,7 @@ def texture_cmd(
     workspace: Annotated[Path, typer.Argument(help="Workspace with a mesh (from `sfm-face mesh`) and its sparse model.")],
     mesh: Annotated[Path | None, typer.Option(help="Mesh to texture (default: the last `sfm-face mesh` output).")] = None,
     texture_size: Annotated[int | None, typer.Option(help="Atlas side in texels (default 2048).")] = None,
-    mode: Annotated[str | None, typer.Option(help="chart (one view per chart, colours levelled and blended at the seams: sharp; default), blend (weighted mean of the views: smoother) or best (the best view per face, levelled).")] = None,
+    mode: Annotated[str | None, typer.Option(help="blend (weighted mean of the views on the charts: smoother, the closest to every photo; default), chart (one view per chart, colours levelled and blended at the seams: sharp) or best (the best view per face, levelled).")] = None,
     seam_cost: Annotated[float | None, typer.Option(help="Cost of a seam against view quality in the choice of each face's view (default 1; 0: the best view per face, more charts).")] = None,
     balance_exposure: Annotated[bool | None, typer.Option("--balance-exposure/--no-balance-exposure", help="Per-image gains from overlapping faces (default on).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo the stage even if the texture is current.")] = False,

@@ -281,3 +281,36 @@ def test_mesh_stage_writes_the_upright_model_and_reruns_for_a_new_scale(tmp_path
     with pytest.raises(InputError, match="scale.json: .*mm_per_unit"):
         mesh_run(ws, cfg)
     assert scaled.path.read_bytes() == before and frame.load(ws).s == 500.0  # type: ignore[union-attr]  # the last good run's outputs
+
+
+def test_fill_holes_closes_small_loops_outward_and_leaves_the_open_side() -> None:
+    """A UV sphere with one vertex's faces removed (a small hole) and a cap cut off (the open side): the hole is closed
+    by a fan whose normals point out and whose centre lies near the sphere; the cap's long loop stays open."""
+    import open3d as o3d
+
+    from sfm_face.surface.poisson import Mesh, fill_holes
+
+    s = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=24)
+    V, T = np.asarray(s.vertices, np.float64), np.asarray(s.triangles, np.int64)
+    hole_vertex = int(np.argmin(np.linalg.norm(V - np.array([1.0, 0.0, 0.0]), axis=1)))
+    drop = np.any(T == hole_vertex, axis=1) | np.all(V[T][:, :, 2] > 0.7, axis=1)
+    mesh = Mesh(vertices=V, triangles=T[~drop])
+
+    def boundary_edges(tri: np.ndarray) -> int:
+        e = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), 1)
+        _, c = np.unique(e, axis=0, return_counts=True)
+        return int((c == 1).sum())
+
+    before = boundary_edges(mesh.triangles)
+    ring = int(np.any(T == hole_vertex, axis=1).sum())  # the hole's loop: one edge per removed face
+    out, added = fill_holes(mesh, 2 * ring)
+    assert added == ring and len(out.vertices) == len(V) + 1
+    assert boundary_edges(out.triangles) == before - ring > 2 * ring  # only the cap's loop is left open
+    new = out.triangles[len(mesh.triangles):]
+    p = out.vertices[new]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    assert np.all(np.einsum("ij,ij->i", n, p.mean(1)) > 0)  # outward, like the sphere's own faces
+    assert abs(np.linalg.norm(out.vertices[-1]) - 1.0) < 0.02  # the fan's centre on the sphere (flat by under 2%)
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(out.vertices), o3d.utility.Vector3iVector(out.triangles.astype(np.int32)))
+    assert m.is_edge_manifold()
+    assert fill_holes(mesh, 0)[1] == 0 and fill_holes(mesh, ring - 1)[1] == 0  # off, and a loop longer than the limit

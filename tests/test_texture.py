@@ -376,7 +376,7 @@ def test_chart_atlas_on_the_sphere(sphere_capture: Path) -> None:
 
     views = _sphere_views(sphere_capture)
     vertices, triangles = _fine_sphere()
-    cfg = TextureConfig(texture_size=512)
+    cfg = TextureConfig(texture_size=512, mode=BlendMode.CHART)  # the labelling's mode (the default is blend)
     model = texture_mesh(vertices, triangles, views, cfg)
     fig = model.figures
     assert fig["mode"] == "chart" and fig["texture_size"] == 512
@@ -439,10 +439,10 @@ def test_end_to_end_demo(tmp_path: Path) -> None:
         assert (obj.parent / f"model.{ext}").stat().st_size > 0
     fig = ws.read_report()["stages"]["texture"]
     assert fig["faces_seen"] > 0.5 * fig["faces"]
-    # the chart atlas on the real pipeline's mesh (depth 8): no grey face, most texels used, levelled seams
-    assert fig["mode"] == "chart" and fig["faces_grey_share"] == 0.0 and fig["charts"] > 1
-    assert fig["atlas_fill"] > 0.6 and fig["seam_jump_after"] < fig["seam_jump_before"]
-    assert fig["psnr_mean_db"] > 17.0  # inside the auto masks; measured 20.1 dB on this mesh of 508 sparse points
+    # the default (blend on the labelling's charts) on the real pipeline's mesh (depth 8): no grey face, most texels used
+    assert fig["mode"] == "blend" and fig["faces_grey_share"] == 0.0 and fig["charts"] > 1
+    assert fig["atlas_fill"] > 0.6  # measured 65.7%, 13 charts
+    assert fig["psnr_mean_db"] > 17.0  # inside the auto masks; measured 21.5 dB on this mesh of 508 sparse points (chart: 20.1)
     before = obj.read_bytes()
     runner = CliRunner()
     res = runner.invoke(app, ["mesh", str(ws.root), "--octree-depth", "8"])

@@ -52,6 +52,12 @@ class MeshConfig:
     max_distance_rel: float = 0.01  # trim vertices further than this fraction of the cloud diagonal from any input
     # point (issue 9: no spurious surface beyond 2% of the GT diagonal over more than 1% of the area)
     max_distance_spacings: float = 6.0  # ... or further than this many median point spacings, whichever is larger
+    fill_hole_edges: int = 100  # close the holes the trimming left whose boundary loop has at most this many edges, each with a
+    # fan around its centroid (surface.poisson.fill_holes; the open side no phone sees is one far longer loop); 0: off.
+    # Chosen on Spot (its loops of 3-63 edges closed: PSNR unchanged; its 177- and 193-edge loops too: chart 29.13 -> 28.84,
+    # blend 30.80 -> 30.52 dB, a fan is too flat for them); on the demo it closes 19 loops of 3-77 edges: chart 27.89 ->
+    # 28.32, blend 28.92 -> 29.34 dB; mesh accuracy 90% and completeness within 0.0003 points of before (docs/surface.md,
+    # "Holes and the texture PSNR")
     keep_component_ratio: float = 0.1  # keep connected components with at least this share of the largest's triangles
     target_faces: int = 0  # quadric edge collapse to this many triangles (Garland & Heckbert 1997); 0 = keep all;
     # seed 001 animates faces at ~1700 polygons
@@ -68,6 +74,7 @@ class MeshConfig:
         check_value(self, "min_points", lo=4, integer=True)
         check_value(self, "crop_quantile", lo=0, hi=0.49)
         check_value(self, "keep_component_ratio", lo=0, hi=1)
+        check_value(self, "fill_hole_edges", lo=0, integer=True, why="0 = off; the longest boundary loop closed")
         for name in ("point_weight", "crop_margin_rel", "max_distance_rel", "max_distance_spacings", "thin_voxel_cells",
                      "subject_radius_frames"):
             check_value(self, name, lo=0)

@@ -314,6 +314,63 @@ def trim(
     return out, counts
 
 
+def fill_holes(mesh: Mesh, max_edges: int) -> tuple[Mesh, int]:
+    """Close the holes whose boundary loop has at most ``max_edges`` edges, each with a fan around its centroid.
+
+    The density trimming cuts holes where the dense cloud has no samples (a textureless patch of coat); a phone
+    looking through one sees the inside of the far side, textured from another view: on the demo 686 of phone 1's
+    subject pixels did, and closing them took its re-rendered PSNR from 28.5 to 30.3 dB (docs/surface.md, "Holes").
+    A loop is a connected set of boundary edges (an edge with one face) in which every vertex has two of them; its
+    new faces take the winding of the faces along it (each boundary half-edge ``a -> b`` gets the face
+    ``(b, a, centre)``), so the normals stay outward. The open side no phone sees is one loop far longer than any
+    hole and is left open. Vectorised (``scipy.sparse.csgraph`` on the boundary edges).
+
+    Args:
+        mesh: the trimmed, edge-manifold mesh.
+        max_edges: longest boundary loop closed, in edges; 0 returns ``mesh``.
+    Returns:
+        The mesh with one new vertex per closed loop (at the mean of its vertices; colour their mean; densities
+        dropped) and the number of faces added.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    T = mesh.triangles
+    if max_edges <= 0 or len(T) == 0:
+        return mesh, 0
+    he = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])  # directed half-edges
+    n = len(mesh.vertices)
+    key = he[:, 0] * n + he[:, 1]
+    rev = he[:, 1] * n + he[:, 0]
+    b = he[~np.isin(rev, key)]  # boundary half-edges: their reverse is in no face
+    if len(b) == 0:
+        return mesh, 0
+    graph = coo_matrix((np.ones(len(b)), (b[:, 0], b[:, 1])), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    loop = comp[b[:, 0]]
+    edges = np.bincount(loop)
+    out_deg = np.bincount(b[:, 0], minlength=n)
+    in_deg = np.bincount(b[:, 1], minlength=n)
+    simple = np.ones(len(edges), bool)  # every vertex of the loop with one boundary edge out and one in: a plain cycle
+    bad_v = (out_deg != 1) | (in_deg != 1)
+    simple[np.unique(loop[bad_v[b[:, 0]] | bad_v[b[:, 1]]])] = False
+    close = simple & (edges >= 3) & (edges <= max_edges)
+    pick = close[loop]
+    if not pick.any():
+        return mesh, 0
+    ids, inv = np.unique(loop[pick], return_inverse=True)  # the closed loops, numbered 0..L-1
+    bb = b[pick]
+    L = len(ids)
+    cnt = np.bincount(inv, minlength=L).astype(np.float64)
+    centre = np.stack([np.bincount(inv, weights=mesh.vertices[bb[:, 0], k], minlength=L) for k in range(3)], 1) / cnt[:, None]
+    faces = np.stack([bb[:, 1], bb[:, 0], n + inv], 1)
+    colours = None
+    if mesh.colours is not None:
+        col = np.stack([np.bincount(inv, weights=mesh.colours[bb[:, 0], k], minlength=L) for k in range(3)], 1) / cnt[:, None]
+        colours = np.vstack([mesh.colours, col])
+    return Mesh(vertices=np.vstack([mesh.vertices, centre]), triangles=np.vstack([T, faces]), colours=colours, densities=None), len(faces)
+
+
 def simplify(mesh: Mesh, target_faces: int, *, preserve_topology: bool = False) -> Mesh:
     """Quadric edge collapse (Garland & Heckbert 1997, pymeshlab) to ``target_faces``, boundaries preserved.
 

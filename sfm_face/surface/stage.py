@@ -21,7 +21,7 @@ from sfm_face.progress import Progress
 from sfm_face.scale import read_scale
 from sfm_face.surface.cloud import crop, dense_path, load_cloud, subject_box
 from sfm_face.surface.config import MeshConfig
-from sfm_face.surface.poisson import mesh_from_cloud, write_mesh_ply
+from sfm_face.surface.poisson import fill_holes, mesh_from_cloud, write_mesh_ply
 from sfm_face.workspace import StageResult, Workspace
 
 logger = logging.getLogger(__name__)
@@ -153,6 +153,7 @@ def run(workspace: Workspace, config: MeshConfig, *, overwrite: bool = False, pr
         keep, removed = edge_manifold_faces(mesh.vertices, mesh.triangles)
         if not keep.all():
             mesh = dataclasses.replace(mesh, triangles=mesh.triangles[keep])
+        mesh, counts["hole_faces_added"] = fill_holes(mesh, config.fill_hole_edges)  # needs the edge-manifold mesh
         t2 = time.perf_counter()
         task.advance()
         orientation = orientation_of(workspace, rec, box, frame_config)

@@ -29,7 +29,9 @@ class TextureConfig:
     # (measured, docs/surface.md), 8192 holds 4x the texels: ~4x memory and PNG; = texture_size keeps the size fixed
     simplify_to_fit: bool = True  # a mesh with more faces than max_texture_size holds is textured as a simplified
     # copy (quadric edge collapse to the capacity, WS/mesh untouched); False: such a mesh is a ConfigError
-    mode: BlendMode = BlendMode.CHART  # view combination
+    mode: BlendMode = BlendMode.BLEND  # view combination. BLEND (on the labelling's charts): re-rendered PSNR Spot 30.80 dB,
+    # demo 29.34 against CHART's 29.13 / 28.32: a face seen by two views is off by about a pixel in the other one (the mesh's
+    # error), and the weighted mean halves that error for both; CHART is sharper (docs/surface.md, "Holes and the texture PSNR")
     cos_power: float = 1.0  # weight = cos(normal, ray)^p * (focal / depth)^2: p = 1 is seed 001's cosine weight;
     # cos * (f / d)^2 is the face's projected area per unit area, i.e. its resolution in that view
     min_cos: float = 0.1  # views seeing a face at more than acos(0.1) = 84 degrees are ignored (grazing, smeared)
