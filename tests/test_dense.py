@@ -659,3 +659,116 @@ def test_references_spread_over_the_directions_and_views_keep_the_most_frontal()
     vis = np.ones((1, 24), bool)
     kept = best_views(cams, vis, np.array([5]), PLANE_POINT[None], normal, 4)
     assert set(np.nonzero(kept[0])[0]) == {5, 0, 1, 23, 2} or set(np.nonzero(kept[0])[0]) == {5, 0, 1, 23, 22}
+
+
+def test_floor_beyond_the_masks_is_found_and_only_its_patches_outside_the_masks_go() -> None:
+    """`pmvs.find_support` / `patches.on_support`: level patches outside the masks on a plane below the subject are the
+    floor (its normal and offset found within 1e-6); of the patches on it, those inside the masks (the subject's flat
+    underside) stay, as do level patches outside the masks well above it (a horn's top) and everything without a floor."""
+    import dataclasses
+
+    from sfm_face.dense.patches import Grid, Patches, on_support, outside_masks
+    from sfm_face.dense.pmvs import find_support
+    from sfm_face.geometry.frame import FrameConfig, up_from_cameras
+
+    base = plane_views()
+    cams = Cameras.of(base)
+    up = up_from_cameras(cams.R, FrameConfig())[0]
+    e1 = np.cross(up, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    rng = np.random.default_rng(0)
+    floor_point = PLANE_POINT - 0.6 * up
+    ab = rng.uniform(-0.8, 0.8, (600, 2))
+    floor = floor_point + ab[:, :1] * e1 + ab[:, 1:] * e2
+    subject = PLANE_POINT + rng.uniform(-0.25, 0.25, (400, 3))  # a blob above the floor: inside the masks
+    underside = floor_point + rng.uniform(-0.1, 0.1, (30, 1)) * e1 + rng.uniform(-0.1, 0.1, (30, 1)) * e2  # on the floor, masked
+    masks = []
+    for j in range(len(base)):
+        m = np.zeros((H, W), np.uint8)
+        for pts in (subject, underside):
+            uv, _ = base[j].camera.project(pts)
+            ok = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+            m[np.floor(uv[ok, 1]).astype(int), np.floor(uv[ok, 0]).astype(int)] = 1
+        masks.append(cv2.dilate(m, np.ones((9, 9), np.uint8)) > 0)
+    views = [dataclasses.replace(v, mask=m) for v, m in zip(base, masks, strict=True)]
+    cfg = DenseConfig(level=0)
+    grid = Grid(views, cfg)
+    horn = PLANE_POINT + 1.2 * cams.R[1, 0] + 0.3 * up + rng.uniform(-0.05, 0.05, (20, 3))  # level patches well above the floor, outside the masks
+    pts = np.concatenate([subject, floor, underside, horn])
+    normals = np.concatenate([np.repeat(-cams.R[1, 2][None], len(subject), 0), np.repeat(up[None], len(pts) - len(subject), 0)])
+    P = Patches(centre=pts, normal=normals, ref=np.ones(len(pts), np.int64), vstar=np.ones((len(pts), 3), bool), score=np.full(len(pts), 0.8))
+    support, why = find_support(cams, grid, P, cfg)
+    assert support is not None, why
+    normal, offset, margin = support
+    np.testing.assert_allclose(normal, up, atol=1e-6)
+    assert offset == pytest.approx(float(up @ floor_point), abs=1e-6)
+    grid.support = support
+    flagged = on_support(cams, grid, P)
+    k0, k1, k2 = len(subject), len(subject) + len(floor), len(subject) + len(floor) + len(underside)
+    uv, _ = views[1].camera.project(floor)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    cell = np.floor(uv[inside] / grid.cs).astype(int)
+    outside = np.zeros(len(floor), bool)
+    outside[np.nonzero(inside)[0]] = ~grid.mask[1][cell[:, 1], cell[:, 0]]
+    outside[~inside] = True
+    assert outside.sum() > 400
+    np.testing.assert_array_equal(flagged[k0:k1], outside)  # the floor outside the masks goes
+    assert not flagged[:k0].any() and not flagged[k1:k2].any()  # the subject and its flat underside stay
+    assert outside_masks(cams, grid, P)[k2:].all() and not flagged[k2:].any()  # the horn's top, outside the masks, stays
+    grid.support = None
+    assert not on_support(cams, grid, P).any()
+    no_floor = P.take(np.r_[np.arange(k0), np.arange(k2, len(P))])
+    assert find_support(cams, grid, no_floor, cfg)[0] is None  # a head: nothing level outside the masks
+
+
+def test_protrusion_grows_the_surface_beyond_the_masks_on_the_surface_only() -> None:
+    """`pmvs.protrude`: the plane's patches inside a mask that covers the left part of each view grow up to
+    ``protrusion_px`` beyond it, on the plane (median within 0.05 footprints, 99% within 0.5); a patch 3 footprints off the surface or
+    beyond the gap does not continue it (`pmvs.touching`)."""
+    import dataclasses
+
+    from sfm_face.dense.patches import Grid, Patches, Stats, footprint
+    from sfm_face.dense.photo import project
+    from sfm_face.dense.pmvs import protrude, touching
+
+    base = plane_views()
+    masks = [np.zeros((H, W), bool) for _ in base]
+    for m in masks:
+        m[20:100, 30:75] = True
+    views = [dataclasses.replace(v, mask=m) for v, m in zip(base, masks, strict=True)]
+    cams = Cameras.of(views)
+    cfg = DenseConfig(level=0, protrusion_px=20)
+    grid = Grid(views, cfg)
+    u, v = np.meshgrid(np.arange(40, 74, 2.0) + 1, np.arange(30, 90, 2.0) + 1)
+    on_plane = np.stack([_plane_point_seen_from(cams, 1, p, PLANE_NORMAL) for p in np.stack([u.ravel(), v.ravel()], 1)])
+    n = len(on_plane)
+    P = Patches(centre=on_plane, normal=np.repeat(PLANE_NORMAL[None], n, 0), ref=np.ones(n, np.int64), vstar=np.ones((n, 3), bool),
+                score=np.full(n, 0.9))
+    grid.rebuild(cams, P)
+    out = protrude(views, cams, grid, P, cfg, two_view=True, stats=Stats())
+    new = out.take(np.arange(n, len(out)))
+    assert len(new) > 100
+    foot = footprint(cams, new.ref, np.linalg.norm(new.centre - cams.C[new.ref], axis=1), cfg)
+    off = np.abs((new.centre - PLANE_POINT) @ PLANE_NORMAL) / foot
+    assert np.median(off) < 0.05 and np.quantile(off, 0.99) < 0.5 and off.max() < 2, np.quantile(off, [0.5, 0.99, 1])
+    uvn, _ = project(cams, 1, new.centre[new.ref == 1])
+    assert (new.ref == 1).sum() > 100
+    beyond = cv2.distanceTransform((~masks[1]).astype(np.uint8), cv2.DIST_L2, 5)[np.floor(uvn[:, 1]).astype(int), np.floor(uvn[:, 0]).astype(int)]
+    assert beyond.min() > 0 and beyond.max() < cfg.mask_margin_px + cfg.protrusion_px + 2 * grid.cs, (beyond.min(), beyond.max())
+    f0 = footprint(cams, 1, np.linalg.norm(on_plane[:1] - cams.C[1], axis=1), cfg)[0]
+    e = np.cross(PLANE_NORMAL, [0.0, 1.0, 0.0])
+    e /= np.linalg.norm(e)
+    edge = P.take(np.array([int(np.argmax(on_plane @ e))]))
+    probe = Patches(centre=np.stack([edge.centre[0] + f0 * e, edge.centre[0] + f0 * e + 3 * f0 * PLANE_NORMAL, edge.centre[0] + 4 * f0 * e]),
+                    normal=np.repeat(PLANE_NORMAL[None], 3, 0), ref=np.ones(3, np.int64), vstar=np.ones((3, 3), bool), score=np.full(3, 0.9))
+    np.testing.assert_array_equal(touching(cams, P, probe, cfg), [True, False, False])
+
+
+def test_protrusion_options_out_of_range_are_config_errors() -> None:
+    from sfm_face.errors import ConfigError
+
+    for bad in ({"protrusion_px": -1}, {"protrusion_waves": 0}, {"protrusion_gap_cells": 0.0}, {"zone_floor_margin": -0.1},
+                {"zone_floor_tilt_deg": 90.0}, {"zone_floor_min_patches": 2}, {"zone_floor_hypotheses": 0}):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            DenseConfig(**bad)

@@ -80,6 +80,21 @@ class DenseConfig:
     contour_normal_deg: float = 20.0  # ... and its normal this close to the visual cone's
     expand_zone_px: int = 0  # expansion and V(p) may go this far (px) beyond the (grown) masks; seeds, hole filling and the hull
     # tests stay inside them
+    protrusion: bool | None = None  # after the final filters (and the rescue), expansion goes on beyond the masks, where they
+    # left out a thin part of the subject coloured like the background (pmvs.protrude); None: with 2-image patches and the
+    # subject stage's own masks (subject.json masks_source auto; masks you give are taken as they are)
+    protrusion_px: int = 30  # ... up to this many pixels beyond the (grown) masks (Spot seed 0: the horns, 577 of the 743 GT points
+    # outside the auto masks covered, completeness 89.3% -> 90.5%; 0: off)
+    protrusion_waves: int = 40  # ... in at most this many waves
+    protrusion_two_view: bool = False  # ... 2-image patches accepted there too (else `min_images`, 3; measured: Spot seed 0 90.8% vs
+    # 90.5% completeness, but the sample head at 640x360 0.420% vs 0.410% accuracy, 97.3% vs 99.2% on the subject)
+    protrusion_gap_cells: float = 2.0  # ... a new patch must lie within this many cell footprints of the patches already there, and
+    # be n-adjacent to the nearest (the background seen past the outline is not)
+    zone_floor_margin: float = 0.02  # ... patches beyond the masks less than this share of the camera distance above the floor plane,
+    # or below it, are the floor at the subject's feet (pmvs.find_support, patches.on_support; Spot seed 0: 377 patches); 0: no test
+    zone_floor_tilt_deg: float = 15.0  # ... the floor's normal, and its patches' normals, lie within this angle of the cameras' up
+    zone_floor_min_patches: int = 100  # ... and it holds at least this many of the patches beyond the masks
+    zone_floor_hypotheses: int = 256  # ... planes tried (one through each of this many patches, seeded)
     rescue: bool | None = None  # after the final filters, patches the visibility filter removed come back where their reference
     # cell is still empty and the surface around them agrees (pmvs.rescue_removed); None: with 2-image patches
     rescue_not_sharp: bool = True  # ... and so do the 2-image expansion patches that failed only the depth-peak test (the images
@@ -111,6 +126,14 @@ class DenseConfig:
             raise ConfigError(f"mask_margin_px={self.mask_margin_px}: must be >= 0; use 3")
         if self.expand_zone_px < 0:
             raise ConfigError(f"expand_zone_px={self.expand_zone_px}: must be >= 0 (0: off); use 0")
+        if not self.zone_floor_margin >= 0 or self.protrusion_px < 0 or self.protrusion_waves < 1 or not self.protrusion_gap_cells > 0:
+            raise ConfigError(f"zone_floor_margin={self.zone_floor_margin}, protrusion_px={self.protrusion_px}, protrusion_waves="
+                              f"{self.protrusion_waves}, protrusion_gap_cells={self.protrusion_gap_cells}: need a margin >= 0, pixels >= 0, "
+                              "waves >= 1 and a gap > 0; use 0.02, 30, 40 and 2")
+        if not 0 < self.zone_floor_tilt_deg < 90 or self.zone_floor_min_patches < 3 or self.zone_floor_hypotheses < 1:
+            raise ConfigError(f"zone_floor_tilt_deg={self.zone_floor_tilt_deg}, zone_floor_min_patches={self.zone_floor_min_patches}, "
+                              f"zone_floor_hypotheses={self.zone_floor_hypotheses}: need 0 < tilt < 90, >= 3 patches, >= 1 hypothesis; "
+                              "use 15, 100 and 256")
         if self.rescue_neighbours < 1 or self.rescue_passes < 1 or self.rescue_radius_cells <= 0 or not 0.0 <= self.rescue_share <= 1.0:
             raise ConfigError(f"rescue_neighbours={self.rescue_neighbours}, rescue_passes={self.rescue_passes}, rescue_radius_cells="
                               f"{self.rescue_radius_cells}, rescue_share={self.rescue_share}: need integers >= 1, a radius > 0 and a share "

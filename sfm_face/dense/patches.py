@@ -100,6 +100,10 @@ class Grid:
         r = int(np.ceil(cfg.expand_zone_px / self.cs))
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)) if r > 0 else None
         self.zone = [m if m is None or k is None else cv2.dilate(m.astype(np.uint8), k) > 0 for m in self.mask]
+        self.grow = self.zone  # where expansion proposes candidates (pmvs.protrude: beyond the masks only)
+        # The support plane (a floor the subject stands on): (unit normal towards the cameras, offset d of n.x = d,
+        # margin). Patches beyond the masks less than `margin` above it are the floor, not the subject (on_support).
+        self.support: tuple[NDArray[np.float64], float, float] | None = None
 
     def outline(self, views: list[View], j: int, cfg: DenseConfig) -> tuple[cKDTree | None, NDArray[np.float64], NDArray[np.float64]]:
         """View j's refined silhouette (:func:`silhouette_edges`, computed once): KD-tree, points (M, 2), inward normals (M, 2)."""
@@ -130,6 +134,32 @@ class Grid:
             self.count[j][:] = 0
             self.depth[j][:] = np.inf
         self.add(cams, P)
+
+
+def outside_masks(cams: Cameras, grid: Grid, P: Patches) -> NDArray[np.bool_]:
+    """(N,) the patches whose centre falls outside their reference view's mask cells (False where a view has no mask)."""
+    out = np.zeros(len(P), bool)
+    for j in np.unique(P.ref):
+        m = grid.mask[int(j)]
+        if m is None:
+            continue
+        sel = np.nonzero(P.ref == j)[0]
+        cx, cy, _, ok = grid.cells(cams, int(j), P.centre[sel])
+        out[sel] = ~(ok & m[cy, cx])
+    return out
+
+
+def on_support(cams: Cameras, grid: Grid, P: Patches) -> NDArray[np.bool_]:
+    """(N,) the patches outside their reference view's mask that lie less than the support margin above the support
+    plane (``grid.support``), or below it: the floor around the subject's feet, found by expansion beyond the masks.
+
+    Patches inside the masks are never tested (the subject's own flat parts stay), nor is anything without a
+    support plane or without masks.
+    """
+    if grid.support is None or len(P) == 0:
+        return np.zeros(len(P), bool)
+    normal, offset, margin = grid.support
+    return (P.centre @ normal - offset < margin) & outside_masks(cams, grid, P)
 
 
 def footprint(cams: Cameras, j: NDArray[np.int64] | int, depth: NDArray[np.float64], cfg: DenseConfig) -> NDArray[np.float64]:
@@ -282,7 +312,12 @@ def refine(views: list[View], cams: Cameras, grid: Grid, centre: NDArray[np.floa
         sc = mean_score(ncc1, Vs)
         Vs[np.arange(len(r2)), r2] = True
         good = np.nonzero(ok)[0]
-        out = out.concat(Patches(centre=c2[good], normal=n2[good], ref=r2[good], vstar=Vs[good], score=sc[good]))
+        acc = Patches(centre=c2[good], normal=n2[good], ref=r2[good], vstar=Vs[good], score=sc[good])
+        floor = on_support(cams, grid, acc)
+        if floor.any():
+            stats.counts["support_rejected"] = stats.counts.get("support_rejected", 0) + int(floor.sum())
+            acc = acc.take(~floor)
+        out = out.concat(acc)
     return out
 
 

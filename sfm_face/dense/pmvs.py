@@ -33,10 +33,13 @@ from sfm_face.dense.patches import (
     _margin,
     footprint,
     keep_best_per_cell,
+    on_support,
+    outside_masks,
     refine,
 )
 from sfm_face.dense.photo import Cameras, ncc_matrix, project
 from sfm_face.dense.views import View
+from sfm_face.geometry import frame
 
 logger = logging.getLogger(__name__)
 
@@ -175,8 +178,8 @@ def expand_candidates(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig) -
             inb = (x2 >= 0) & (x2 < w) & (y2 >= 0) & (y2 < h)
             x2c, y2c = np.clip(x2, 0, w - 1), np.clip(y2, 0, h - 1)
             empty = inb & (grid.count[j][y2c, x2c] == 0)
-            if grid.zone[j] is not None:
-                empty &= grid.zone[j][y2c, x2c]
+            if grid.grow[j] is not None:
+                empty &= grid.grow[j][y2c, x2c]
             nb_p.append(sel[empty])
             nb_x.append(x2[empty])
             nb_y.append(y2[empty])
@@ -295,7 +298,10 @@ def filter_patches(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, *, t
 
 def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray[np.int64]], cfg: DenseConfig,
             *, progress_task: object | None = None) -> tuple[Patches, Stats]:
-    """Seeds, then ``rounds`` x (expansion waves + filters). Returns the patches and timings."""
+    """Seeds, then ``rounds`` x (expansion waves + filters). Returns the patches and timings.
+
+    With 2-image patches (``protrusion``), a last expansion beyond the masks follows (:func:`protrude`).
+    """
     if cfg.level is None:  # callers resolve it (stage.resolve_level); full resolution otherwise
         cfg = dataclasses.replace(cfg, level=0)
     stats = Stats()
@@ -378,7 +384,56 @@ def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray
         stats.seconds["rescue"] = time.perf_counter() - tr
         stats.counts["rescue_pool"] = sum(len(q) for q in pool)
         stats.counts["rescue_added"] = added
+    if (cfg.protrusion if cfg.protrusion is not None else two_view) and cfg.protrusion_px > 0 and any(m is not None for m in grid.mask):
+        tr = time.perf_counter()
+        P = protrude(views, cams, grid, P, cfg, two_view=two_view, stats=stats)
+        stats.seconds["protrusion"] = time.perf_counter() - tr
     return P, stats
+
+
+def find_support(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig) -> tuple[tuple[NDArray[np.float64], float, float] | None, str]:
+    """The plane the subject stands on (a floor, a table), from the patches expansion found beyond the masks.
+
+    Beyond the masks (:func:`protrude`) expansion reaches the parts of the subject the masks left out (horns the
+    colour of the wall) and the surface the subject stands on. That surface is a level plane below the subject:
+    of the patches outside their reference view's mask whose normal lies within ``zone_floor_tilt_deg`` of the
+    cameras' up (:func:`sfm_face.geometry.frame.up_from_cameras`), ``zone_floor_hypotheses`` (seeded) each propose
+    their own plane; the one with the most such patches within half the margin (``zone_floor_margin`` times the
+    median camera distance) and normals within the tilt of its own is refit to them (least squares) and taken when
+    it holds at least ``zone_floor_min_patches`` of them and lies below the median height of the patches inside the
+    masks (the subject's middle). A head has no such plane beyond its masks; neither has a subject the masks hold whole.
+
+    Returns:
+        ((3,) unit normal up, offset d of n.x = d, margin), or None; and why, in words.
+    """
+    if len(P) == 0 or all(m is None for m in grid.mask):
+        return None, "no floor test: no patches or no masks"
+    up, _, _, _ = frame.up_from_cameras(cams.R, frame.FrameConfig())
+    outside = outside_masks(cams, grid, P)
+    cos_tilt = np.cos(np.radians(cfg.zone_floor_tilt_deg))
+    level = outside & (P.normal @ up >= cos_tilt)
+    Z = P.take(level)
+    distance = float(np.median(np.linalg.norm(P.centre[:, None, :] - cams.C[None], axis=2)))
+    margin = cfg.zone_floor_margin * distance
+    if len(Z) < cfg.zone_floor_min_patches:
+        return None, f"no floor beyond the masks: {len(Z)} level patches outside them (a floor needs {cfg.zone_floor_min_patches})"
+    rng = np.random.default_rng(0)
+    hyp = np.sort(rng.choice(len(Z), min(cfg.zone_floor_hypotheses, len(Z)), replace=False))
+    n_h, d_h = Z.normal[hyp], np.einsum("ki,ki->k", Z.normal[hyp], Z.centre[hyp])
+    inl = (np.abs(Z.centre @ n_h.T - d_h) <= 0.5 * margin) & (Z.normal @ n_h.T >= cos_tilt)  # (M, K)
+    best = int(np.argmax(inl.sum(0)))
+    pts = Z.centre[inl[:, best]]
+    mu = pts.mean(0)
+    normal = np.linalg.svd(pts - mu, full_matrices=False)[2][2]
+    normal = normal * (1.0 if normal @ up >= 0 else -1.0)
+    offset = float(normal @ mu)
+    count = int((np.abs(Z.centre @ normal - offset) <= 0.5 * margin).sum())
+    middle = float(np.median(P.centre[~outside] @ normal)) if (~outside).any() else float(np.median(P.centre @ normal))
+    if count < cfg.zone_floor_min_patches or np.degrees(np.arccos(min(1.0, float(normal @ up)))) > cfg.zone_floor_tilt_deg:
+        return None, f"no floor beyond the masks: the best level plane holds {count} patches (a floor needs {cfg.zone_floor_min_patches})"
+    if offset >= middle:
+        return None, "no floor beyond the masks: the best level plane is not below the subject"
+    return (normal, offset, margin), f"floor beyond the masks: {count} patches, {100 * (middle - offset) / distance:.1f}% of the camera distance below the subject's middle"
 
 
 def rescue_removed(cams: Cameras, grid: Grid, P: Patches, pool: list[Patches], cfg: DenseConfig) -> Patches:
@@ -412,6 +467,14 @@ def rescue_removed(cams: Cameras, grid: Grid, P: Patches, pool: list[Patches], c
     Q = Q.take(empty)
     if len(Q) == 0:
         return Q
+    return keep_best_per_cell(cams, grid, Q.take(supported(cams, P, Q, cfg)))
+
+
+def supported(cams: Cameras, P: Patches, Q: Patches, cfg: DenseConfig) -> NDArray[np.bool_]:
+    """(M,) whether the surface of the patches ``P`` supports each patch of ``Q``: at least ``rescue_neighbours`` of ``P``
+    within ``rescue_radius_cells`` footprints, ``rescue_share`` of them n-adjacent with normals within ``rescue_normal_deg``."""
+    if len(Q) == 0 or len(P) < cfg.rescue_neighbours:
+        return np.zeros(len(Q), bool)
     foot = footprint(cams, Q.ref, np.linalg.norm(Q.centre - cams.C[Q.ref], axis=1), cfg)
     k = min(4 * cfg.rescue_neighbours, len(P))
     dist, idx = cKDTree(P.centre).query(Q.centre, k=k)
@@ -421,8 +484,81 @@ def rescue_removed(cams: Cameras, grid: Grid, P: Patches, pool: list[Patches], c
     adj = (np.abs(np.einsum("mki,mi->mk", dv, Q.normal)) + np.abs(np.einsum("mki,mki->mk", dv, P.normal[idx]))) < 2 * foot[:, None]
     adj &= np.einsum("mi,mki->mk", Q.normal, P.normal[idx]) > np.cos(np.radians(cfg.rescue_normal_deg))
     n_near = near.sum(1)
-    ok = (n_near >= cfg.rescue_neighbours) & ((near & adj).sum(1) >= cfg.rescue_share * n_near)
-    return keep_best_per_cell(cams, grid, Q.take(ok))
+    return (n_near >= cfg.rescue_neighbours) & ((near & adj).sum(1) >= cfg.rescue_share * n_near)
+
+
+def touching(cams: Cameras, P: Patches, Q: Patches, cfg: DenseConfig) -> NDArray[np.bool_]:
+    """(M,) whether each patch of ``Q`` continues the surface of ``P``: the nearest patch of ``P`` lies within
+    ``protrusion_gap_cells`` footprints and is n-adjacent to it (``|(c'-c).n| + |(c-c').n'| < 2`` footprints)."""
+    if len(Q) == 0 or len(P) == 0:
+        return np.zeros(len(Q), bool)
+    foot = footprint(cams, Q.ref, np.linalg.norm(Q.centre - cams.C[Q.ref], axis=1), cfg)
+    dist, idx = cKDTree(P.centre).query(Q.centre, k=1)
+    dv = P.centre[idx] - Q.centre
+    adj = (np.abs(np.einsum("mi,mi->m", dv, Q.normal)) + np.abs(np.einsum("mi,mi->m", dv, P.normal[idx]))) < 2 * foot
+    return adj & (dist <= cfg.protrusion_gap_cells * foot)
+
+
+def protrude(views: list[View], cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, *, two_view: bool,
+             stats: Stats) -> Patches:
+    """Expansion beyond the masks after the final filters, kept where the surface supports it (``protrusion_px``).
+
+    The masks leave out thin parts of the subject coloured like the background behind them (Spot's horns against the
+    barn's planks: no view's GrabCut keeps them, so no view brings them back). Here, once the cloud is final,
+    expansion waves (:func:`expand_candidates`, the last round's alpha1, ``min_images`` unless ``protrusion_two_view``)
+    propose only cells beyond the grown masks, up to ``protrusion_px`` pixels, and V(p) may reach as far. A new patch is kept when it continues the surface
+    already there (:func:`touching`): a horn grows out of the head, while the background seen past the outline,
+    matched at a depth off the subject, is not n-adjacent to it (Spot seed 0: without this test 1059 of the cloud's
+    points beyond the masks more than 2% of the diagonal off the GT surface, 96.2% on the subject). What does
+    continue the surface beyond the masks without being the subject is the floor at its feet: once the patches
+    beyond the masks hold one (:func:`find_support`), those on it go, and so do the later waves' (``grid.support``,
+    :func:`patches.on_support`). Accepted patches support the next wave; the cloud inside the masks is left as it was.
+
+    Returns:
+        P with the new patches (also added to ``grid``).
+    """
+    r = int(np.ceil(cfg.protrusion_px / grid.cs))
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    zone = [m if m is None else cv2.dilate(m.astype(np.uint8), k) > 0 for m in grid.zone]
+    ring = [z if z is None or m is None else z & ~m for z, m in zip(zone, grid.zone, strict=True)]
+    if all(z is None for z in ring):
+        return P
+    old_zone, old_grow = grid.zone, grid.grow
+    grid.zone, grid.grow = zone, ring
+    for t in grid.tried:
+        t[:] = 0
+    tau = cfg.ncc_after - cfg.ncc_relax_per_round * (cfg.rounds - 1)
+    frontier, added, waves, start = P, 0, 0, len(P)
+    try:
+        while len(frontier) and waves < cfg.protrusion_waves:
+            c, n, r_ = expand_candidates(cams, grid, frontier, cfg)
+            if len(r_) == 0:
+                break
+            new = keep_best_per_cell(cams, grid, refine(views, cams, grid, c, n, r_, cfg, tau=tau, two_view=two_view and cfg.protrusion_two_view,
+                                                        depth_test=True, stats=stats))
+            new = new.take(touching(cams, P, new, cfg))
+            if len(new) == 0:
+                break
+            grid.add(cams, new)
+            P = P.concat(new)
+            frontier = new
+            added += len(new)
+            waves += 1
+            if grid.support is None and cfg.zone_floor_margin > 0:
+                grid.support, why = find_support(cams, grid, P, cfg)
+                if grid.support is not None:
+                    logger.info("dense: protrusion wave %d: %s", waves, why)
+                    floor = on_support(cams, grid, P)
+                    floor[:start] = False  # the cloud inside the masks stays as it was
+                    stats.counts["support_rejected"] = int(floor.sum())
+                    added -= int(floor.sum())
+                    P, frontier = P.take(~floor), frontier.take(~on_support(cams, grid, frontier))
+                    grid.rebuild(cams, P)
+    finally:
+        grid.zone, grid.grow = old_zone, old_grow
+    stats.counts["protrusion_added"] = added
+    stats.counts["protrusion_waves"] = waves
+    return P
 
 
 def _fill(views: list[View], cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, *, stats: Stats, contour: bool = False) -> Patches:

@@ -366,7 +366,7 @@ def run(workspace: Workspace, config: RefineConfig, dense: DenseConfig, mapper: 
         return StageResult(stage=STAGE, path=model_dir, figures={"skipped": why}, ran=False)
     t0 = time.perf_counter()
     figs: dict[str, Any] = {"rounds": []}
-    cheap = dataclasses.replace(dense, level=config.level, rounds=1, fill=False, contour=False, rescue=False)
+    cheap = dataclasses.replace(dense, level=config.level, rounds=1, fill=False, contour=False, rescue=False, protrusion=False)
     with progress.task("refine cameras (patch tracks)", total=config.rounds) as task:
         for _ in range(config.rounds):
             views, index = load_views(workspace, rec, levels=cheap.level + 3, mask_margin_px=dense.mask_margin_px)

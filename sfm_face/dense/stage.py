@@ -116,6 +116,9 @@ def run(workspace: Workspace, config: DenseConfig, *, overwrite: bool = False, p
         return st.skipped(out)
     t0 = time.perf_counter()
     config = resolve_level(config, rec)
+    if config.protrusion is None and workspace.read_subject().get("masks_source") != "auto":
+        # Masks the user or the videos' motion gave are taken as they are: nothing beyond them is the subject.
+        config = dataclasses.replace(config, protrusion=False)
     views, index = load_views(workspace, rec, levels=config.level + 3, mask_margin_px=config.mask_margin_px)  # type: ignore[operator]
     t1 = time.perf_counter()
     ids = [pid for pid in rec.points3D]  # type: ignore[attr-defined]
