@@ -149,11 +149,13 @@ def bench(subject: str, seed: int, noise: float, faces: int, workspace: Path | N
         # on a reconstruction only the side the phones see has a scan: measure the covered vertices there
         on = res.covered if kind == "ws" else np.ones(len(truth), bool)
         err = np.linalg.norm(res.vertices - truth, axis=1)[on] / d
+        err_all = np.linalg.norm(res.vertices - truth, axis=1) / d  # every vertex: a set the fit does not choose
         err0 = np.linalg.norm(res.morphed - truth, axis=1)[on] / d
         acc = distance_to_surface(res.vertices, sv, sf)[on] / d
         lres = np.array(list(res.landmark_residuals.values())) / d
         rows.append({"subject": subject, "scan": kind, "seed": seed, "faces": len(tf), "mean_pct": 100 * err.mean(),
-                     "p90_pct": 100 * np.percentile(err, 90), "morph_p90_pct": 100 * np.percentile(err0, 90),
+                     "p90_pct": 100 * np.percentile(err, 90),
+                     "p90_all_pct": 100 * np.percentile(err_all, 90), "morph_p90_pct": 100 * np.percentile(err0, 90),
                      "lm_mean_pct": 100 * lres.mean(), "lm_max_pct": 100 * lres.max(), "acc90_pct": 100 * np.percentile(acc, 90),
                      "steps": res.refined.iterations, "seconds": res.seconds, "cov_pct": 100 * on.mean()})
     return rows
@@ -304,6 +306,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="also fit to this reconstruction of Spot (`sfm-face synth cow.obj -o CAP`, `sfm-face run CAP/images -o WS`)")
     ap.add_argument("--spot-gt", type=Path, default=None, help="the Spot capture's gt/ (default: SPOT_WORKSPACE/capture/gt)")
     ap.add_argument("--spring", type=float, default=None, help="the springs' weight (default: NonrigidConfig's)")
+    ap.add_argument("--slide", type=float, default=None,
+                    help="the weight of the tangential displacement from the morph (default: NonrigidConfig's; 0: the fit before it)")
     ap.add_argument("--track", type=int, default=0, metavar="N", help="instead: track the deforming sample head over N instants")
     ap.add_argument("--track-videos", type=Path, nargs="+", default=None, metavar="WS",
                     help="instead: `fit --frames` on these rig workspaces of deforming captures (one per seed, in --seeds order)")
@@ -333,11 +337,12 @@ def main(argv: list[str] | None = None) -> int:
         print("bound: p90 <= 1.5% at every instant")
         return 0
 
-    config = NonrigidConfig() if args.spring is None else NonrigidConfig(spring=args.spring)
+    weights = {k: v for k, v in (("spring", args.spring), ("slide", args.slide)) if v is not None}
+    config = NonrigidConfig(**weights)
     if "spot" in args.subjects and not SPOT.exists():
         print(f"{SPOT}: not found; run with --subjects sample", file=sys.stderr)
         return 2
-    head = f"{'subject':8} {'scan':4} {'seed':>4} {'faces':>5} {'mean%':>6} {'p90%':>6} {'morph90%':>8} {'lm mean%':>8} {'lm max%':>7} " \
+    head = f"{'subject':8} {'scan':4} {'seed':>4} {'faces':>5} {'mean%':>6} {'p90%':>6} {'p90all%':>7} {'morph90%':>8} {'lm mean%':>8} {'lm max%':>7} " \
            f"{'acc90%':>6} {'cov%':>5} {'steps':>5} {'s':>5}"
     print(head)
     t0 = time.perf_counter()
@@ -345,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
         for seed in args.seeds:
             ws = args.workspace if subject == "sample" else args.spot_workspace
             for r in bench(subject, seed, args.noise, args.faces, ws, config, args.spot_gt if subject == "spot" else None):
-                print(f"{r['subject']:8} {r['scan']:4} {r['seed']:>4} {r['faces']:>5} {r['mean_pct']:6.3f} {r['p90_pct']:6.3f} "
+                print(f"{r['subject']:8} {r['scan']:4} {r['seed']:>4} {r['faces']:>5} {r['mean_pct']:6.3f} {r['p90_pct']:6.3f} {r['p90_all_pct']:7.3f} "
                       f"{r['morph_p90_pct']:8.3f} {r['lm_mean_pct']:8.3f} {r['lm_max_pct']:7.3f} {r['acc90_pct']:6.3f} {r['cov_pct']:5.1f} "
                       f"{r['steps']:>5} {r['seconds']:5.2f}", flush=True)
     print(f"bounds: p90 <= 1%, acc90 <= 0.5%, time <= 10 s for ~1700 faces; total {time.perf_counter() - t0:.1f} s")

@@ -161,6 +161,29 @@ def test_vertex_error_bound_on_synthetic_case(head: tuple[np.ndarray, np.ndarray
     assert res.refined.energies[-1] < res.refined.energies[0]
 
 
+def test_partial_scan_does_not_slide(head: tuple[np.ndarray, np.ndarray, dict[str, int]]) -> None:
+    """A reconstruction in small: the head's faces towards +z only, off the truth by a 0.5% smooth field and noise.
+    The data terms leave the vertices free along the scan; the tangential term (`slide`) keeps them where the landmark
+    morph put them. Measured p90 over all vertices 0.50% (slide 10) against 3.2% without (slide 0)."""
+    gv, gf, tv, tf = _decimated(head, 1700)
+    diag = float(np.linalg.norm(gv.max(axis=0) - gv.min(axis=0)))
+    names = {k: int(np.argmin(np.linalg.norm(tv - head[0][i], axis=1))) for k, i in head[2].items()}
+    fn = np.cross(gv[gf[:, 1]] - gv[gf[:, 0]], gv[gf[:, 2]] - gv[gf[:, 0]])
+    front = gf[fn[:, 2] > 0.2 * np.linalg.norm(fn, axis=1)]
+    used, front = np.unique(front, return_inverse=True)
+    front = front.reshape(-1, 3)
+    scan = smooth_field(gv, amplitude=0.005, seed=5, rotation_deg=0.0, scale=0.0, shift=0.0)[used]
+    scan = scan + np.random.default_rng(1).normal(0, 0.001 * diag, scan.shape)
+    template = Template(vertices=smooth_field(tv, amplitude=0.02, seed=0), triangles=tf, landmarks=names, source="t", landmarks_source="t")
+    res = fit_mesh(template, scan, front, {k: tv[i] for k, i in names.items()})
+    err = np.linalg.norm(res.vertices - tv, axis=1) / diag
+    assert np.percentile(err, 90) < 0.008, np.percentile(err, 90)  # measured 0.50%; slide 0: 3.2% (the issue's bound 1%)
+    assert np.percentile(err[res.covered], 90) < 0.007  # measured 0.45% where the scan is
+    assert 0.15 < res.covered.mean() < 0.4  # the faces towards +z: measured 26% of the vertices
+    acc = distance_to_surface(res.vertices[res.covered], scan, front) / diag
+    assert np.percentile(acc, 90) < 0.005, np.percentile(acc, 90)  # it still follows the scan: measured 0.14%
+
+
 def test_fit_command_writes_one_topology(fit_ws: Path) -> None:
     code, out = _run("fit", str(fit_ws), "--template", "sample", "--landmarks", str(fit_ws / "lm.json"), "--no-texture")
     assert code == 0, out
@@ -308,13 +331,13 @@ def test_tracking_does_not_drift_and_follows_the_jaw(head: tuple[np.ndarray, np.
     first = fit_mesh(template, still, gf, {k: tv[i] for k, i in names.items()}).vertices  # the fit of the first instant
     frames = track(first, tf, [(still, gf)] * 6)
     p90 = [np.percentile(np.linalg.norm(x - tv, axis=1), 90) / diag for x in frames]
-    assert p90[-1] <= 1.1 * p90[0] and p90[-1] < 0.01, p90  # a still subject: measured 0.45% -> 0.47% in 6 instants
+    assert p90[-1] <= 1.1 * p90[0] and p90[-1] < 0.01, p90  # a still subject: measured 0.37% -> 0.37% in 6 instants (slide 0: +10%)
     motion = DeformConfig(parts=(DeformPart.JAW, DeformPart.EARS))
     times = [0.0, 0.25, 0.5, 0.75, 1.0]  # rest to fully open
     scans = [(deform_sample_head(gv, t, motion) + rng.normal(0, 0.001 * diag, gv.shape), gf) for t in times]
     moving = track(first, tf, scans)
     err = [np.percentile(np.linalg.norm(x - deform_sample_head(tv, t, motion), axis=1), 90) / diag for t, x in zip(times, moving, strict=True)]
-    assert max(err) < 0.015, err  # the issue's bound at every instant; measured 0.44, 0.49, 0.77, 1.17, 1.32%
+    assert max(err) < 0.015, err  # the issue's bound at every instant; measured 0.36, 0.43, 0.56, 0.86, 0.94%
     glb = write_animation_glb(tmp_path / "animation.glb", moving, tf, times)
     g = pygltflib.GLTF2().load(str(glb))
     prim = g.meshes[0].primitives[0]

@@ -58,12 +58,14 @@ class FramesConfig:
     # level 1 (half size): scripts/bench_fit.py --track-videos, 640x360, measured 4-8 s per instant at level 1 against
     # 15-30 s at level 0 on 2 loaded cores, the vertex error within 0.1% of the diagonal of level 0's (docs/fit.md)
     track: TrackConfig = field(default_factory=lambda: TrackConfig(  # the per-instant refinement (sfm_face.fit.track)
-        refine=dataclasses.replace(TrackConfig().refine, tangent=0.01, spring=10.0), rest_first=True))
+        refine=dataclasses.replace(TrackConfig().refine, tangent=0.01, spring=10.0, slide=0.0), rest_first=True))
     # a one-sided, noisy cloud: vertices beyond its rim (1% of the diagonal along it) unmatched, the springs resting on the
     # first fit (not on the previous instant: the noise does not add up) and 10 x stiffer than on ground-truth scans.
     # scripts/bench_fit.py --track-videos seed 0 (tuned on): worst instant p90 3.98% with TrackConfig() as on the
     # ground-truth scans, 3.34% with the rim test, 2.74% with both, 3.07% with the stiff springs too; but springs of 0.6
-    # made tests/test_fit_frames.py's open instant worse than the fit not tracked (3.3% against 1.9%), 10 better (1.6%)
+    # made tests/test_fit_frames.py's open instant worse than the fit not tracked (3.3% against 1.9%), 10 better (1.6%).
+    # No sliding term (`slide` 0): with TrackConfig's 1 the worst instants were 3.06 / 3.51 / 2.82% (seeds 0-2), with 0
+    # 2.76 / 3.35 / 2.57% (the fit's own sliding term on, docs/fit.md)
     min_images: int = 2  # an instant needs this many registered images (phones) for a cloud; others are left out
     min_points: int = 200  # an instant whose cloud has fewer points is left out of the tracking (named in the log)
 

@@ -8,17 +8,25 @@ al., "Mesh optimization", 1993). Here, with every length divided by the scan's b
          + gamma V / S sum_k min(|x_j(k) - s_k|^2, tau^2)                  scan -> template (the seed's E_dis)
          + alpha sum_(i,j) in edges |(x_i - x_j) - (x0_i - x0_j)|^2         springs (E_spring)
          + lambda sum_l |x_l - q_l|^2                                         landmarks
+         + mu sum_i |T_i (x_i - x0_i)|^2                                     no sliding (T_i = I - m_i m_i^T)
 
 ``p_i`` is the scan point nearest the template vertex ``x_i`` (a KD-tree on the scan's points, ``n_i`` its
 normal); ``w_i`` is 1 when it is nearer than ``tau`` and faces the same way as the template there, else 0
-(the term is then the constant ``tau^2``); ``s_k`` are scan points (a seeded sample) and ``j(k)`` the template
-vertex nearest each. The springs have rest length zero on the *displacement* from the morph ``x0``, not on the
+(the solve does not pull the vertex; E charges it ``tau^2`` beyond ``tau``, else its distance); ``s_k`` are scan
+points (a seeded sample) and ``j(k)`` the template vertex nearest each. The springs have rest length zero on the *displacement* from the morph ``x0``, not on the
 positions: springs on positions pull every vertex towards its neighbours and shrink the mesh by its curvature
-(a Laplacian flow); on the displacement they keep the morph's shape and only resist bending it.
+(a Laplacian flow); on the displacement they keep the morph's shape and only resist bending it. Neither the data
+terms nor the springs resist a region sliding along the scan (a shift along the surface bends nothing), and on a
+partial reconstruction, off the truth by its own error, the fit slid 1.3-1.6% of the diagonal away from where the
+landmark morph had put the vertices (scripts/bench_fit.py); the last term charges the displacement's part along the
+rest shape's surface (``m_i`` its unit normal at vertex i), so the fit moves a vertex across the surface freely and
+along it only against ``mu``. The data term charges every vertex its truncated distance; the normal and rim tests only
+choose which vertices the solve pulls (a vertex flipping between matched and not at a rim would make E jump).
 
 Each step fixes the correspondences and solves the quadratic in X exactly: a (3V, 3V) sparse symmetric positive
 definite system (SuperLU, scipy.sparse). With ``plane = 0`` every step lowers E (the closest points minimise each
-term for fixed X, the solve for fixed correspondences; the truncation at ``tau`` keeps it so); the plane term
+term for fixed X, the solve for fixed correspondences; the truncation at ``tau`` keeps it so, as long as the normal and rim
+tests exclude no vertex within ``tau``: an excluded vertex is not pulled, and its distance may grow); the plane term
 converges faster along the surface normal and lowers E in practice. The loop stops when E's relative change is
 below ``tolerance``, when ``patience`` steps in a row did not lower it, or after ``iterations`` steps; the
 vertices of the lowest E are returned. Deterministic: no threads, one seeded sample.
@@ -64,6 +72,11 @@ class NonrigidConfig:
     tangent: float = 0.0  # a template vertex further than this from its scan point along the scan's surface is not matched
     # (its nearest point lies on the rim of a partial scan, a cloud seen from one side); 0: no such test (the fit: a trimmed
     # mesh's rim is handled by `covered_vertices`)
+    slide: float = 10.0  # mu: weight of each vertex's displacement from the rest shape *along* the rest shape's surface
+    # (the tangential part, against one vertex's distance; 0: none, the fit before it). The data terms leave a vertex free
+    # to slide along the scan and the springs only resist a bend: on the demo's and Spot's reconstructions 0 gives p90
+    # vertex errors of 1.3-1.7%, 10 gives 0.3-0.55% (scripts/bench_fit.py, seeds 0-2; the demo's seed 0: 1 gives 0.74%, 30
+    # 0.34% as 10); the normal part stays free
     samples: int = 20000  # scan points in the scan -> template term (a seeded subsample)
     seed: int = 0  # seed of that subsample
 
@@ -71,7 +84,7 @@ class NonrigidConfig:
         check_value(self, "iterations", lo=0, hi=10000, integer=True, flag="--iterations", why="refinement steps")
         check_value(self, "tolerance", lo=0.0, hi=1.0, why="relative change of the energy")
         check_value(self, "patience", lo=1, integer=True, why="steps without a lower energy")
-        for name in ("spring", "plane", "point", "coverage", "landmark"):
+        for name in ("spring", "plane", "point", "coverage", "landmark", "slide"):
             check_value(self, name, lo=0.0, hi=1e6, why="a weight")
         check_value(self, "reject", lo=1e-6, hi=10.0, why="share of the scan's diagonal")
         check_value(self, "min_cos", lo=-1.0, hi=1.0, why="a cosine")
@@ -136,6 +149,8 @@ class _Problem:
         self.lm_points = landmark_points
         self.L = laplacian(edges_of(triangles), self.n)
         self.spring_rhs = self.L @ x0  # (V, 3): the springs' rest displacements
+        m = vertex_normals(x0, triangles)
+        self.tangential = np.eye(3)[None] - m[:, :, None] * m[:, None, :]  # (V, 3, 3): projector on the rest shape's tangent plane
         self.tau2 = config.reject**2
         self.cov_scale = config.coverage * self.n / len(self.samples)
 
@@ -159,13 +174,17 @@ class _Problem:
         c = self.cfg
         r = x - p
         rn = np.einsum("ij,ij->i", r, nrm)
-        data = np.sum(w * (c.plane * rn**2 + c.point * np.einsum("ij,ij->i", r, r)) + (1 - w) * (c.plane + c.point) * self.tau2)
+        # every vertex pays its truncated distance: the normal and rim tests only choose which vertices the solve pulls,
+        # so a vertex flipping between matched and not near a partial scan's rim does not make E jump by tau^2
+        d2 = np.einsum("ij,ij->i", r, r)
+        data = np.sum(np.where(d2 < self.tau2, c.plane * rn**2 + c.point * d2, (c.plane + c.point) * self.tau2))
         rk = np.einsum("ij,ij->i", x[jk] - self.samples, x[jk] - self.samples)
         cover = self.cov_scale * np.sum(np.where(near, rk, self.tau2))
         disp = x - self.x0
         spring = c.spring * float(np.einsum("ij,ij->", disp, self.L @ disp))
         lm = c.landmark * float(np.sum((x[self.lm_index] - self.lm_points) ** 2))
-        return float(data + cover + spring + lm + _ANCHOR * np.sum(disp**2))
+        slide = c.slide * float(np.einsum("vi,vij,vj->", disp, self.tangential, disp)) if c.slide > 0 else 0.0
+        return float(data + cover + spring + lm + slide + _ANCHOR * np.sum(disp**2))
 
     def solve(self, p: NDArray[np.float64], nrm: NDArray[np.float64], w: NDArray[np.float64], jk: NDArray[np.int64],
               near: NDArray[np.bool_]) -> NDArray[np.float64]:
@@ -175,6 +194,9 @@ class _Problem:
         rhs = (c.point * w)[:, None] * p
         nnT = (c.plane * w)[:, None, None] * nrm[:, :, None] * nrm[:, None, :]  # (V, 3, 3)
         rhs += np.einsum("vab,vb->va", nnT, p)
+        if c.slide > 0:  # mu |T_i (x_i - x0_i)|^2: T_i symmetric and idempotent, so its Hessian block is mu T_i
+            nnT = nnT + c.slide * self.tangential
+            rhs += c.slide * np.einsum("vab,vb->va", self.tangential, self.x0)
         cnt = np.bincount(jk[near], minlength=n).astype(np.float64)
         acc = np.zeros((n, 3))
         np.add.at(acc, jk[near], self.samples[near])

@@ -34,9 +34,12 @@ class TrackConfig:
 
     # the per-instant refinement: no scan -> template term and no point-to-point pull (both slide vertices along a
     # still scan towards its points: +14% p90 error in 8 instants with the fit's weights, +4% with point 0.05), stiffer
-    # springs (0.6): on the deforming head (scripts/bench_fit.py --track 6) p90 <= 1.39% of the diagonal at every
-    # instant, a still one +0% in 8 instants
-    refine: NonrigidConfig = field(default_factory=lambda: NonrigidConfig(iterations=20, coverage=0.0, point=0.0, spring=0.6))
+    # springs (0.6): on the deforming head (scripts/bench_fit.py --track 6) p90 <= 1.32% of the diagonal at every
+    # instant (seeds 0-2)
+    refine: NonrigidConfig = field(default_factory=lambda: NonrigidConfig(iterations=20, coverage=0.0, point=0.0, spring=0.6,
+                                                                                         slide=1.0))
+    # slide 1: the fit's 10 holds the jaw back (1.45% against 1.31% p90 at the widest opening, --track 6 seed 1), and
+    # 0 lets a still subject drift (+10% in 6 instants in tests/test_fit.py, 0.27% -> 0.30%; slide 1: +0.6%)
     rest_first: bool = False  # the springs' rest shape is the first fit (``start``), not the previous instant's: each
     # instant is started from the previous one but bends only from the fit, so noise does not add up over the instants
 
