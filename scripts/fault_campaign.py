@@ -3,7 +3,7 @@
 
     python scripts/fault_campaign.py [--out DIR] [--points 5] [--seed 0] [--stages features,matching,...]
 
-The capture is tests/test_faults.py's: the demo's sample head at 480x270, 4 phones, `sfm-face run ... -d 8`. For
+The capture is tests/test_faults.py's (the demo's sample head at 480x270, 4 phones), run with `sfm-face run ... -d 8`. For
 each stage S a workspace copy of the finished reference run has S and every later stage made stale (their
 manifests removed), so that a run starts at S; its duration T is measured once; then ``--points`` times: a run is
 killed with SIGKILL at a uniform random time in [0, T] (so the kills fall on start-up, S and the stages after it),
@@ -26,7 +26,10 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from tests.test_faults import EXE, RUN, fingerprint, same  # noqa: E402  (the same capture and comparison as the tests)
+from tests.test_faults import EXE, fingerprint, same  # noqa: E402  (the same capture and comparison as the tests)
+
+#: `sfm-face run`'s options here: its defaults at octree depth 8 (the tests run a cheaper config, tests/test_faults.CHEAP).
+RUN = ["--octree-depth", "8"]
 
 #: The stages of a photo run, in order.
 STAGES = ["features", "matching", "mapping", "subject", "refine", "dense", "mesh", "texture"]
@@ -67,7 +70,7 @@ def main() -> None:
     ref = args.out / "ref"
     if not (ref / "texture" / "model.obj").exists():
         subprocess.run([EXE, "run", str(images), "-o", str(ref), *RUN], check=True, capture_output=True)
-    want = fingerprint(ref)
+    want = fingerprint(ref, 8)
     rng = random.Random(args.seed)
     print(f"{'stage':<9} {'T (s)':>6} {'kills':>5} {'rerun ok':>8} {'equal':>5} {'leftovers':>9}  errors")
     totals = [0, 0, 0, 0]
@@ -93,7 +96,7 @@ def main() -> None:
                 errors.append(f"kill at {at:.1f} s: exit {r.returncode}: {(r.stdout + r.stderr).strip().splitlines()[-1:]}")
                 continue
             ok += 1
-            equal += same(fingerprint(ws), want)
+            equal += same(fingerprint(ws, 8), want)
             left += len([q for q in ws.rglob(".*") if q.name != ".sfm-face.lock"])
         totals = [totals[0] + args.points, totals[1] + ok, totals[2] + equal, totals[3] + left]
         print(f"{stage:<9} {duration:6.1f} {args.points:5d} {ok:8d} {equal:5d} {left:9d}  {'; '.join(errors) or '-'}", flush=True)

@@ -303,9 +303,12 @@ def sparse(
 
 @app.command("run")
 def run_cmd(
+    ctx: typer.Context,
     inputs: Annotated[list[Path], typer.Argument(help="The phones' videos (2 or more), or one folder of photos.")],
     output: Annotated[Path, typer.Option("--output", "-o", help="Workspace folder (see docs/workspace.md).")],
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo every stage even if its outputs are current.")] = False,
+    config_file: Annotated[Path | None, typer.Option("--config", help="JSON object of PipelineConfig sections (sparse, refine, dense, mesh, texture, ...; "
+                                                     "docs/cli.md), as `batch --config`; the options given here override it.")] = None,
     until: Annotated[str, typer.Option(help="Last stage to run: sparse, dense, mesh or texture.")] = "texture",
     offsets: Annotated[str | None, typer.Option(help="Videos: time offsets in seconds, comma-separated, instead of measuring them.")] = None,
     cameras: Annotated[Path | None, typer.Option(help="Videos: calibration of the static phones (COLMAP model folder or cameras JSON): frame-exact sync by silhouette coherence (see `sfm-face sync --cameras`).")] = None,
@@ -330,17 +333,24 @@ def run_cmd(
     def build() -> pipeline.PipelineConfig:
         from sfm_face.subject import parse_subject
 
-        base = pipeline.PipelineConfig()
-        base = dataclasses.replace(base, subject=parse_subject(subject), sparse=_with_threads(base.sparse, _threads(threads)))
+        data = _load_config_file(config_file)
+        base = config_from_dict(pipeline.PipelineConfig, data, where=str(config_file or "config")) if data else pipeline.PipelineConfig()
+
+        def given(name: str) -> bool:  # options with a default (--until texture, ...) override the config file only when typed
+            source = ctx.get_parameter_source(name)  # typer's own click: compare by name
+            return not data or source is None or source.name not in ("DEFAULT", "DEFAULT_MAP")
+
+        base = dataclasses.replace(base, subject=parse_subject(subject) if given("subject") else base.subject,
+                                   sparse=_with_threads(base.sparse, _threads(threads)))
         try:
-            stage = pipeline.Stage(until)
+            stage = pipeline.Stage(until) if given("until") else base.until
         except ValueError:
             raise ConfigError(f"--until {until!r}: choose sparse, dense, mesh or texture") from None
         try:
-            vmode = pipeline.VideoMode(mode)
+            vmode = pipeline.VideoMode(mode) if given("mode") else base.video_mode
         except ValueError:
             raise ConfigError(f"--mode {mode!r}: choose auto, static, rig or all") from None
-        mcfg = None if mask_mode == "auto" else _mask_config(mask_mode, mask_folder)
+        mcfg = base.masks if not given("mask_mode") else None if mask_mode == "auto" else _mask_config(mask_mode, mask_folder)
         sync_cfg = base.sync
         if offsets is not None:
             sync_cfg = dataclasses.replace(sync_cfg, method=SyncMethod.MANUAL, offsets_s=_parse_offsets(offsets))
@@ -355,7 +365,7 @@ def run_cmd(
             video_mode=vmode,
             masks=mcfg,
             rig_max_instants=base.rig_max_instants if rig_instants is None else rig_instants,
-            scale=_scale_config(scale, scale_points),
+            scale=_scale_config(scale, scale_points) if scale is not None or scale_points is not None or not data else base.scale,
         )
 
     cfg = _guard(build)

@@ -2,7 +2,7 @@
 line, exits non-zero, and loses nothing; a run killed at any point resumes to the outputs of an uninterrupted one.
 
 Every case runs the installed ``sfm-face`` command in a subprocess on a small capture (the demo's sample head at
-480x270, 4 phones; octree depth 8), as a user would. ``scripts/fault_campaign.py`` runs the larger kill -9 campaign
+480x270, 4 phones; octree depth 6, dense at half size: ``CHEAP``), as a user would. ``scripts/fault_campaign.py`` runs the larger kill -9 campaign
 (5 seeded points per stage) whose figures are in docs/workspace.md.
 """
 
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import json
 import os
 import random
 import shutil
@@ -24,7 +25,15 @@ import pytest
 from sfm_face.workspace import Workspace
 
 EXE = str(Path(sys.executable).with_name("sfm-face"))
-RUN = ["--octree-depth", "8"]
+MESH = ["--octree-depth", "6"]
+#: The runs' --config: every stage runs (the camera refinement too), on less work (dense at half size, a smaller atlas):
+#: these tests are about what a run leaves and says, not its quality.
+CHEAP = {"dense": {"level": 1}, "texture": {"texture_size": 512}}
+
+
+def run_args(tiny: dict[str, object]) -> list[str]:
+    """`sfm-face run`'s options in these tests (the config file is written by the ``tiny`` fixture)."""
+    return [*MESH, "--config", str(Path(tiny["root"]) / "cheap.json")]  # type: ignore[arg-type]
 
 
 def sfm(*args: str, timeout: float = 600, **kw: object) -> subprocess.CompletedProcess[str]:
@@ -39,10 +48,10 @@ def one_line_error(r: subprocess.CompletedProcess[str], code: int, fragment: str
     assert "error:" in text and fragment in text, text[-1500:]
 
 
-def fingerprint(ws: Path) -> dict[str, str | None]:
-    """What a run leaves, bit for bit: the sparse model, the dense cloud, the mesh and the textured model."""
+def fingerprint(ws: Path, depth: int = 6) -> dict[str, str | None]:
+    """What a run leaves, bit for bit: the sparse model, the dense cloud, the mesh (octree ``depth``) and the textured model."""
     w = Workspace(ws)
-    keys = ("sparse/0/cameras.bin", "sparse/0/images.bin", "sparse/0/points3D.bin", "dense/points.ply", "mesh/poisson_d8.ply",
+    keys = ("sparse/0/cameras.bin", "sparse/0/images.bin", "sparse/0/points3D.bin", "dense/points.ply", f"mesh/poisson_d{depth}.ply",
             "texture/model.obj", "texture/model.png", "texture/model.ply")
     return {k: w.digest(ws / k) for k in keys}
 
@@ -63,8 +72,9 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
     cfg = dataclasses.replace(cfg, rig=dataclasses.replace(cfg.rig, width=480, height=270))
     cap = render_stills(make_sample_head(root / "head"), root / "capture", cfg)
     ws = root / "ref"
+    (root / "cheap.json").write_text(json.dumps(CHEAP))
     t0 = time.perf_counter()
-    r = sfm("run", str(cap / "images"), "-o", str(ws), *RUN)
+    r = sfm("run", str(cap / "images"), "-o", str(ws), *MESH, "--config", str(root / "cheap.json"))
     assert r.returncode == 0, r.stdout + r.stderr
     return {"root": root, "images": cap / "images", "ws": ws, "seconds": time.perf_counter() - t0, "fingerprint": fingerprint(ws)}
 
@@ -83,13 +93,13 @@ def test_kill_9_anywhere_then_rerun_gives_the_same_outputs(tiny: dict[str, objec
     for trial in range(2):
         ws = Path(tiny["root"]) / f"kill{trial}"  # type: ignore[arg-type]
         at = rng.uniform(0.15, 0.9) * total
-        p = subprocess.Popen([EXE, "run", str(tiny["images"]), "-o", str(ws), *RUN], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        p = subprocess.Popen([EXE, "run", str(tiny["images"]), "-o", str(ws), *run_args(tiny)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             p.wait(timeout=at)
         except subprocess.TimeoutExpired:
             p.send_signal(signal.SIGKILL)
             p.wait()
-        r = sfm("run", str(tiny["images"]), "-o", str(ws), *RUN)
+        r = sfm("run", str(tiny["images"]), "-o", str(ws), *run_args(tiny))
         assert r.returncode == 0, f"rerun after kill -9 at {at:.1f} s: {r.stdout + r.stderr}"
         assert same(fingerprint(ws), tiny["fingerprint"]), f"kill -9 at {at:.1f} s of {total:.1f} s: the rerun differs"  # type: ignore[arg-type]
         assert not [q for q in ws.rglob(".*") if q.name != ".sfm-face.lock"], "leftovers of the killed run"
@@ -103,9 +113,9 @@ def test_stale_lineage_is_named_and_run_redoes_it(tiny: dict[str, object]) -> No
     for p in sorted(Path(tiny["images"]).iterdir())[:3]:  # type: ignore[arg-type]
         shutil.copy2(p, three / p.name)
     assert sfm("sparse", str(three), "-o", str(ws)).returncode == 0
-    one_line_error(sfm("mesh", str(ws), *RUN), 2, "`mesh` needs `dense`, but sparse/0/")
+    one_line_error(sfm("mesh", str(ws), *MESH), 2, "`mesh` needs `dense`, but sparse/0/")
     one_line_error(sfm("texture", str(ws)), 2, "`texture` needs `mesh`")
-    r = sfm("run", str(three), "-o", str(ws), *RUN)
+    r = sfm("run", str(three), "-o", str(ws), *run_args(tiny))
     assert r.returncode == 0, r.stdout + r.stderr
     report = Workspace(ws).read_report()["stages"]
     assert not any(report[s]["up_to_date"] for s in ("dense", "mesh", "texture")), "stale stages were not redone"
@@ -131,17 +141,17 @@ def test_truncated_outputs_are_never_used(tiny: dict[str, object]) -> None:
     """Defect 2: half a cloud is not meshed; a mesh cut to 90% is not textured; the truncated files are named."""
     ws = copy_ws(tiny, "trunc")
     cloud = ws / "dense" / "points.ply"
-    mesh = ws / "mesh" / "poisson_d8.ply"
+    mesh = ws / "mesh" / "poisson_d6.ply"
     before = mesh.read_bytes()
     with open(cloud, "r+b") as f:
         f.truncate(cloud.stat().st_size // 2)
-    one_line_error(sfm("mesh", str(ws), *RUN), 2, "dense/points.ply is not the file `dense` wrote")
+    one_line_error(sfm("mesh", str(ws), *MESH), 2, "dense/points.ply is not the file `dense` wrote")
     assert mesh.read_bytes() == before
-    one_line_error(sfm("mesh", str(ws), *RUN, "--overwrite"), 2, "dense/points.ply")
+    one_line_error(sfm("mesh", str(ws), *MESH, "--overwrite"), 2, "dense/points.ply")
     assert mesh.read_bytes() == before
     with open(mesh, "r+b") as f:
         f.truncate(int(mesh.stat().st_size * 0.9))
-    one_line_error(sfm("texture", str(ws), "--overwrite"), 2, "mesh/poisson_d8.ply")
+    one_line_error(sfm("texture", str(ws), "--overwrite"), 2, "mesh/poisson_d6.ply")
 
 
 def test_a_copied_workspace_reads_its_own_files(tiny: dict[str, object]) -> None:
@@ -154,7 +164,7 @@ def test_a_copied_workspace_reads_its_own_files(tiny: dict[str, object]) -> None
     r = sfm("texture", str(b), "--overwrite")
     assert r.returncode == 0, r.stdout + r.stderr
     assert not [m for m in (b / "manifests").glob("*.json") if str(a) in m.read_text()]
-    assert Workspace(b).read_report()["stages"]["texture"]["mesh"] == "mesh/poisson_d8.ply"
+    assert Workspace(b).read_report()["stages"]["texture"]["mesh"] == "mesh/poisson_d6.ply"
 
 
 def test_a_busy_workspace_is_refused_in_one_line(tiny: dict[str, object]) -> None:
@@ -166,12 +176,12 @@ def test_a_busy_workspace_is_refused_in_one_line(tiny: dict[str, object]) -> Non
         assert hold.stdout is not None and hold.stdout.readline().strip() == "held"
         before = sorted(str(p) for p in ws.rglob("*") if "logs" not in p.parts)
         one_line_error(sfm("sparse", str(tiny["images"]), "-o", str(ws)), 6, "is in use by sfm-face (pid")
-        one_line_error(sfm("mesh", str(ws), *RUN, "--overwrite"), 6, "is in use")
+        one_line_error(sfm("mesh", str(ws), *MESH, "--overwrite"), 6, "is in use")
         assert sorted(str(p) for p in ws.rglob("*") if "logs" not in p.parts) == before
     finally:
         hold.kill()
         hold.wait()
-    assert sfm("mesh", str(ws), *RUN).returncode == 0
+    assert sfm("mesh", str(ws), *MESH).returncode == 0
 
 
 def _limited_folder(root: Path, size_bytes: int) -> tuple[Path, bool]:
@@ -194,8 +204,8 @@ def test_a_full_disk_gives_one_line_and_keeps_the_old_outputs(tiny: dict[str, ob
         ws = mnt / "ws"
         shutil.copytree(tiny["ws"], ws, symlinks=True)  # type: ignore[arg-type]
         limit = None if mounted else (lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (150_000, 150_000)))
-        good = {k: Workspace(ws).digest(ws / k) for k in ("mesh/poisson_d8.ply", "dense/points.ply")}
-        for args, fragment in ((["mesh", str(ws), *RUN, "--overwrite"], "mesh"), (["dense", str(ws), "--overwrite"], "dense")):
+        good = {k: Workspace(ws).digest(ws / k) for k in ("mesh/poisson_d6.ply", "dense/points.ply")}
+        for args, fragment in ((["mesh", str(ws), *MESH, "--overwrite"], "mesh"), (["dense", str(ws), "--overwrite"], "dense")):
             r = sfm(*args, preexec_fn=limit)
             want = "disk is full" if mounted else "larger than the system allows"
             one_line_error(r, 6, want)
@@ -225,7 +235,7 @@ def test_read_only_workspace_reads_and_refuses_writes_in_one_line(tiny: dict[str
     try:
         r = sfm("report", str(ws), "-o", str(root / "ro_report.html"))
         assert r.returncode == 0, r.stdout + r.stderr
-        one_line_error(sfm("mesh", str(ws), *RUN, "--overwrite"), 6, "give a writable")
+        one_line_error(sfm("mesh", str(ws), *MESH, "--overwrite"), 6, "give a writable")
     finally:
         if mnt is not None:
             subprocess.run(["umount", str(mnt)], check=False)
@@ -243,7 +253,7 @@ def test_sigterm_is_an_interruption_not_a_stack_dump(tiny: dict[str, object]) ->
     """Defect 5: SIGTERM during mapping-or-later ends like Ctrl-C (exit 130, one line) and releases the workspace."""
     ws = Path(tiny["root"]) / "term"  # type: ignore[arg-type]
     shutil.rmtree(ws, ignore_errors=True)
-    p = subprocess.Popen([EXE, "run", str(tiny["images"]), "-o", str(ws), *RUN], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen([EXE, "run", str(tiny["images"]), "-o", str(ws), *run_args(tiny)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 300
     while not (ws / "manifests" / "matching.json").exists() and time.time() < deadline and p.poll() is None:
         time.sleep(0.05)
@@ -252,7 +262,7 @@ def test_sigterm_is_an_interruption_not_a_stack_dump(tiny: dict[str, object]) ->
     text = out + err
     assert p.returncode == 130, text[-2000:]
     assert "interrupted" in text and "Traceback" not in text and "@     0x" not in text, text[-2000:]
-    assert not (ws / ".sfm-face.lock").exists() or sfm("mesh", str(ws), "-d", "8").returncode != 6  # the lock went with it
+    assert not (ws / ".sfm-face.lock").exists() or sfm("mesh", str(ws), "-d", "6").returncode != 6  # the lock went with it
 
 
 BAD_OPTIONS = [
@@ -304,19 +314,19 @@ def test_modes_leftovers_and_up_to_date(tiny: dict[str, object]) -> None:
     ws = copy_ws(tiny, "modes")
     (ws / ".sparse.zz9.tmp").mkdir()
     (ws / "dense" / ".points.ply.q1.tmp.ply").write_bytes(b"half")
-    r = sfm("mesh", str(ws), *RUN, "--overwrite", preexec_fn=lambda: os.umask(0o022))
+    r = sfm("mesh", str(ws), *MESH, "--overwrite", preexec_fn=lambda: os.umask(0o022))
     assert r.returncode == 0, r.stdout + r.stderr
     assert not (ws / ".sparse.zz9.tmp").exists() and not (ws / "dense" / ".points.ply.q1.tmp.ply").exists()
-    assert oct((ws / "mesh" / "poisson_d8.ply").stat().st_mode & 0o777) == oct(0o644)
+    assert oct((ws / "mesh" / "poisson_d6.ply").stat().st_mode & 0o777) == oct(0o644)
     assert oct((ws / "manifests" / "mesh.json").stat().st_mode & 0o777) == oct(0o644)
     t0 = time.perf_counter()
-    r = sfm("run", str(tiny["images"]), "-o", str(ws), *RUN)
+    r = sfm("run", str(tiny["images"]), "-o", str(ws), *run_args(tiny))
     assert r.returncode == 0, r.stdout + r.stderr
     assert "nothing to redo" in r.stderr.replace("\n", " "), r.stderr
     assert time.perf_counter() - t0 < 0.6 * float(tiny["seconds"])  # type: ignore[arg-type]
     with open(ws / "dense" / "points.ply", "r+b") as f:
         f.truncate(1000)
-    r = sfm("mesh", str(ws), *RUN, "--overwrite")
+    r = sfm("mesh", str(ws), *MESH, "--overwrite")
     assert r.returncode == 2 and "3/3" not in r.stderr, r.stderr
 
 
