@@ -6,11 +6,14 @@ import dataclasses
 import logging
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 
 from sfm_face.dense.config import DenseConfig
+from sfm_face.dense.patches import Patches
 from sfm_face.dense.ply import write_points_ply
 from sfm_face.dense.pmvs import densify
 from sfm_face.dense.views import View, load_views
@@ -92,6 +95,29 @@ def _share_in_subject_box(workspace: Workspace, centres: np.ndarray) -> float | 
     return float(np.all((centres >= lo) & (centres <= hi), axis=1).mean())
 
 
+def seed_points(rec: Any, index: dict[int, int]) -> tuple[NDArray[np.float64], list[NDArray[np.int64]]]:
+    """The model's sparse points (N, 3) and, per point, its track as view indices (``index``: image id -> view; the
+    observations in images outside ``index`` left out): the seeds :func:`densify` takes besides the features."""
+    ids = list(rec.points3D)
+    points = np.array([rec.points3D[p].xyz for p in ids], np.float64).reshape(-1, 3)
+    tracks = [np.array([index[e.image_id] for e in rec.points3D[p].track.elements if e.image_id in index], np.int64) for p in ids]
+    return points, tracks
+
+
+def patch_colours(views: list[View], P: Patches) -> NDArray[np.uint8]:
+    """(N, 3) uint8 colour of each patch: its reference view's pixel at its centre (one pass per reference view)."""
+    colours = np.zeros((len(P), 3), np.uint8)
+    for j in np.unique(P.ref):
+        sel = np.nonzero(P.ref == j)[0]
+        v = views[int(j)]
+        x = P.centre[sel] @ v.R.T + v.t
+        uv = x[:, :2] / x[:, 2:3] @ v.K[:2, :2].T + v.K[:2, 2]
+        col = np.clip(np.floor(uv[:, 0]).astype(int), 0, v.width - 1)
+        row = np.clip(np.floor(uv[:, 1]).astype(int), 0, v.height - 1)
+        colours[sel] = v.rgb[row, col]
+    return colours
+
+
 def run(workspace: Workspace, config: DenseConfig, *, overwrite: bool = False, progress: Progress | None = None) -> StageResult:
     """Densify ``sparse/0`` into ``dense/points.ply`` (Furukawa & Ponce, PAMI 2010).
 
@@ -121,22 +147,12 @@ def run(workspace: Workspace, config: DenseConfig, *, overwrite: bool = False, p
         config = dataclasses.replace(config, protrusion=False)
     views, index = load_views(workspace, rec, levels=config.level + 3, mask_margin_px=config.mask_margin_px)  # type: ignore[operator]
     t1 = time.perf_counter()
-    ids = [pid for pid in rec.points3D]  # type: ignore[attr-defined]
-    points = np.array([rec.points3D[p].xyz for p in ids], np.float64).reshape(-1, 3)  # type: ignore[attr-defined]
-    tracks = [np.array([index[e.image_id] for e in rec.points3D[p].track.elements if e.image_id in index], np.int64) for p in ids]  # type: ignore[attr-defined]
+    points, tracks = seed_points(rec, index)
     with progress.task("dense: expand + filter rounds", total=config.rounds) as task:
         P, stats = densify(views, points, tracks, config, progress_task=task)
     t2 = time.perf_counter()
     logger.debug("dense: densified in %.2f s", t2 - t1)
-    colours = np.zeros((len(P), 3), np.uint8)
-    for j in np.unique(P.ref):
-        sel = np.nonzero(P.ref == j)[0]
-        v = views[int(j)]
-        x = P.centre[sel] @ v.R.T + v.t
-        uv = x[:, :2] / x[:, 2:3] @ v.K[:2, :2].T + v.K[:2, 2]
-        col = np.clip(np.floor(uv[:, 0]).astype(int), 0, v.width - 1)
-        row = np.clip(np.floor(uv[:, 1]).astype(int), 0, v.height - 1)
-        colours[sel] = v.rgb[row, col]
+    colours = patch_colours(views, P)
     if len(P) == 0:
         logger.warning("dense: no photo-consistent patch found (textureless or black images?); wrote an empty %s", out)
     write_points_ply(out, P.centre, P.normal, colours, P.score, P.vstar.sum(1))

@@ -135,33 +135,17 @@ def instant_cloud(workspace: Workspace, rec: Any, image_ids: list[int], config: 
         {"points": (N, 3), "normals": (N, 3), "colours": (N, 3) uint8, "score": (N,), "support": (N,)}, COLMAP's frame.
     """
     from sfm_face.dense.pmvs import densify
-    from sfm_face.dense.stage import resolve_level
+    from sfm_face.dense.stage import patch_colours, resolve_level, seed_points
     from sfm_face.dense.views import load_views
 
     model = _InstantModel(rec, image_ids)
     cfg = resolve_level(config, model)
     views, index = load_views(workspace, model, levels=cfg.level + 3, mask_margin_px=cfg.mask_margin_px)  # type: ignore[operator]
-    ids = list(rec.points3D)
-    tracks_all = [np.array([index[e.image_id] for e in rec.points3D[p].track.elements if e.image_id in index], np.int64) for p in ids]
+    points, tracks_all = seed_points(rec, index)
     keep = [k for k, tr in enumerate(tracks_all) if len(np.unique(tr)) >= 2]  # seeds: points 2+ of this instant's images observe
-    points = np.array([rec.points3D[ids[k]].xyz for k in keep], np.float64).reshape(-1, 3)
-    tracks = [tracks_all[k] for k in keep]
-    P, _ = densify(views, points, tracks, cfg)
-    colours = np.zeros((len(P), 3), np.uint8)
-    for j in np.unique(P.ref):  # one pass per reference view (3-4), vectorised over its patches
-        sel = np.nonzero(P.ref == j)[0]
-        v = views[int(j)]
-        uv, _ = v.camera.project(P.centre[sel])
-        col = np.clip(np.floor(uv[:, 0]).astype(int), 0, v.width - 1)
-        row = np.clip(np.floor(uv[:, 1]).astype(int), 0, v.height - 1)
-        colours[sel] = v.rgb[row, col]
+    P, _ = densify(views, points[keep].reshape(-1, 3), [tracks_all[k] for k in keep], cfg)
+    colours = patch_colours(views, P)
     return {"points": P.centre, "normals": P.normal, "colours": colours, "score": P.score, "support": P.vstar.sum(1)}
-
-
-def _clouds_inputs(workspace: Workspace) -> list[Path]:
-    from sfm_face.dense.stage import stage_inputs
-
-    return stage_inputs(workspace)
 
 
 def run_clouds(workspace: Workspace, config: FramesConfig, *, overwrite: bool = False, progress: Progress | None = None) -> StageResult:
@@ -179,7 +163,9 @@ def run_clouds(workspace: Workspace, config: FramesConfig, *, overwrite: bool = 
     rec = workspace.read_sparse_model(min_registered=2, needed_by="the per-instant clouds (--frames)")
     instants = rig_instants(workspace, rec, min_images=config.min_images)
     out_dir = workspace.instant_clouds_dir
-    st = workspace.stage(STAGE_CLOUDS, config.dense, FORMAT, inputs=_clouds_inputs(workspace), after=["mapping", "subject", "refine"],
+    from sfm_face.dense.stage import stage_inputs
+
+    st = workspace.stage(STAGE_CLOUDS, config.dense, FORMAT, inputs=stage_inputs(workspace), after=["mapping", "subject", "refine"],
                          outputs=[out_dir], overwrite=overwrite)
     if st.current:
         return st.skipped(out_dir)
