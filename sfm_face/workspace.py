@@ -263,7 +263,7 @@ class Workspace:
             return self
         self.create()
         fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o666)
-        if not _try_lock(fd):
+        if not try_lock(fd):
             try:
                 other = os.read(fd, 200).decode(errors="replace").strip() or "another process"
             finally:
@@ -545,8 +545,11 @@ class Workspace:
 _LOCKS: dict[str, tuple[int, int]] = {}
 
 
-def _try_lock(fd: int) -> bool:
-    """An exclusive, non-blocking lock on an open file (flock; msvcrt on Windows)."""
+def try_lock(fd: int) -> bool:
+    """An exclusive, non-blocking lock on an open file (flock; msvcrt on Windows).
+
+    Public: the workspace lock and batch's ``OUT/batch.lock`` both take it; False when another process holds it.
+    """
     try:
         import fcntl
     except ImportError:  # Windows

@@ -29,7 +29,7 @@ from typing import Any
 
 from sfm_face.batch.worker import STAGES
 from sfm_face.errors import InputError, WorkspaceBusyError
-from sfm_face.workspace import Workspace, _try_lock, atomic_path
+from sfm_face.workspace import Workspace, atomic_path, try_lock
 
 #: batch.csv's columns, in order (docs/batch.md says what each holds).
 COLUMNS: tuple[str, ...] = (
@@ -96,13 +96,13 @@ class BatchFolder:
         return self.root / ".sfm-face-batch.lock"
 
     def _hold(self) -> int:
-        """The lock file's descriptor, locked by :func:`sfm_face.workspace._try_lock` (OUT exists).
+        """The lock file's descriptor, locked by :func:`sfm_face.workspace.try_lock` (OUT exists).
 
         Raises:
             WorkspaceBusyError: another batch holds OUT.
         """
         fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o666)
-        if not _try_lock(fd):
+        if not try_lock(fd):
             try:
                 other = os.read(fd, 200).decode(errors="replace").strip() or "another process"
             finally:

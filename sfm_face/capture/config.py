@@ -24,6 +24,9 @@ class SyncConfig:
     max_offset_s: float = 0.0  # largest |offset| searched; 0: any that leaves min_overlap_s of common time
     min_overlap_s: float = 0.5  # clips must share at least this much time (shorter overlaps are not searched)
     audio_band_hz: tuple[float, float] = (200.0, 8000.0)  # band kept before GCC-PHAT: claps and voices, no hum/hiss
+    audio_envelope_hz: float = 1000.0  # rate of the coarse whitened-envelope search over the whole lag window (1 ms samples: 48x less than 48 kHz)
+    audio_fine_segment: int = 1 << 15  # samples per segment of the fine, full-rate GCC-PHAT around the coarse peak (0.68 s at 48 kHz; its memory)
+    audio_lobe_s: float = 0.002  # half width of the correlation's main lobe, excluded from the sidelobe statistics of the confidence
     audio_min_psr: float = 12.0  # audio pairs below this peak-to-sidelobe ratio are weak (noise-only PSR ~ 4-5, measured)
     visual_max_size: int = 160  # longest side of the grey frames of the motion signal (160 px: 3 ms/frame at 1080p)
     visual_upsample: int = 10  # grid step of the motion signal = 1 / (upsample * highest fps): sub-frame lags

@@ -127,7 +127,8 @@ def _audio_pair(
     lmax = int(math.ceil((hi - (sa - sb)) * rate))
     # A 1 kHz whitened-envelope search over the whole window, then full rate around its peak:
     # memory does not follow the tracks' length (docs/capture_sync.md, "Audio sync memory").
-    pk: Peak = gcc_phat_two_stage(xa, xb, min_lag=lmin, max_lag=lmax, lobe_s=0.002, band=config.audio_band_hz, rate=rate)
+    pk: Peak = gcc_phat_two_stage(xa, xb, min_lag=lmin, max_lag=lmax, lobe_s=config.audio_lobe_s, band=config.audio_band_hz, rate=rate,
+                                  envelope_rate=config.audio_envelope_hz, segment=config.audio_fine_segment)
     delay = (sa - sb) + pk.lag / rate
     return PairResult(a=a, b=b, method="audio", delay_s=delay, confidence=pk.psr / config.audio_min_psr, psr=pk.psr, peak=pk.value)
 
@@ -267,6 +268,11 @@ def measure_offsets(
         ConfigError: manual offsets of the wrong length.
     """
     progress = progress or Progress()
+    if not (config.audio_envelope_hz > 0 and config.audio_fine_segment >= 256 and config.audio_lobe_s > 0):
+        raise ConfigError(
+            f"sync: audio_envelope_hz {config.audio_envelope_hz:g}, audio_fine_segment {config.audio_fine_segment} and "
+            f"audio_lobe_s {config.audio_lobe_s:g} must be > 0, >= 256 and > 0; fix the config (defaults 1000, 32768, 0.002)"
+        )
     videos = [Path(v) for v in videos]
     infos = probe_videos(videos, config)
     n = len(videos)
