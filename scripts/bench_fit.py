@@ -30,8 +30,13 @@ head.obj --videos --deform jaw,ears -o CAP`, then `sfm-face run CAP/videos/phone
 on them; each frame ``WS/fit/frames/frame_NNNN.obj`` is compared with the truth at its instant,
 ``deform_sample_head(rest vertices, t, config)`` at the instant's true time (the capture's clock: phone 1's frame
 times in ``gt/subject_poses.json``, interpolated as the resampled image was), carried into the model frame by the
-similarity of the true camera centres in the subject frame onto the reconstructed ones (Umeyama) and
-``orientation.json``. Nothing else is given (no masks, no cameras): the alignment uses the true camera centres.
+similarity of the true camera centres in the subject frame onto the reconstructed ones (Umeyama), refined by
+:func:`still_surface_alignment` (``--track-align surface``, the default: the workspace's mesh laid onto the still parts
+of the true rest surface; ``cameras``: the camera centres alone, whose similarity carries the reconstruction's focal
+length error), and ``orientation.json``; the given landmarks sit in the same place. Nothing else is given (no masks, no
+cameras): the alignment uses the true camera centres and the true rest surface. Per instant it also prints the cloud's
+median distance on the jaw to the truth at that instant and at rest, and on the still parts (``jaw@t%``, ``jaw@0%``,
+``still%``).
 """
 
 from __future__ import annotations
@@ -217,17 +222,51 @@ def seen_vertices(truth_vertices: NDArray[np.float64], triangles: NDArray[np.int
     return vis.sum(axis=1) >= min_phones
 
 
-def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, level: int | None) -> list[dict[str, Any]]:
+def still_surface_alignment(points: NDArray[np.float64], truth: NDArray[np.float64], triangles: NDArray[np.int64],
+                            still: NDArray[np.bool_], diagonal: float, iterations: int = 40) -> tuple[float, NDArray[np.float64], NDArray[np.float64]]:
+    """Similarity ``truth_from_points`` = (c, Q, q) that lays ``points`` (the workspace's mesh, carried into the truth's frame
+    by the camera centres) onto the parts of the truth that do not move (``still``: (V,) of the truth's vertices).
+
+    Trimmed point-to-point ICP with scale (Besl & McKay 1992; each step Umeyama 1991) from the identity onto the still
+    vertices and their faces' centroids, the trimming distance 3% -> 0.5% of ``diagonal``; deterministic (KD-tree, no
+    threads). The reconstruction fixes the subject only up to a similarity, and its cameras fix one that carries the
+    model's own error: a focal length x% long shrinks the subject against its cameras (docs/rig.md), so the camera centres
+    place the truth up to 2.6% of the diagonal and 6% of scale off the subject's surface (the rig workspaces of
+    docs/fit.md); this is the subject's own gauge, found on the mesh (not on the fit) and over the parts that stay still.
+    """
+    from scipy.spatial import cKDTree
+
+    from sfm_face.geometry.transforms import umeyama
+
+    faces = triangles[still[triangles].all(axis=1)]
+    target = np.concatenate([truth[still], truth[faces].mean(axis=1)])
+    tree = cKDTree(target)
+    c, Q, q = 1.0, np.eye(3), np.zeros(3)
+    for k in range(iterations):
+        x = c * points @ Q.T + q
+        d, nn = tree.query(x)
+        keep = d < diagonal * max(0.03 * 0.8**k, 0.005)
+        if keep.sum() < 10:
+            break
+        c, Q, q = umeyama(points[keep], target[nn[keep]])
+    return c, Q, q
+
+
+def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, level: int | None,
+                       align: str = "surface") -> list[dict[str, Any]]:
     """`sfm-face fit WS --frames` on a rig reconstruction of the deforming head, per instant against the truth (module
     docstring). Returns one row per instant: its true time, p90 / mean vertex error over the vertices 2+ phones see at
     that instant (:func:`seen_vertices`) and p90 over all (% of the diagonal), p90 of the first fit held still (not
     tracked) over the same vertices, the seen and matched shares, the cloud's points and seconds."""
     import dataclasses
 
+    from scipy.spatial import cKDTree
+
+    from sfm_face.dense.ply import read_points_ply
     from sfm_face.evaluate.poses import poses_from_reconstruction
     from sfm_face.evaluate.rig import load_rig_ground_truth
     from sfm_face.fit import frames as frames_stage
-    from sfm_face.fit.stage import FitConfig
+    from sfm_face.fit.stage import FitConfig, distance_to_surface
     from sfm_face.fit.stage import run as fit_run
     from sfm_face.geometry import frame
     from sfm_face.geometry.transforms import umeyama
@@ -250,13 +289,29 @@ def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, lev
     names = sorted(n for n in est if n in truth.cameras)
     s, R, t = umeyama(np.array([truth.cameras[n].centre for n in names]), np.array([est[n].centre for n in names]))  # colmap_from_subject
     model_from_colmap = frame.load(ws) or frame.Similarity.identity()
+    c, Q, q = 1.0, np.eye(3), np.zeros(3)  # subject_from_reconstruction after the camera centres: identity for "cameras"
+    rest_faces = np.asarray(load_mesh(gt_dir / "mesh_subject.ply").triangles, np.int64)
+    far = rendered - deform_sample_head(rendered, motion.period_s / 2, motion)  # the motion at its widest
+    moving = np.linalg.norm(far, axis=1) > 1e-3 * diag
+    jaw_only = dataclasses.replace(motion, parts=(DeformPart.JAW,))
+    jaw_part = np.linalg.norm(rendered - deform_sample_head(rendered, motion.period_s / 2, jaw_only), axis=1) > 1e-3 * diag
+    if align == "surface":
+        from sfm_face.surface.poisson import read_mesh_ply
+        from sfm_face.surface.stage import latest_mesh
+
+        mesh_file = latest_mesh(ws)
+        if mesh_file is None:
+            raise SystemExit(f"{workspace}: no mesh to align the truth on; run `sfm-face run ... --until mesh` first")
+        near_moving = cKDTree(rendered[moving]).query(rendered)[0] < 0.03 * diag  # the mesh there blurs the instants
+        mesh_in_subject = ((model_from_colmap.inverse().apply(read_mesh_ply(mesh_file).vertices) - t) @ R) / s
+        c, Q, q = still_surface_alignment(mesh_in_subject, rendered, rest_faces, ~near_moving, diag)
 
     def in_model(x: NDArray[np.float64]) -> NDArray[np.float64]:
-        return model_from_colmap.apply(s * x @ R.T + t)
+        return model_from_colmap.apply(s * ((x - q) @ Q / c) @ R.T + t)
 
     instants = list(frames_stage.rig_instants(ws, rec))
     times = _instant_truth_times(keyframes, gt_dir, instants)
-    scale = s * model_from_colmap.s
+    scale = s * model_from_colmap.s / c
     tmp = Path(tempfile.mkdtemp(prefix="bench_track_"))
     moved = smooth_field(tv, amplitude=0.02, seed=seed)
     lines = [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in moved] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in tf]
@@ -287,11 +342,25 @@ def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, lev
         cams = [truth.cameras[n] for n in truth.instants[name]]
         on = seen_vertices(at_t, tf, gt_dir, deform_sample_head(rendered, t_true, motion), cams)
         cf = clouds.figures["instants"][name]
+        # the instant's cloud against the truth at that instant and at rest, over its points on the jaw and on the still parts
+        pts = read_points_ply(ws.instant_cloud_path(name))
+        xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=1).astype(np.float64)
+        in_truth = c * (((xyz - t) @ R) / s) @ Q.T + q
+        moved = deform_sample_head(rendered, t_true, motion)
+        d_t = distance_to_surface(in_truth, moved, rest_faces) / diag
+        d_rest = distance_to_surface(in_truth, rendered, rest_faces) / diag
+        _, nearest = cKDTree(moved).query(in_truth)
+        on_jaw, on_still = jaw_part[nearest], ~moving[nearest]
         held = np.linalg.norm(fitted - in_model(at_t), axis=1)[on] / (diag * scale)  # the first fit, not tracked
         rows.append({"seed": seed, "instant": name, "t": t_true, "p90_seen": 100 * np.percentile(e[on], 90),
                      "p90_held": 100 * np.percentile(held, 90),
                      "mean_seen": 100 * e[on].mean(), "p90_all": 100 * np.percentile(e, 90), "seen": 100 * on.mean(),
-                     "matched": 100 * np.mean(doc["frames"][name]["matched_vertices"]), "points": cf["points"], "seconds": cf["seconds"]})
+                     "matched": 100 * np.mean(doc["frames"][name]["matched_vertices"]), "points": cf["points"], "seconds": cf["seconds"],
+                     "cloud_jaw_t": 100 * float(np.median(d_t[on_jaw])) if on_jaw.any() else float("nan"),
+                     "cloud_jaw_rest": 100 * float(np.median(d_rest[on_jaw])) if on_jaw.any() else float("nan"),
+                     "cloud_still": 100 * float(np.median(d_t[on_still])) if on_still.any() else float("nan"),
+                     "gauge_scale": c, "gauge_shift_pct": 100 * float(np.linalg.norm(q)) / diag,
+                     "gauge_deg": float(np.degrees(np.arccos(np.clip((np.trace(Q) - 1) / 2, -1.0, 1.0))))})
     return rows
 
 
@@ -313,19 +382,27 @@ def main(argv: list[str] | None = None) -> int:
                     help="instead: `fit --frames` on these rig workspaces of deforming captures (one per seed, in --seeds order)")
     ap.add_argument("--track-gt", type=Path, nargs="+", default=None, metavar="GT", help="their captures' gt/ folders (same order)")
     ap.add_argument("--frames-level", type=int, default=None, help="the per-instant clouds' pyramid level (default: FramesConfig's)")
+    ap.add_argument("--track-align", choices=["surface", "cameras"], default="surface",
+                    help="where the truth (and the given landmarks) sit in the workspace: the camera centres' similarity refined on the "
+                         "still parts of the workspace's mesh (surface), or the camera centres' alone (cameras: the figures before)")
     args = ap.parse_args(argv)
     from sfm_face.fit.nonrigid import NonrigidConfig
 
     if args.track_videos:
         gts = args.track_gt or [w.parent / w.name.replace("ws", "cap") / "gt" for w in args.track_videos]
         print(f"{'seed':>4} {'instant':15} {'t s':>5} {'p90%':>6} {'mean%':>6} {'p90all%':>7} {'held%':>6} {'seen%':>5} {'match%':>6} "
-              f"{'points':>6} {'cloud s':>7}")
+              f"{'points':>6} {'cloud s':>7} {'jaw@t%':>6} {'jaw@0%':>6} {'still%':>6}")
         worst = 0.0
         for seed, ws, gt in zip(args.seeds, args.track_videos, gts, strict=False):
-            for r in bench_track_videos(ws, gt, seed, args.faces, args.frames_level):
+            rows = bench_track_videos(ws, gt, seed, args.faces, args.frames_level, args.track_align)
+            if rows:
+                print(f"   {seed} gauge ({args.track_align}): the truth moved from the camera centres' place by scale {rows[0]['gauge_scale']:.4f}, "
+                      f"{rows[0]['gauge_deg']:.2f} deg, {rows[0]['gauge_shift_pct']:.2f}% of the diagonal", flush=True)
+            for r in rows:
                 worst = max(worst, r["p90_seen"])
                 print(f"{r['seed']:>4} {r['instant']:15} {r['t']:5.2f} {r['p90_seen']:6.3f} {r['mean_seen']:6.3f} {r['p90_all']:7.3f} "
-                      f"{r['p90_held']:6.3f} {r['seen']:5.1f} {r['matched']:6.1f} {r['points']:>6} {r['seconds']:7.1f}", flush=True)
+                      f"{r['p90_held']:6.3f} {r['seen']:5.1f} {r['matched']:6.1f} {r['points']:>6} {r['seconds']:7.1f} "
+                      f"{r['cloud_jaw_t']:6.2f} {r['cloud_jaw_rest']:6.2f} {r['cloud_still']:6.2f}", flush=True)
         print(f"bound: p90 <= 1.5% at every instant (over the vertices 2+ phones see at that instant); worst {worst:.3f}%")
         return 0
 

@@ -134,11 +134,11 @@ def test_frames_track_the_jaw_one_topology_and_the_glb_loads(rig_ws: tuple[Path,
         truth = deform_sample_head(tv, t, MOTION)
         errors.append(np.percentile(np.linalg.norm(v - truth, axis=1), 90) / diag)
         held.append(np.percentile(np.linalg.norm(fitted - truth, axis=1), 90) / diag)  # the fit not tracked
-    # measured (all vertices, the unseen back included): p90 0.54% at rest, 1.57-1.68% fully open (the jaw and the ears
-    # move the truth by up to 7.5%), where the fit not tracked is 0.53% and 1.90%: the tracking follows a little of the
-    # motion (its jaw and ears: 6.3% against 7.0%); the issue's 1.5% at every instant is not met (docs/fit.md)
+    # measured (all vertices, the unseen back included): p90 0.42% at rest, 1.57% fully open (the jaw and the ears
+    # move the truth by up to 7.5%), where the fit not tracked is 0.38% and 1.99%: the tracking follows a little of the
+    # motion; the issue's 1.5% at every instant is not met (docs/fit.md)
     assert errors[0] < 0.01 and errors[1] < 0.025, errors
-    assert errors[1] < held[1], (errors, held)  # never worse than the fit held still (measured 0.83-0.89 of it)
+    assert errors[1] < held[1], (errors, held)  # never worse than the fit held still (measured 0.79 of it)
     g = pygltflib.GLTF2().load(str(root / "fit" / "animation.glb"))
     prim = g.meshes[0].primitives[0]
     assert len(prim.targets) == len(TIMES) - 1  # a morph target per frame after the first
@@ -154,6 +154,40 @@ def test_frames_track_the_jaw_one_topology_and_the_glb_loads(rig_ws: tuple[Path,
                      "--no-texture", "--frames")
     assert code == 0 and "up to date" in out, out
     assert (root / "fit" / "animation.glb").read_bytes() == before
+
+
+def test_instant_clouds_stay_inside_the_given_masks(rig_ws: tuple[Path, np.ndarray, np.ndarray, float]) -> None:
+    """Masks that were given (here the silhouettes; the videos' motion masks in `sfm-face run`) are taken as they are, as
+    the dense stage takes them: no protrusion pass beyond them. A point of the subject projects inside its silhouette in
+    every phone, so a cloud point outside a grown mask is one the masks said is not the subject."""
+    import pycolmap
+
+    from sfm_face.dense.config import DenseConfig
+    from sfm_face.dense.ply import read_points_ply
+
+    root = rig_ws[0]
+    if not (root / "dense" / "instants").is_dir():
+        pytest.skip("needs the command's run above")
+    rec = pycolmap.Reconstruction(str(root / "sparse" / "0"))
+    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * DenseConfig().mask_margin_px + 5,) * 2)  # the stage's margin + 2 px
+    for ply in sorted((root / "dense" / "instants").glob("*.ply")):
+        pts = read_points_ply(ply)
+        xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=1).astype(np.float64)
+        outside = np.zeros(len(xyz), bool)
+        for im in rec.images.values():
+            if not im.name.endswith(f"/{ply.stem}.png"):
+                continue
+            mask = cv2.dilate(cv2.imread(str(root / "masks" / f"{im.name}.png"), cv2.IMREAD_GRAYSCALE), grow) > 0
+            cam_from_world = im.cam_from_world().matrix()
+            in_cam = xyz @ cam_from_world[:, :3].T + cam_from_world[:, 3]
+            fx_fy_cx_cy = np.asarray(rec.cameras[im.camera_id].params)  # PINHOLE, COLMAP's pixels
+            uv = in_cam[:, :2] / in_cam[:, 2:] * fx_fy_cx_cy[[0, 1]] + fx_fy_cx_cy[[2, 3]]
+            u, v = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+            inside = (u >= 0) & (v >= 0) & (u < mask.shape[1]) & (v < mask.shape[0])
+            outside |= ~inside
+            outside[inside] |= ~mask[v[inside], u[inside]]
+        # measured: 0.15% and 0.40% of the 2 clouds' points; 8.9% with the protrusion pass (up to 30 px beyond the masks)
+        assert outside.mean() < 0.01, (ply.name, outside.mean())
 
 
 def test_an_interrupted_cloud_run_resumes(rig_ws: tuple[Path, np.ndarray, np.ndarray, float], tmp_path: Path) -> None:

@@ -7,7 +7,9 @@ frame: the images ``phoneK/frame_NNNN.png`` of one file name are one instant. `s
    dense stage's own code (:func:`sfm_face.dense.pmvs.densify`, Furukawa & Ponce 2010) on that instant's images only,
    with the rig's poses as they are in ``sparse/0`` (no new SfM, nothing adjusted), their subject masks, and as seeds
    the sparse points that 2+ of those images observe. 3-4 views: 2-image patches, hole filling and the rescue are on
-   (the dense stage's choice for <= 4 views); ``FramesConfig.dense`` sets the level. Each cloud is
+   (the dense stage's choice for <= 4 views); ``FramesConfig.dense`` sets the level. As in the dense stage, masks the
+   user or the videos' motion gave are taken as they are: no protrusion pass beyond them (only beyond the subject
+   stage's own masks, ``masks_source`` ``auto``). Each cloud is
    ``dense/instants/frame_NNNN.ply`` (COLMAP's frame, like ``dense/points.ply``) with a ``.json`` beside it (its
    figures and the key it was made with): an interrupted run keeps the instants it finished, and the next one makes
    only the others.
@@ -47,7 +49,7 @@ logger = logging.getLogger(__name__)
 
 STAGE_CLOUDS = "instants"
 STAGE_FRAMES = "frames"
-FORMAT = 1  # format of dense/instants/*.ply + .json and of fit/frames/frames.json
+FORMAT = 2  # format of dense/instants/*.ply + .json and of fit/frames/frames.json (2: no protrusion beyond given masks)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -58,14 +60,16 @@ class FramesConfig:
     # level 1 (half size): scripts/bench_fit.py --track-videos, 640x360, measured 4-8 s per instant at level 1 against
     # 15-30 s at level 0 on 2 loaded cores, the vertex error within 0.1% of the diagonal of level 0's (docs/fit.md)
     track: TrackConfig = field(default_factory=lambda: TrackConfig(  # the per-instant refinement (sfm_face.fit.track)
-        refine=dataclasses.replace(TrackConfig().refine, tangent=0.01, spring=10.0, slide=0.0), rest_first=True))
+        refine=dataclasses.replace(TrackConfig().refine, tangent=0.01, spring=1.0, slide=0.0, reject=0.02), rest_first=True))
     # a one-sided, noisy cloud: vertices beyond its rim (1% of the diagonal along it) unmatched, the springs resting on the
-    # first fit (not on the previous instant: the noise does not add up) and 10 x stiffer than on ground-truth scans.
-    # scripts/bench_fit.py --track-videos seed 0 (tuned on): worst instant p90 3.98% with TrackConfig() as on the
-    # ground-truth scans, 3.34% with the rim test, 2.74% with both, 3.07% with the stiff springs too; but springs of 0.6
-    # made tests/test_fit_frames.py's open instant worse than the fit not tracked (3.3% against 1.9%), 10 better (1.6%).
-    # No sliding term (`slide` 0): with TrackConfig's 1 the worst instants were 3.06 / 3.51 / 2.82% (seeds 0-2), with 0
-    # 2.76 / 3.35 / 2.57% (the fit's own sliding term on, docs/fit.md)
+    # first fit (not on the previous instant: the noise does not add up), no sliding term (`slide` 0: TrackConfig's 1 held
+    # the jaw back, worst instants 3.06 / 3.51 / 2.82% against 2.76 / 3.35 / 2.57%, seeds 0-2, the camera gauge), and a
+    # cloud point further than 2% of the diagonal not matched (`reject`; a tenth of a cloud's points lie 1-2% off the
+    # surface, and at 5% they pulled the still parts: near rest the tracked frames were worse than the fit not tracked,
+    # 1.0-1.4% against 0.75-0.94% on seeds 0 and 2), which lets the springs be softer (1; 10 before). scripts/bench_fit.py
+    # --track-videos, the still-surface gauge (docs/fit.md), seed 0 tuned on: worst instant 2.84 -> 2.75%, near rest
+    # 1.05-1.24 -> 0.66-0.76%; seeds 1, 2: worst 2.99 -> 2.78%, 2.66 -> 2.50%, mean over the instants 1.92 -> 1.85%,
+    # 1.93 -> 1.72%; tests/test_fit_frames.py's open instant 1.57% (the fit not tracked 1.99%)
     min_images: int = 2  # an instant needs this many registered images (phones) for a cloud; others are left out
     min_points: int = 200  # an instant whose cloud has fewer points is left out of the tracking (named in the log)
 
@@ -140,6 +144,9 @@ def instant_cloud(workspace: Workspace, rec: Any, image_ids: list[int], config: 
 
     model = _InstantModel(rec, image_ids)
     cfg = resolve_level(config, model)
+    if cfg.protrusion is None and workspace.read_subject().get("masks_source") != "auto":
+        # the dense stage's rule (dense.stage.run): masks the user or the videos' motion gave are taken as they are
+        cfg = dataclasses.replace(cfg, protrusion=False)
     views, index = load_views(workspace, model, levels=cfg.level + 3, mask_margin_px=cfg.mask_margin_px)  # type: ignore[operator]
     points, tracks_all = seed_points(rec, index)
     keep = [k for k, tr in enumerate(tracks_all) if len(np.unique(tr)) >= 2]  # seeds: points 2+ of this instant's images observe
@@ -170,7 +177,7 @@ def run_clouds(workspace: Workspace, config: FramesConfig, *, overwrite: bool = 
     if st.current:
         return st.skipped(out_dir)
     # what each cloud is made from: an instant's cloud whose sidecar holds this key is reused (an interrupted run resumes)
-    key = json.dumps([st.config_hash, st.record], sort_keys=True, default=str)
+    key = json.dumps([st.config_hash, st.record, FORMAT], sort_keys=True, default=str)
     out_dir.mkdir(parents=True, exist_ok=True)
     for stale in out_dir.glob("*.ply"):
         if stale.stem not in {Path(n).stem for n in instants}:

@@ -4,21 +4,30 @@ Seed 001 (Enciso et al., section III) refines the landmark morph by minimising `
 distances between the scan and the prototype, plus zero-rest-length springs on the prototype's edges (Hoppe et
 al., "Mesh optimization", 1993). Here, with every length divided by the scan's bounding-box diagonal:
 
-    E(X) = sum_i w_i [ (n_i . (x_i - p_i))^2 + beta |x_i - p_i|^2 ]          template -> scan (point to plane + point)
+    E(X) = sum_i rho_i                                                       template -> scan, every vertex:
+             rho_i = pi (n_i . (x_i - p_i))^2 + beta |x_i - p_i|^2   if |x_i - p_i| < tau   (point to plane + point)
+                   = (pi + beta) tau^2                                otherwise             (capped)
          + gamma V / S sum_k min(|x_j(k) - s_k|^2, tau^2)                  scan -> template (the seed's E_dis)
          + alpha sum_(i,j) in edges |(x_i - x_j) - (x0_i - x0_j)|^2         springs (E_spring)
          + lambda sum_l |x_l - q_l|^2                                         landmarks
-         + mu sum_i |T_i (x_i - x0_i)|^2                                     no sliding (T_i = I - m_i m_i^T)
+         + mu sum_i (x_i - x0_i)^T T_i (x_i - x0_i)                          no sliding (T_i = I - m_i m_i^T)
+         + epsilon sum_i |x_i - x0_i|^2                                       a faint anchor (epsilon = 1e-6)
 
+with ``pi`` = ``plane``, ``beta`` = ``point``, ``gamma`` = ``coverage``, ``alpha`` = ``spring``, ``lambda`` =
+``landmark``, ``mu`` = ``slide`` (:class:`NonrigidConfig`), ``V`` template vertices and ``S`` sampled scan points.
+``x0`` is the rest shape (the morph; ``rest`` when given, in tracking the first instant's fit), the start of X
+``start``. The sliding term weighs every vertex alike, matched or not, by ``mu`` against one vertex's distance
+(``T_i`` is idempotent, so it is ``mu |T_i (x_i - x0_i)|^2``). Each step minimises the quadratic with the data
+term ``sum_i w_i [pi (n_i . (x_i - p_i))^2 + beta |x_i - p_i|^2]`` in place of ``sum_i rho_i``.
 ``p_i`` is the scan point nearest the template vertex ``x_i`` (a KD-tree on the scan's points, ``n_i`` its
-normal); ``w_i`` is 1 when it is nearer than ``tau`` and faces the same way as the template there, else 0
-(the solve does not pull the vertex; E charges it ``tau^2`` beyond ``tau``, else its distance); ``s_k`` are scan
+normal); ``w_i`` is 1 when it is nearer than ``tau`` and faces the same way as the template there (and, with
+``tangent``, lies within it along the scan), else 0 (the solve does not pull the vertex); ``s_k`` are scan
 points (a seeded sample) and ``j(k)`` the template vertex nearest each. The springs have rest length zero on the *displacement* from the morph ``x0``, not on the
 positions: springs on positions pull every vertex towards its neighbours and shrink the mesh by its curvature
 (a Laplacian flow); on the displacement they keep the morph's shape and only resist bending it. Neither the data
 terms nor the springs resist a region sliding along the scan (a shift along the surface bends nothing), and on a
 partial reconstruction, off the truth by its own error, the fit slid 1.3-1.6% of the diagonal away from where the
-landmark morph had put the vertices (scripts/bench_fit.py); the last term charges the displacement's part along the
+landmark morph had put the vertices (scripts/bench_fit.py); the sliding term charges the displacement's part along the
 rest shape's surface (``m_i`` its unit normal at vertex i), so the fit moves a vertex across the surface freely and
 along it only against ``mu``. The data term charges every vertex its truncated distance; the normal and rim tests only
 choose which vertices the solve pulls (a vertex flipping between matched and not at a rim would make E jump).
