@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Metric scale against the truth (issue 16, part 3): board, phone distance and `sfm-face measure` on Spot.
 
-    python scripts/bench_scale.py [--rows stills,videos,spot] [--seeds 0,1,2] [--out bench_scale]
+    python scripts/bench_scale.py [--rows stills,videos,spot] [--seeds 0,1,2] [--out bench_scale] [--no-board-focal]
 
 Rows (each run renders its own capture with ``seed``: the phones' heights and the sensor noise change):
 
@@ -10,7 +10,10 @@ Rows (each run renders its own capture with ``seed``: the phones' heights and th
   ``--scale distance:phone1,phone4,D`` with D the GT distance of the two phones.
 - ``videos``: the same head turning before 4 static phones, 640x360, 2 s at 15 fps, the board
   ``charuco,5,7,45,34,DICT_4X4_50`` standing with the phones; `sfm-face run --until sparse` (rig mode), then the
-  board (one estimate per instant) and the distance of phone1 and phone4 (per instant, folders).
+  board (one estimate per instant; it first fixes the rig's focal length and adjusts the rig again, rewriting sparse/0:
+  ``--no-board-focal`` measures the model as mapped) and the distance of phone1 and phone4 (per instant, folders).
+  A capture already in OUT is not rendered again, and a workspace already mapped starts again from its mapped model
+  (``videos_SEED_mapped``), so ``--no-board-focal`` and the default compare on the same model.
 - ``spot``: the Spot benchmark capture of tests/test_dense_spot.py (4 phones 960x540, no board), `sfm-face run
   --scale distance:phone1,phone4,D --until mesh` (Spot read as metres: D in mm), then `sfm-face measure`: its box
   against the GT mesh's box, and against the box of the GT surface seen by 2+ phones (the back of the cow is
@@ -30,6 +33,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import shutil
 import time
 from pathlib import Path
 
@@ -113,10 +117,13 @@ def gt_distance_mm(gt_dir: Path, a: str = "phone1.png", b: str = "phone4.png") -
     return float(np.linalg.norm(gt[a].centre - gt[b].centre)) * MM_PER_UNIT
 
 
+BOARD_FOCAL = True  # --no-board-focal: the board measures the model as mapped (the shared focal length not fixed by it)
+
+
 def _scale(ws: Workspace, spec: str) -> dict:
     from sfm_face import scale
 
-    result = scale.run(ws, scale.ScaleConfig(spec=scale.parse_scale(spec)), overwrite=True)
+    result = scale.run(ws, scale.ScaleConfig(spec=scale.parse_scale(spec), board_focal=BOARD_FOCAL), overwrite=True)
     assert result is not None
     return json.loads(ws.scale_path.read_text())
 
@@ -164,13 +171,19 @@ def row_videos(out: Path, seed: int) -> dict:
     if not (cap / "gt" / "board.json").exists():
         render_videos(make_sample_head(out / "head"), cap, cfg)
     ws = Workspace(out / f"videos_{seed}_ws")
+    mapped = out / f"videos_{seed}_mapped"  # sparse/0 as the mapping left it: the board (board_focal) rewrites sparse/0
     t0 = time.perf_counter()
     pcfg = dataclasses.replace(pipeline.PipelineConfig(), until=pipeline.Stage.SPARSE)
-    pipeline.run(sorted((cap / "videos").glob("*.mp4")), ws, pcfg)
+    if mapped.is_dir() and (ws.root / "manifests" / "mapping.json").exists():
+        shutil.copytree(mapped, ws.sparse_model_dir(0), dirs_exist_ok=True)  # --reuse: from the same mapped model
+    else:
+        pipeline.run(sorted((cap / "videos").glob("*.mp4")), ws, pcfg)
+        shutil.copytree(ws.sparse_model_dir(0), mapped, dirs_exist_ok=True)
     t1 = time.perf_counter()
-    truth = truth_rig(ws, cap / "gt")
-    board = _scale(ws, f"board:{spec}")
+    focal_mapped = float(np.mean([c.params[0] for c in ws.read_sparse_model().cameras.values()]))
+    board = _scale(ws, f"board:{spec}")  # first: with board_focal it adjusts the rig again, and the truths are of that model
     t2 = time.perf_counter()
+    truth = truth_rig(ws, cap / "gt")
     dist = _scale(ws, f"distance:phone1,phone4,{gt_distance_mm(cap / 'gt'):.3f}")
     from sfm_face.evaluate.rig import load_rig_ground_truth
 
@@ -184,7 +197,8 @@ def row_videos(out: Path, seed: int) -> dict:
     return {"row": "videos", "seed": seed, "mode": ws.read_report().get("stages", {}).get("pipeline", {}).get("mode"),
             "board_err_pct": 100 * (board["mm_per_unit"] / truth - 1), "board_unc_pct": 100 * board["uncertainty_rel"],
             "board_vs_structure_pct": 100 * (board["mm_per_unit"] / structure - 1), "structure_vs_cameras_pct": 100 * (structure / truth - 1),
-            "focal_err_pct": 100 * (focal / focal_gt - 1),
+            "focal_mapped_err_pct": 100 * (focal_mapped / focal_gt - 1), "focal_err_pct": 100 * (focal / focal_gt - 1),
+            "focal_applied": board["details"]["focal"]["applied"],
             "instants": len(board["details"]["groups"]), "views": len(board["details"]["seen_by"]),
             "distance_err_pct": 100 * (dist["mm_per_unit"] / truth - 1), "distance_unc_pct": 100 * dist["uncertainty_rel"],
             "run_s": t1 - t0, "scale_s": t2 - t1}
@@ -230,7 +244,10 @@ def main() -> None:
     ap.add_argument("--rows", default="stills,videos,spot")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--out", type=Path, default=Path("bench_scale"))
+    ap.add_argument("--no-board-focal", action="store_true", help="the board does not fix the rig's focal length (the state before)")
     args = ap.parse_args()
+    global BOARD_FOCAL
+    BOARD_FOCAL = not args.no_board_focal
     logging.basicConfig(level=logging.WARNING)
     args.out.mkdir(parents=True, exist_ok=True)
     results = []

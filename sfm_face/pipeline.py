@@ -284,7 +284,8 @@ def run_after_sparse(workspace: Workspace, config: PipelineConfig, *, overwrite:
     out["refine"] = refine.run(workspace, config.refine, config.dense, mapper or config.sparse.mapper, overwrite=overwrite, progress=progress)
     from sfm_face import scale
 
-    scaled = scale.run(workspace, config.scale, overwrite=overwrite, progress=progress)  # None: no scale asked, none recorded
+    scaled = scale.run(workspace, config.scale, overwrite=overwrite, progress=progress,  # None: no scale asked, none recorded
+                       mapper=mapper or config.sparse.mapper)  # a board in rig mode adjusts the rig again with these options
     if scaled is not None:
         out["scale"] = scaled
     if stop >= _ORDER.index(Stage.DENSE):

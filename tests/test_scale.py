@@ -5,7 +5,11 @@ capture reconstructed by the sparse stage; the true millimetres per COLMAP unit 
 from the estimated camera centres to the ground-truth ones (Umeyama) times the scene's mm per unit (1000: the head
 is in metres). Measured (this capture, seed 0): board 0.17% off (bound 0.5%; its per-view spread 0.11%), phone
 distance 0.0003% (bound 1%), two board corners picked as pixels in two images 0.09% (bound 0.5%); rendered corners
-within 0.11 px RMS of their GT projections in the three views that face the board.
+within 0.11 px RMS of their GT projections in the three views that face the board. The board's focal length in rig
+mode (scale.calibrate) is checked on a rig model built here (4 phones, the board's corners projected through the true
+focal length with 0.1 px noise): a focal length 1.5% long comes back within 0.16%, and rotations 0.15 deg off are
+turned back under the prior (0.26%; held, 1.5%). The videos themselves are too slow for the suite:
+scripts/bench_scale.py --rows videos (docs/scale.md).
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pycolmap
 import pytest
 from typer.testing import CliRunner
 
@@ -27,6 +32,8 @@ from sfm_face.geometry.camera import Camera
 from sfm_face.geometry.transforms import umeyama
 from sfm_face.measure import MeasureConfig, landmark_distances, measure_mesh, read_landmarks
 from sfm_face.measure import run as measure
+from sfm_face.scale.board import Detection
+from sfm_face.scale.calibrate import rig_board_focal
 from sfm_face.scale.sources import phone_distance, read_points, resolve_phone
 from sfm_face.scale.spec import ScaleKind, parse_board, parse_scale
 from sfm_face.scale.triangulate import normalised_points, triangulate, triangulate_robust
@@ -157,6 +164,90 @@ def test_board_scale_within_half_a_percent(board_ws: Workspace, board_capture: P
     assert again is not None and not again.ran  # current: not redone
     kept = scale.run(board_ws, scale.ScaleConfig())  # no spec: the recorded one, still current
     assert kept is not None and not kept.ran and kept.figures["mm_per_unit"] == doc["mm_per_unit"]
+
+
+def test_board_scale_on_stills_keeps_the_mapped_cameras(board_ws: Workspace) -> None:
+    # the board fixes the focal length only in rig mode: photos keep the mapping's cameras, sparse/0 is not rewritten
+    before = board_ws.digest(board_ws.sparse_model_dir(0))
+    scale.run(board_ws, scale.ScaleConfig(spec=parse_scale(f"board:{BOARD}")), overwrite=True)
+    focal = json.loads(board_ws.scale_path.read_text())["details"]["focal"]
+    assert not focal["applied"] and "not a rig" in focal["why"]
+    assert board_ws.digest(board_ws.sparse_model_dir(0)) == before
+
+
+def _rig_board_model(focal_model: float, phones: tuple[float, ...], mm_per_unit: float, noise_px: float, turn_deg: float = 0.0
+                     ) -> tuple[pycolmap.Reconstruction, list[Detection], float]:
+    """A rig model of phones at ``phones`` degrees around a board beside the subject they look at (true focal 554.26 px,
+    640x360), the model's cameras
+    at ``focal_model``, its layout true in units of ``mm_per_unit`` mm; the board's corners as the phones see them
+    through the true focal length, with Gaussian noise; the model's phones but the first turned by ``turn_deg`` in the rig
+    (a mapping's rotation error); returns the model, the detections and the true focal length."""
+    f_true, w, h = 554.26, 640, 360
+    board = parse_board(BOARD)
+    obj = np.asarray(board.board().getChessboardCorners(), np.float64).reshape(-1, 3)
+    X = (obj - obj.mean(0)) / mm_per_unit  # the board in the model's frame and unit, facing -z
+    subject = np.array([280.0, 0.0, 0.0]) / mm_per_unit  # what the phones look at: the board stands beside it
+    rng = np.random.default_rng(3)
+    rec = pycolmap.Reconstruction()
+    poses = []
+    for k, a in enumerate(np.radians(phones)):
+        centre = np.array([np.sin(a), 0.15 * (k % 2), -np.cos(a)]) * (800.0 + 150.0 * k) / mm_per_unit
+        z = subject - centre
+        z /= np.linalg.norm(z)
+        x = np.cross([0.0, 1.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])
+        poses.append((R, -R @ centre))
+        rec.add_camera(pycolmap.Camera(model="SIMPLE_RADIAL", width=w, height=h, params=[focal_model, w / 2, h / 2, 0.0], camera_id=k + 1))
+    rig = pycolmap.Rig(rig_id=1)
+    R1, t1 = poses[0]
+    for k, (R, t) in enumerate(poses):  # sensor_from_rig = cam_k_from_world o world_from_cam_1
+        sid = rec.cameras[k + 1].sensor_id
+        if k == 0:
+            rig.add_ref_sensor(sid)
+        else:
+            axis = rng.normal(size=3)
+            turn = cv2.Rodrigues(np.radians(turn_deg) * axis / np.linalg.norm(axis))[0]  # the mapping's error
+            rig.add_sensor(sid, pycolmap.Rigid3d(pycolmap.Rotation3d(turn @ R @ R1.T), turn @ (t - R @ R1.T @ t1)))
+    rec.add_rig(rig)
+    frame = pycolmap.Frame(frame_id=1, rig_id=1)
+    frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R1), t1)
+    images, detections = [], []
+    for k, (R, t) in enumerate(poses):
+        name = f"phone{k + 1}/frame_0000.png"
+        im = pycolmap.Image(name=name, camera_id=k + 1, image_id=k + 1)
+        im.frame_id = 1
+        frame.add_data_id(im.data_id)
+        images.append(im)
+        Xc = X @ R.T + t
+        uv = f_true * Xc[:, :2] / Xc[:, 2:3] + [w / 2, h / 2]
+        detections.append(Detection(name=name, ids=np.arange(len(obj)), pixels=uv + rng.normal(0.0, noise_px, uv.shape)))
+    rec.add_frame(frame)
+    for im in images:
+        rec.add_image(im)
+    return rec, detections, f_true
+
+
+def test_rig_board_focal_recovers_the_focal_length_and_scale() -> None:
+    # the model's focal length 1.5% long, its layout true: the board's corners (0.1 px noise) seen by 4 phones fix both
+    rec, dets, f_true = _rig_board_model(554.26 * 1.015, (-40.0, -12.0, 15.0, 45.0), 250.0, 0.1)
+    board = parse_board(BOARD)
+    fit = rig_board_focal(dets, rec, board, 250.0 * 1.05, min_corners=6)
+    assert fit is not None and len(fit.focal) == 1 and fit.focal[0].phones == 4 and fit.focal[0].views == 4
+    f = fit.focal[0]
+    assert abs(f.focal_px / f_true - 1) < 0.003, f  # measured +0.157% (its sd 0.17%)
+    assert abs(fit.mm_per_unit / 250.0 - 1) < 0.003, fit.mm_per_unit  # measured +0.101% (started 5% off)
+    assert 0 < f.sigma_px < 0.005 * f.focal_px and 0.8 < fit.rms_weighted < 1.25  # residuals at the corners' noise: 0.94
+    # the mapping's rotations 0.15 deg off: held, they pull the focal length 1.5% off; free under the prior, 0.26%
+    rec, dets, f_true = _rig_board_model(554.26 * 1.015, (-40.0, -12.0, 15.0, 45.0), 250.0, 0.1, turn_deg=0.15)
+    free = rig_board_focal(dets, rec, board, 250.0, min_corners=6)
+    held = rig_board_focal(dets, rec, board, 250.0, min_corners=6, rotation_sigma_deg=0.0)
+    assert free is not None and held is not None
+    assert abs(free.focal[0].focal_px / f_true - 1) < 0.005, free.focal[0]  # measured -0.264%
+    assert abs(held.focal[0].focal_px / f_true - 1) > 0.01, held.focal[0]  # measured -1.52%
+    assert all(0.1 < v < 0.5 for v in free.rotation_moved_deg.values()) and not held.rotation_moved_deg
+    # one phone sees the board at one angle only: no fit
+    assert rig_board_focal(dets[:1], rec, board, 250.0, min_corners=6) is None
 
 
 def test_distance_between_phones_within_one_percent(board_ws: Workspace, board_capture: Path) -> None:

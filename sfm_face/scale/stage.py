@@ -30,12 +30,12 @@ from typing import Any
 
 import numpy as np
 
-from sfm_face.config import check_value
+from sfm_face.config import MapperConfig, check_value
 from sfm_face.errors import ConfigError, InputError
 from sfm_face.geometry.camera import Camera
 from sfm_face.progress import Progress
 from sfm_face.scale.spec import ScaleKind, ScaleSpec, parse_scale
-from sfm_face.workspace import StageResult, Workspace
+from sfm_face.workspace import StageResult, Workspace, atomic_dir
 
 logger = logging.getLogger(__name__)
 
@@ -55,11 +55,30 @@ class ScaleConfig:
     max_reprojection_px: float = 2.0  # board corners further than this from their triangulated corner are dropped (the
     # rendered boards: 0.07-0.4 px RMS per view)
     max_point_reprojection_px: float = 5.0  # known:MM: pixels picked by hand may miss by this much
+    board_focal: bool = True  # board, rig mode: the board's corners fix the phones' shared focal length (scale.calibrate), the
+    # rig is adjusted again with it and sparse/0 rewritten before the board is measured (videos 640x360, 6 captures: focal
+    # length -0.87..+0.32% -> -0.08..+0.23% off, board 0.26-0.73% -> 0.003-0.28%; docs/scale.md); not with intrinsics
+    # given (a camera with a prior focal length)
+    board_focal_max_change: float = 0.05  # a board focal length further than this share from the model's is not used (a
+    # misread board; the rig's own search spans +-10%)
+    board_focal_max_sigma: float = 0.005  # nor one whose standard deviation (the fit's) is above this share of it (a board
+    # seen nearly face-on by every phone does not fix it; the benchmark's videos: 0.03%)
+    board_focal_rotation_deg: float = 0.1  # the fit may turn each phone in the rig by about this much (a prior's standard
+    # deviation): the rig adjustment's rotations are 0.02-0.28 deg off (docs/rig.md); held as mapped (0), the board's focal
+    # length inherits their error (videos, seed 3: -0.66% instead of +0.12%)
+    board_focal_rounds: int = 5  # board fit and rig adjustment, alternated at most this many times (the layout the fit holds
+    # moves with the focal length; the benchmark's videos: 2-4 rounds to board_focal_tol)
+    board_focal_tol: float = 2e-4  # ... until the board's focal length is within this share of the model's
 
     def __post_init__(self) -> None:
         check_value(self, "min_corners", lo=4, integer=True, why="corners a view must find to see the board")
         check_value(self, "max_reprojection_px", lo=0.1, hi=100.0, why="pixels")
         check_value(self, "max_point_reprojection_px", lo=0.1, hi=1000.0, why="pixels")
+        check_value(self, "board_focal_max_change", lo=0.0, hi=0.5, why="share of the focal length")
+        check_value(self, "board_focal_max_sigma", lo=0.0, hi=0.5, why="share of the focal length")
+        check_value(self, "board_focal_rotation_deg", lo=0.0, hi=10.0, why="degrees")
+        check_value(self, "board_focal_rounds", lo=1, hi=20, integer=True, why="rounds")
+        check_value(self, "board_focal_tol", lo=0.0, hi=0.1, why="share of the focal length")
         if self.spec is not None and self.spec.kind is ScaleKind.KNOWN and not self.points:
             raise ConfigError(f"--scale {self.spec.source!r} needs the two points; give them with --scale-points P.json (docs/scale.md)")
         if self.points and (self.spec is None or self.spec.kind is not ScaleKind.KNOWN):
@@ -87,15 +106,81 @@ def _groups(workspace: Workspace, names: list[str]) -> dict[str, str]:
     return {n: (n.split("/", 1)[1] if rig_layout else "all") for n in names}
 
 
-def _board(workspace: Workspace, rec: Any, spec: ScaleSpec, config: ScaleConfig, progress: Progress) -> tuple[float, float, dict[str, Any]]:
+def _is_rig(rec: Any) -> bool:
+    """A rig model (rig mode): some rig has two or more sensors."""
+    return any(len(list(r.sensor_ids())) > 1 for r in rec.rigs.values())
+
+
+def _board_focal(workspace: Workspace, rec: Any, detections: list[Any], spec: ScaleSpec, config: ScaleConfig,
+                 mapper: MapperConfig) -> dict[str, Any]:
+    """Rig mode: the board's focal length per image size (:func:`sfm_face.scale.calibrate.rig_board_focal`) set in the
+    model and the rig adjusted again with it, until the focal length moves less than ``board_focal_tol``; ``rec`` and
+    sparse/0 rewritten when one was used. Returns the record of what was done (scale.json ``details.focal``)."""
+    from sfm_face.scale.board import estimate
+    from sfm_face.scale.calibrate import as_record, rig_board_focal
+    from sfm_face.sfm.rig import readjust_with_focal
+
+    assert spec.board is not None  # parse_scale makes one for every board spec
+    if not config.board_focal:
+        return {"applied": False, "why": "off (board_focal)"}
+    if not _is_rig(rec):
+        return {"applied": False, "why": "not a rig model (each camera's focal length is the mapping's)"}
+    if any(c.has_prior_focal_length for c in rec.cameras.values()):
+        return {"applied": False, "why": "intrinsics given (a prior focal length): kept"}
+    rounds: list[dict[str, Any]] = []
+    out: dict[str, Any] = {"applied": False, "adjustments": 0, "rounds": rounds}
+    held: dict[str, float] = {}  # image size -> the board's focal length the model holds
+    for _ in range(config.board_focal_rounds):
+        cameras = {im.name: Camera.from_pycolmap(im) for im in rec.images.values() if im.has_pose}
+        start = estimate(detections, cameras, _groups(workspace, sorted(cameras)), spec.board, min_corners=config.min_corners,
+                         max_reprojection_px=config.max_reprojection_px)
+        fit = rig_board_focal(detections, rec, spec.board, start.mm_per_unit, min_corners=config.min_corners,
+                              rotation_sigma_deg=config.board_focal_rotation_deg)
+        if fit is None:
+            out["why"] = "fewer than two phones of the rig see the board"
+            break
+        rows, use = [], {}
+        for est in fit.focal:
+            row = as_record(est)
+            if abs(row["change_rel"]) > config.board_focal_max_change:
+                row["used"], row["why"] = False, f"{100 * row['change_rel']:+.2f}% from the model's: beyond board_focal_max_change"
+            elif not est.sigma_px <= config.board_focal_max_sigma * est.focal_px:
+                row["used"], row["why"] = False, f"standard deviation {100 * est.sigma_px / est.focal_px:.2f}%: beyond board_focal_max_sigma"
+            else:
+                row["used"] = True
+                use.update({cid: est.focal_px for cid in est.camera_ids})
+            if not row["used"]:
+                logger.warning("scale: the board's focal length %s is not used: %s", est.size, row["why"])
+            rows.append(row)
+        rounds.append({"sizes": rows, "mm_per_unit_fit": fit.mm_per_unit, "rms_weighted": fit.rms_weighted,
+                       "view_sigma_px": fit.view_sigma_px, "rotation_moved_deg": fit.rotation_moved_deg})
+        if not use or all(abs(r["change_rel"]) < config.board_focal_tol for r in rows if r["used"]):
+            break  # nothing to use, or the model already holds the board's focal length
+        rounds[-1].update(readjust_with_focal(rec, use, mapper, log_path=workspace.logs_dir / "pycolmap_scale.log"))
+        out["adjustments"] += 1
+        held.update({r["size"]: r["focal_px"] for r in rows if r["used"]})
+    if not held and rounds and any(r["used"] for r in rounds[-1]["sizes"]):  # an earlier run set it: within board_focal_tol
+        held = {r["size"]: r["before_px"] for r in rounds[-1]["sizes"] if r["used"]}
+    if held:
+        out.update(applied=True, focal_px=held, model_px_before={r["size"]: r["before_px"] for r in rounds[0]["sizes"]})
+    if out["adjustments"]:
+        with atomic_dir(workspace.sparse_model_dir(0)) as tmp:
+            rec.write(str(tmp))
+        logger.info("scale: the rig adjusted again with the board's focal length %s (was %s; %d adjustments; sparse/0 rewritten)",
+                    {k: round(v, 2) for k, v in out["focal_px"].items()}, {k: round(v, 2) for k, v in out["model_px_before"].items()},
+                    out["adjustments"])
+    return out
+
+
+def _board(workspace: Workspace, rec: Any, spec: ScaleSpec, config: ScaleConfig, progress: Progress,
+           mapper: MapperConfig) -> tuple[float, float, dict[str, Any]]:
     import cv2
 
     from sfm_face.images import read_image
     from sfm_face.scale.board import Detection, detect, estimate
 
     assert spec.board is not None  # parse_scale makes one for every board spec
-    cameras = {im.name: Camera.from_pycolmap(im, where=str(workspace.sparse_model_dir(0))) for im in rec.images.values() if im.has_pose}
-    names = sorted(cameras)
+    names = sorted(im.name for im in rec.images.values() if im.has_pose)
     detector = cv2.aruco.CharucoDetector(spec.board.board())
     detections = []
     with progress.task("scale: board corners", total=len(names)) as task:
@@ -103,10 +188,12 @@ def _board(workspace: Workspace, rec: Any, spec: ScaleSpec, config: ScaleConfig,
             ids, px = detect(read_image(workspace.images_dir / name, grayscale=True), spec.board, detector=detector)
             detections.append(Detection(name=name, ids=ids, pixels=px))
             task.advance()
+    focal = _board_focal(workspace, rec, detections, spec, config, mapper)
+    cameras = {im.name: Camera.from_pycolmap(im, where=str(workspace.sparse_model_dir(0))) for im in rec.images.values() if im.has_pose}
     est = estimate(detections, cameras, _groups(workspace, names), spec.board, min_corners=config.min_corners,
                    max_reprojection_px=config.max_reprojection_px)
     details = {"seen_by": est.seen_by, "views": est.views, "groups": est.groups, "reprojection_px_median": est.reprojection_px_median,
-               "corners_found": {d.name: len(d.ids) for d in detections}}
+               "corners_found": {d.name: len(d.ids) for d in detections}, "focal": focal}
     return est.mm_per_unit, est.uncertainty_rel, details
 
 
@@ -170,9 +257,14 @@ def recorded_config(workspace: Workspace, config: ScaleConfig) -> ScaleConfig | 
     return dataclasses.replace(config, spec=spec, points=points)
 
 
-def run(workspace: Workspace, config: ScaleConfig, *, overwrite: bool = False, progress: Progress | None = None) -> StageResult | None:
+def run(workspace: Workspace, config: ScaleConfig, *, overwrite: bool = False, progress: Progress | None = None,
+        mapper: MapperConfig | None = None) -> StageResult | None:
     """Write ``WS/scale.json`` from ``config.spec`` (see the module docstring); None when no scale was asked for and none
     is recorded.
+
+    A board in rig mode also fixes the phones' focal length (``ScaleConfig.board_focal``): the rig is adjusted again
+    with it (``mapper``'s rig options; None: the defaults) and ``sparse/0`` rewritten in place, before the board is
+    measured on it.
 
     Raises:
         InputError: a board not seen by two views, phones or points not in the model, a bad points file.
@@ -191,11 +283,13 @@ def run(workspace: Workspace, config: ScaleConfig, *, overwrite: bool = False, p
     inputs = [model_dir] + ([Path(cfg.points)] if cfg.points else [])
     if cfg.points and not Path(cfg.points).is_file():
         raise InputError(f"{cfg.points}: no such points file; give --scale-points P.json with the two points (docs/scale.md)")
-    st = workspace.stage(STAGE, cfg, FORMAT, inputs=inputs, after=["mapping"], outputs=[workspace.scale_path], overwrite=overwrite)
+    board = spec.kind is ScaleKind.BOARD
+    st = workspace.stage(STAGE, cfg, FORMAT, inputs=inputs, after=["mapping"], outputs=[workspace.scale_path],
+                         updates=[model_dir] if board else [], overwrite=overwrite)
     if st.current:
         return st.skipped()
-    if spec.kind is ScaleKind.BOARD:
-        mm, unc, details = _board(workspace, rec, spec, cfg, progress)
+    if board:
+        mm, unc, details = _board(workspace, rec, spec, cfg, progress, mapper or MapperConfig(rig=True))
     elif spec.kind is ScaleKind.DISTANCE:
         mm, unc, details = _distance(workspace, rec, spec)
     else:
@@ -205,7 +299,9 @@ def run(workspace: Workspace, config: ScaleConfig, *, overwrite: bool = False, p
     workspace.write_json(workspace.scale_path, doc)
     logger.info("scale: %.6g mm per unit (+- %.2f%%) from %s", mm, 100 * unc, spec.source)
     figures: dict[str, Any] = {"mm_per_unit": mm, "source": spec.source, "uncertainty_rel": unc}
-    if spec.kind is ScaleKind.BOARD:
+    if board:
         figures.update(views=len(details["seen_by"]), corners=sum(g["corners"] for g in details["groups"]),
-                       instants=len(details["groups"]), reprojection_px_median=details["reprojection_px_median"])
-    return st.done(figures)
+                       instants=len(details["groups"]), reprojection_px_median=details["reprojection_px_median"],
+                       focal_applied=details["focal"]["applied"], focal_adjustments=details["focal"].get("adjustments", 0))
+    # sparse/0 as this run leaves it (rewritten when the board fixed the focal length) is what it is current with
+    return st.done(figures, extra={"inputs": {workspace.rel(p): workspace.digest(p) for p in inputs}})

@@ -15,7 +15,9 @@ bundle adjustment refines ``rig_from_world`` per instant and ``sensor_from_rig``
 
 Phones of one image size share one focal length, kept fixed in that adjustment: the median
 of the mapping's per-phone estimates to start, then the value that minimises the adjustment's
-cost (:func:`search_shared_focal`), and the rig is adjusted again with it.
+cost (:func:`search_shared_focal`), and the rig is adjusted again with it. With a ChArUco board
+(`--scale board:`) the scale stage replaces it by the board's and adjusts again
+(:func:`readjust_with_focal`, :mod:`sfm_face.scale.calibrate`).
 
 If the subject did not move between the instants there are no new views: every frame pose is
 the same. :func:`rig_figures` measures the largest rotation between frame poses and
@@ -283,6 +285,53 @@ def _stderr_to(path: Path | None) -> Iterator[None]:
         os.close(saved)
 
 
+def rig_adjustment_options(config: MapperConfig, *, fixed_focal: bool, calibrated: bool = False) -> pycolmap.BundleAdjustmentOptions:
+    """The rig bundle adjustment's options: ``rig_from_world`` per instant, ``sensor_from_rig`` per phone and the points;
+    the intrinsics as ``config`` says (none when ``calibrated``, no focal length when ``fixed_focal``); the robust loss
+    ``config.rig_loss``."""
+    opts = adjustment_options(config)
+    opts.refine_focal_length = config.ba_refine_focal_length and not fixed_focal and not calibrated
+    opts.refine_principal_point = config.ba_refine_principal_point and not calibrated
+    opts.refine_extra_params = config.ba_refine_extra_params and config.rig_refine_distortion and not calibrated
+    opts.refine_sensor_from_rig = True
+    opts.refine_rig_from_world = True
+    opts.print_summary = False
+    if config.rig_loss is not RobustLoss.TRIVIAL:
+        # A few features straddle the mask edge (background that is still relative to the phones) or
+        # an artefact of the resampled images; least squares lets them bend the rig (docs/rig.md).
+        opts.ceres.loss_function_type = _LOSS[config.rig_loss]
+        opts.ceres.loss_function_scale = config.rig_loss_scale_px
+    return opts
+
+
+def readjust_with_focal(rec: pycolmap.Reconstruction, focal_px: dict[int, float], config: MapperConfig, *,
+                        log_path: Path | None = None) -> dict[str, Any]:
+    """Set the focal lengths of cameras ``focal_px`` (camera id -> px), kept fixed, and bundle-adjust the rig model again
+    (in place; :func:`rig_adjustment_options`); then move the model back onto its old camera centres by a similarity,
+    so that what was placed in its frame before (the subject's box, ``subject.json``) stays where it was.
+
+    The scale stage calls this with the focal length a ChArUco board gives (:mod:`sfm_face.scale.calibrate`).
+
+    Returns:
+        {"centre_moved_max": largest move of an image's centre (model units), "similarity_scale": the scale of that
+        similarity (new layout -> old)}.
+    """
+    from sfm_face.geometry.transforms import umeyama
+
+    ids = sorted(i for i, im in rec.images.items() if im.has_pose)
+    before = np.array([np.asarray(rec.images[i].projection_center()) for i in ids])
+    for cid, f in focal_px.items():
+        _set_focal([rec.cameras[cid]], f)
+    opts = rig_adjustment_options(config, fixed_focal=True)
+    with _stderr_to(log_path):
+        pycolmap.bundle_adjustment(rec, opts)
+    after = np.array([np.asarray(rec.images[i].projection_center()) for i in ids])
+    s, R, t = umeyama(after, before)
+    rec.transform(pycolmap.Sim3d(s, pycolmap.Rotation3d(R), t))
+    moved = np.linalg.norm(np.array([np.asarray(rec.images[i].projection_center()) for i in ids]) - before, axis=1)
+    return {"centre_moved_max": float(moved.max()) if len(moved) else 0.0, "similarity_scale": float(s)}
+
+
 def apply_rig(
     database_path: Path, rec: pycolmap.Reconstruction, config: MapperConfig, *, log_path: Path | None = None
 ) -> dict[str, Any]:
@@ -317,19 +366,8 @@ def apply_rig(
         db.close()
     calibrated = bool(config.intrinsics)  # intrinsics from a file are kept as they are
     shared = share_focal_lengths(rec) if config.rig_shared_focal and not calibrated else {}
-    opts = adjustment_options(config)
-    opts.refine_focal_length = config.ba_refine_focal_length and not shared and not calibrated
-    opts.refine_principal_point = config.ba_refine_principal_point and not calibrated
-    opts.refine_extra_params = config.ba_refine_extra_params and config.rig_refine_distortion and not calibrated
-    opts.refine_sensor_from_rig = True
-    opts.refine_rig_from_world = True
-    opts.print_summary = False
+    opts = rig_adjustment_options(config, fixed_focal=bool(shared) or calibrated, calibrated=calibrated)
     search: dict[str, Any] = {}
-    if config.rig_loss is not RobustLoss.TRIVIAL:
-        # A few features straddle the mask edge (background that is still relative to the phones) or
-        # an artefact of the resampled images; least squares lets them bend the rig (docs/rig.md).
-        opts.ceres.loss_function_type = _LOSS[config.rig_loss]
-        opts.ceres.loss_function_scale = config.rig_loss_scale_px
     with _stderr_to(log_path):
         pycolmap.bundle_adjustment(rec, opts)
         if shared:  # the median is a start: the shared focal length the rig adjustment fits best, then adjust again
