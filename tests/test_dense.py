@@ -435,6 +435,41 @@ def test_rescue_brings_back_removed_patches_on_the_surface_in_empty_cells_only()
     assert len(rescue_removed(cams, grid, P, pool[1:], cfg)) == 0
 
 
+def test_expansion_candidate_comes_from_the_best_scoring_neighbour() -> None:
+    """`pmvs.expand_candidates`: an empty cell between two new patches gets one candidate, laid on the plane of the
+    better-scoring one whatever their order (``expand_best_parent``); off, the first in the 4-neighbour order lays it."""
+    import dataclasses
+
+    from sfm_face.dense.patches import Grid, Patches
+    from sfm_face.dense.photo import project
+    from sfm_face.dense.pmvs import expand_candidates
+
+    views = plane_views()
+    cams = Cameras.of(views)
+    cfg = DenseConfig(level=0, cell_size=2)
+    e1 = np.cross(PLANE_NORMAL, [1.0, 0.0, 0.0])
+    tilted = np.cos(np.radians(10.0)) * PLANE_NORMAL + np.sin(np.radians(10.0)) * e1 / np.linalg.norm(e1)
+    left, right = (_plane_point_seen_from(cams, 1, np.array([x, 61.0]), PLANE_NORMAL) for x in (79.0, 83.0))  # cells 39 and 41
+
+    def middle_normal(scores: tuple[float, float], normals: tuple[np.ndarray, np.ndarray], c: DenseConfig) -> np.ndarray:
+        grid = Grid(views, c)
+        P = Patches(centre=np.stack([left, right]), normal=np.stack(normals), ref=np.ones(2, np.int64),
+                    vstar=np.array([[False, True, False]] * 2), score=np.array(scores))
+        grid.rebuild(cams, P)
+        cen, nrm, _ = expand_candidates(cams, grid, P, c)
+        uv, _ = project(cams, 1, cen)
+        mid = np.nonzero((np.floor(uv[:, 0] / 2) == 40) & (np.floor(uv[:, 1] / 2) == 30))[0]
+        assert len(mid) == 1, uv
+        return nrm[mid[0]]
+
+    for normals in ((PLANE_NORMAL, tilted), (tilted, PLANE_NORMAL)):
+        for scores in ((0.6, 0.9), (0.9, 0.6)):
+            best = normals[int(np.argmax(scores))]
+            np.testing.assert_allclose(middle_normal(scores, normals, cfg), best, atol=1e-12)
+    first = middle_normal((0.6, 0.9), (PLANE_NORMAL, tilted), dataclasses.replace(cfg, expand_best_parent=False))
+    np.testing.assert_allclose(first, PLANE_NORMAL, atol=1e-12)  # the left patch proposes (+1, 0) first
+
+
 def test_grazing_hole_candidates_are_kept_inside_the_outline_only() -> None:
     """`accept_filled` with `fill_grazing_deg`: sphere points that the reference sees frontally and the only other
     view sees at 78-86 degrees (its NCC cannot judge them) are kept without a match (score 0); without the waiver

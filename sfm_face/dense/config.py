@@ -59,6 +59,7 @@ class DenseConfig:
     two_view_neighbour_share: float = 0.6  # the neighbourhood filter share for 2-image patches (measured on Spot: accuracy 0.22% vs 0.25% with 0.25)
     min_component: int = 30  # connected groups of fewer patches are removed (measured)
     reference_max_angle_deg: float = 60.0  # an expansion candidate takes the view of its cell as reference unless that view sees its plane beyond this angle: then the most frontal view of the parent's V* (pmvs.expand_candidates); 90: always the cell's view
+    expand_best_parent: bool = True  # an empty cell next to several new patches takes its expansion candidate from the best-scoring one (its plane is the surest start; Spot nothing given, 7 renders end to end: accuracy90 0.270% -> 0.246%, completeness 90.9% -> 91.7% on average); False: the first in the 4-neighbour order
     max_cell_trials: int = 3  # an empty cell receives expansion candidates this many times per round at most (PMVS2 counts trials per cell); 0: no limit
     fill: bool | None = None  # holes of the surface: candidates on a paraboloid fitted to the surrounding patches, kept where photo-consistent (holes.fill_candidates); None: with 2-image patches
     fill_from_round: int = 2  # holes are filled after the expansion of this round (1-based) and of the later ones, before their filters

@@ -156,7 +156,10 @@ def expand_candidates(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig) -
     """Candidates in the empty cells next to each patch's cell in every view of V*(p) (Sec. 4.1).
 
     The candidate's centre is where the ray through the empty cell's centre meets p's plane,
-    its normal is p's. Its reference view is the view of the cell, unless that view sees the plane beyond
+    its normal is p's; of the patches next to one empty cell, the one with the best score (mean NCC) lays it
+    (``expand_best_parent``: its plane is the surest start; the first in the 4-neighbour order before: Spot with
+    nothing given, 7 renders end to end: accuracy90 0.270% -> 0.246%, completeness 90.9% -> 91.7% on average; see
+    docs/dense.md "Islands"). Its reference view is the view of the cell, unless that view sees the plane beyond
     ``reference_max_angle_deg``: then the view of V*(p) that sees it most frontally (a grazing reference
     lays the square grid where that view has the least detail; measured on Spot: completeness 80.3% ->
     83.2% with the most frontal view always, but on templeSparseRing that costs 60% more candidates).
@@ -186,6 +189,9 @@ def expand_candidates(cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig) -
         p_, x_, y_ = np.concatenate(nb_p), np.concatenate(nb_x), np.concatenate(nb_y)
         if len(p_) == 0:
             continue
+        if cfg.expand_best_parent:  # of the new patches next to a cell, the best-scoring one lays its candidate (stable: ties by order)
+            o = np.lexsort((-P.score[p_], y_ * w + x_))
+            p_, x_, y_ = p_[o], x_[o], y_[o]
         _, first = np.unique(y_ * w + x_, return_index=True)
         p_, x_, y_ = p_[first], x_[first], y_[first]
         if cfg.max_cell_trials > 0:
