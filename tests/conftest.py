@@ -11,6 +11,12 @@ import cv2
 import numpy as np
 import pytest
 
+# Idle OpenMP threads sleep instead of spinning (GNU OpenMP, bundled by pycolmap and pymeshlab, spins at every barrier by
+# default). The suite keeps both cores busy with its two processes, so a spinning thread burns the other process's core:
+# test_surface.py took 13.3 s of CPU against 17-21 s (pymeshlab's 2-thread Poisson: 0.8-1.0 s against 3-12 s). The results
+# do not change (only how idle threads wait); set before any library loads libgomp, here and in every subprocess.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
 #: Parameters of one camera of every COLMAP model with an OpenCV equivalent (640x480, distortion where the model has it).
@@ -80,6 +86,36 @@ def temple_sparse_workspace(temple_sparse_ring: Path, tmp_path_factory: pytest.T
                         "sparse/0/points3D.bin")
 
 
+#: The file of :func:`demo_sparse_build`'s folder with the CLI's exit code and output (written last: the build is whole).
+DEMO_CLI_RESULT = "cli.json"
+
+
+def demo_sparse_build(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``sfm-face demo -o WS --until sparse`` run once per test session (typer's CliRunner), shared by the tests that read
+    the demo's sparse workspace or its capture (tests/test_sparse_synthetic.py, test_texture.py, test_inputs_phone.py,
+    and test_viz.py's workspace, read by test_report, test_notebooks, test_fit and test_frame): ``FOLDER/ws`` is the
+    workspace, ``FOLDER/cli.json`` the command's ``exit_code`` and ``output``. Tests that write into the workspace work
+    on a copy of it."""
+    import json
+
+    def build(root: Path) -> None:
+        from typer.testing import CliRunner
+
+        from sfm_face.cli import app
+
+        root.mkdir(parents=True, exist_ok=True)
+        result = CliRunner().invoke(app, ["demo", "-o", str(root / "ws"), "--until", "sparse"])
+        (root / DEMO_CLI_RESULT).write_text(json.dumps({"exit_code": result.exit_code, "output": result.output}))
+
+    return shared_build(tmp_path_factory, "demo_sparse", build, DEMO_CLI_RESULT)
+
+
+@pytest.fixture(scope="session")
+def demo_sparse(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The folder of :func:`demo_sparse_build` (``ws/``, ``cli.json``)."""
+    return demo_sparse_build(tmp_path_factory)
+
+
 def textured_image(seed: int, size: tuple[int, int] = (320, 240)) -> np.ndarray:
     """A random blob texture (uint8 BGR), full of features."""
     rng = np.random.default_rng(seed)
@@ -89,9 +125,19 @@ def textured_image(seed: int, size: tuple[int, int] = (320, 240)) -> np.ndarray:
     return cv2.add(img, noise)
 
 
-#: The longest test files (an idle 2-core machine: about 3, 2.5, 1.5 and 1 min), scheduled first so that
-#: pytest-xdist's two workers (``--dist loadfile``: a file stays on one worker) finish at about the same time.
-HEAVY_FIRST = ("test_rig.py", "test_capture.py", "test_faults.py", "test_pose2sim_registration.py", "test_pipeline.py")
+#: The longest test files (an idle 2-core machine: about 3, 2.5, 1.5 and 1 min; test_batch.py and test_dense_spot.py
+#: about 1 min each beside the other process), scheduled first so that pytest-xdist's two workers (``--dist loadfile``:
+#: a file stays on one worker) finish at about the same time.
+HEAVY_FIRST = ("test_rig.py", "test_capture.py", "test_faults.py", "test_batch.py", "test_pose2sim_registration.py",
+               "test_dense_spot.py", "test_pipeline.py")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # pytest-xdist (3.x) reorders the files by their number of tests unless told not to (--no-loadscope-reorder): that
+    # put the long files of one or two tests (test_pose2sim_registration.py, test_dense_spot.py) last, one process
+    # running them while the other had finished. Keep HEAVY_FIRST's order.
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
 
 
 def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -92,7 +92,10 @@ def test_align_by_cameras_umeyama() -> None:
         ref_cams[f"{i}.png"] = Camera(K=np.eye(3), R=R @ Rg.T, t=-(R @ Rg.T) @ c_ref, width=0, height=0)
     pts = rng.uniform(0, 1, (2000, 3))
     ref = s * pts @ Rg.T + tg
-    rep = cmp.compare_points(pts, ref, cmp.CompareConfig(align=cmp.AlignMode.CAMERAS), cloud_cameras=est_cams, reference_cameras=ref_cams)
+    # The grid protocol is not what this test is about (a cube is no height field): nearest on a 20 x 20 grid, not the
+    # default 200 x 200 with the interpolation check (14 of this test's 15 s, all in griddata).
+    cfg = cmp.CompareConfig(align=cmp.AlignMode.CAMERAS, interpolation=cmp.Interpolation.NEAREST, grid_size=20)
+    rep = cmp.compare_points(pts, ref, cfg, cloud_cameras=est_cams, reference_cameras=ref_cams)
     assert rep.distances.rmse < 1e-9
 
 
@@ -104,7 +107,9 @@ def test_reads_ply_and_pcd_and_writes_report(tmp_path: Path) -> None:
     assert np.allclose(cmp.read_geometry(tmp_path / "ref.pcd").points, ref)
     g = cmp.read_geometry(tmp_path / "cloud.ply")
     assert g.colors is not None and np.allclose(g.points, pts)
-    rep = cmp.run(tmp_path / "cloud.ply", tmp_path / "ref.pcd", cmp.CompareConfig(), output=tmp_path / "out")
+    # a 50 x 50 grid: the files and the interpolation check (on the points, not the grid) are what this test reads; a
+    # 200 x 200 grid (the default) is test_grid_rmse_nearest_is_sqrt_d2_sigma2's
+    rep = cmp.run(tmp_path / "cloud.ply", tmp_path / "ref.pcd", cmp.CompareConfig(grid_size=50), output=tmp_path / "out")
     assert (tmp_path / "out" / "compare.json").is_file() and (tmp_path / "out" / "profile.png").stat().st_size > 1000
     assert rep.grid.method_cloud in ("linear", "cubic")  # noisy cloud: smoothing methods beat nearest
 

@@ -330,20 +330,19 @@ def test_staging_tolerates_a_folder_without_links(tmp_path: Path, monkeypatch: p
 
 # ---------------------------------------------------------------------------------- registration
 @pytest.mark.slow
-def test_rotated_and_heic_photos_register_like_their_upright_twins(tmp_path: Path) -> None:
+def test_rotated_and_heic_photos_register_like_their_upright_twins(demo_sparse: Path, tmp_path: Path) -> None:
     """A synthetic 4-phone capture as phones write it (two photos stored sideways with EXIF 6 and 8,
     one HEIC) registers with the same poses as its twins: the same photos decoded and turned upright
     without sfm-face (OpenCV ignoring the tag + numpy; pillow-heif), as plain PNGs. Measured: 0.0000
-    deg on every pair (scripts/check_phone_inputs.py also compares with the rendered PNGs: 0.05 deg
-    median, 0.11 max, the codecs' own loss). 960x540: at 480x270 the 4-phone model is fragile."""
+    deg on every pair on a render of the head without the barn (scripts/check_phone_inputs.py also
+    compares with the rendered PNGs: 0.05 deg median, 0.11 max, the codecs' own loss). The capture is now
+    the demo's (rendered once for the session by the ``demo_sparse`` fixture): the sample head in its barn
+    at 960x540; at 480x270 the 4-phone model is fragile."""
     from sfm_face import sparse
     from sfm_face.config import SparseConfig
     from sfm_face.evaluate.poses import poses_from_reconstruction, relative_rotation_errors_deg
-    from sfm_face.synthetic import StillsConfig, make_sample_head, render_stills
-    from sfm_face.synthetic.camera import PhoneRigConfig
 
-    head = make_sample_head(tmp_path / "head")
-    capture = render_stills(head, tmp_path / "capture", StillsConfig(rig=PhoneRigConfig(num_phones=4, width=960, height=540)))
+    capture = demo_sparse / "ws" / "capture"
     phone, twins = tmp_path / "phone", tmp_path / "twins"
     phone.mkdir()
     twins.mkdir()

@@ -54,10 +54,11 @@ def test_videos_to_sparse_model_of_one_instant(head_videos: Path, tmp_path: Path
 
 
 def test_photo_folder_run_clears_a_video_image_list(tmp_path: Path, temple_sparse_ring: Path) -> None:
-    """A photo run into a workspace that held a video run's image list drops the list (5 neighbouring temple views)."""
+    """A photo run into a workspace that held a video run's image list drops the list (3 neighbouring temple views:
+    the list is dropped while the photos are staged, whatever their number)."""
     photos = tmp_path / "photos"
     photos.mkdir()
-    for k in range(6, 11):
+    for k in range(6, 9):
         (photos / f"templeSR{k:04d}.png").symlink_to(temple_sparse_ring / f"templeSR{k:04d}.png")
     ws = Workspace(tmp_path / "ws").create()
     ws.images_dir.mkdir()
@@ -65,7 +66,7 @@ def test_photo_folder_run_clears_a_video_image_list(tmp_path: Path, temple_spars
     result = CliRunner().invoke(app, ["run", str(photos), "-o", str(ws.root), "--until", "sparse"])
     assert result.exit_code == 0, result.output
     assert not ws.image_list_path.exists()
-    assert pycolmap.Reconstruction(str(ws.sparse_model_dir(0))).num_reg_images() == 5
+    assert pycolmap.Reconstruction(str(ws.sparse_model_dir(0))).num_reg_images() == 3
 
 
 def test_classify_inputs_errors(tmp_path: Path) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +23,7 @@ from sfm_face.evaluate.poses import (
 from sfm_face.synthetic.camera import PhoneRigConfig
 from sfm_face.synthetic.stills import StillsConfig, render_stills
 from sfm_face.workspace import Workspace
-from tests.conftest import shared_dataset
+from tests.conftest import DEMO_CLI_RESULT, shared_dataset
 
 
 @pytest.fixture(scope="module")
@@ -62,11 +64,13 @@ def test_known_intrinsics_are_used(spot_capture: Path, tmp_path: Path) -> None:
     assert err.registered == 4
 
 
-def test_demo_command_end_to_end(tmp_path: Path) -> None:
+def test_demo_command_end_to_end(demo_sparse: Path, tmp_path: Path) -> None:
+    """`sfm-face demo -o WS --until sparse` (run once for the session by the ``demo_sparse`` fixture), then rerun on a copy."""
+    result = json.loads((demo_sparse / DEMO_CLI_RESULT).read_text())
+    assert result["exit_code"] == 0, result["output"]
+    assert "4/4 images registered" in " ".join(result["output"].split()), result["output"]
     ws = tmp_path / "demo"
-    result = CliRunner().invoke(app, ["demo", "-o", str(ws), "--until", "sparse"])
-    assert result.exit_code == 0, result.output
-    assert "4/4 images registered" in " ".join(result.output.split()), result.output
+    shutil.copytree(demo_sparse / "ws", ws, symlinks=True)
     report = Workspace(ws).read_report()["stages"]
     cams = report["evaluate"]["cameras"]
     assert cams["registered"] == 4

@@ -418,20 +418,18 @@ def test_texture_stage_errors_keep_outputs(tmp_path: Path) -> None:
         run(ws, TextureConfig())
 
 
-def test_end_to_end_demo(tmp_path: Path) -> None:
-    """Demo capture -> sparse -> mesh (sparse cloud unless dense exists) -> texture, then the CLI resumes both."""
+def test_end_to_end_demo(demo_sparse: Path, tmp_path: Path) -> None:
+    """Demo capture -> sparse (the session's `sfm-face demo --until sparse`, copied) -> mesh (sparse cloud unless dense
+    exists) -> texture, then the CLI resumes both."""
     from typer.testing import CliRunner
 
-    from sfm_face import demo, sparse
     from sfm_face import surface as surface_stage
     from sfm_face import texture as texture_stage
     from sfm_face.cli import app
     from sfm_face.workspace import Workspace
 
-    ws = Workspace(tmp_path / "demo").create()
-    cfg = demo.DemoConfig()
-    cap = demo.capture(ws, cfg).path
-    sparse.run(cap / "images", ws, cfg.pipeline.sparse)
+    shutil.copytree(demo_sparse / "ws", tmp_path / "demo", symlinks=True)
+    ws = Workspace(tmp_path / "demo")
     mesh_file = surface_stage.run(ws, surface_stage.MeshConfig(octree_depth=8)).path
     assert mesh_file.name == "poisson_d8.ply"
     obj = texture_stage.run(ws, TextureConfig(texture_size=1024)).path

@@ -12,27 +12,27 @@ from sfm_face import viz
 from sfm_face.errors import InputError
 from sfm_face.viz.interactive import MAX_FIGURE_POINTS
 from sfm_face.workspace import Workspace
-from tests.conftest import shared_build
+from tests.conftest import demo_sparse_build, shared_build
 
 
 def make_demo_workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The demo workspace (sparse + evaluation) plus small stand-ins for the dense, mesh and texture
     outputs and a sync.json, made once per test session and shared by the viz, report and notebook tests."""
-    return shared_build(tmp_path_factory, "viz_demo_ws", _build_demo_workspace, "sync.json")  # sync.json: written last
+    # sync.json: written last
+    return shared_build(tmp_path_factory, "viz_demo_ws", lambda root: _build_demo_workspace(root, demo_sparse_build(tmp_path_factory) / "ws"),
+                        "sync.json")
 
 
-def _build_demo_workspace(root: Path) -> None:
-    import dataclasses
+def _build_demo_workspace(root: Path, demo_ws: Path) -> None:
+    """``demo_ws`` (`sfm-face demo --until sparse`'s workspace) copied to ``root``, and the stand-ins written into it."""
+    import shutil
 
     import open3d as o3d
 
-    from sfm_face import demo
     from sfm_face.dense.ply import write_points_ply
-    from sfm_face.pipeline import Stage
 
+    shutil.copytree(demo_ws, root, symlinks=True)
     ws = Workspace(root)
-    cfg = demo.DemoConfig()
-    demo.run(ws, dataclasses.replace(cfg, pipeline=dataclasses.replace(cfg.pipeline, until=Stage.SPARSE)))
     scene = viz.load_sparse(ws.sparse_model_dir(0))
     assert scene is not None
     centre = scene.subject_centre()
