@@ -36,7 +36,9 @@ of the true rest surface; ``cameras``: the camera centres alone, whose similarit
 length error), and ``orientation.json``; the given landmarks sit in the same place. Nothing else is given (no masks, no
 cameras): the alignment uses the true camera centres and the true rest surface. Per instant it also prints the cloud's
 median distance on the jaw to the truth at that instant and at rest, and on the still parts (``jaw@t%``, ``jaw@0%``,
-``still%``).
+``still%``), and with ``--flow-weight W`` (the tracking's image correspondences, ``FramesConfig.flow.weight``; 0: off)
+the instant's flow targets and their seconds (``flow#``, ``flow s``). The bench writes into WS (the fit, the clouds,
+the frames): give it a copy of a workspace you want to keep as it is.
 """
 
 from __future__ import annotations
@@ -253,7 +255,7 @@ def still_surface_alignment(points: NDArray[np.float64], truth: NDArray[np.float
 
 
 def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, level: int | None,
-                       align: str = "surface") -> list[dict[str, Any]]:
+                       align: str = "surface", flow_weight: float | None = None) -> list[dict[str, Any]]:
     """`sfm-face fit WS --frames` on a rig reconstruction of the deforming head, per instant against the truth (module
     docstring). Returns one row per instant: its true time, p90 / mean vertex error over the vertices 2+ phones see at
     that instant (:func:`seen_vertices`) and p90 over all (% of the diagonal), p90 of the first fit held still (not
@@ -327,6 +329,8 @@ def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, lev
     cfg = frames_stage.FramesConfig()
     if level is not None:
         cfg = dataclasses.replace(cfg, dense=dataclasses.replace(cfg.dense, level=level))
+    if flow_weight is not None:
+        cfg = dataclasses.replace(cfg, flow=dataclasses.replace(cfg.flow, weight=flow_weight))
     with ws.lock():
         fit_run(ws, fcfg)
         clouds, tracked = frames_stage.run(ws, cfg)
@@ -356,6 +360,8 @@ def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, lev
                      "p90_held": 100 * np.percentile(held, 90),
                      "mean_seen": 100 * e[on].mean(), "p90_all": 100 * np.percentile(e, 90), "seen": 100 * on.mean(),
                      "matched": 100 * np.mean(doc["frames"][name]["matched_vertices"]), "points": cf["points"], "seconds": cf["seconds"],
+                     "flow_targets": doc["frames"][name].get("flow", {}).get("targets", 0),
+                     "flow_s": doc["frames"][name].get("flow", {}).get("seconds", 0.0),
                      "cloud_jaw_t": 100 * float(np.median(d_t[on_jaw])) if on_jaw.any() else float("nan"),
                      "cloud_jaw_rest": 100 * float(np.median(d_rest[on_jaw])) if on_jaw.any() else float("nan"),
                      "cloud_still": 100 * float(np.median(d_t[on_still])) if on_still.any() else float("nan"),
@@ -382,6 +388,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="instead: `fit --frames` on these rig workspaces of deforming captures (one per seed, in --seeds order)")
     ap.add_argument("--track-gt", type=Path, nargs="+", default=None, metavar="GT", help="their captures' gt/ folders (same order)")
     ap.add_argument("--frames-level", type=int, default=None, help="the per-instant clouds' pyramid level (default: FramesConfig's)")
+    ap.add_argument("--flow-weight", type=float, default=None,
+                    help="the tracking's image correspondences' weight (FramesConfig.flow.weight; 0: off; default: FramesConfig's)")
     ap.add_argument("--track-align", choices=["surface", "cameras"], default="surface",
                     help="where the truth (and the given landmarks) sit in the workspace: the camera centres' similarity refined on the "
                          "still parts of the workspace's mesh (surface), or the camera centres' alone (cameras: the figures before)")
@@ -391,10 +399,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.track_videos:
         gts = args.track_gt or [w.parent / w.name.replace("ws", "cap") / "gt" for w in args.track_videos]
         print(f"{'seed':>4} {'instant':15} {'t s':>5} {'p90%':>6} {'mean%':>6} {'p90all%':>7} {'held%':>6} {'seen%':>5} {'match%':>6} "
-              f"{'points':>6} {'cloud s':>7} {'jaw@t%':>6} {'jaw@0%':>6} {'still%':>6}")
+              f"{'points':>6} {'cloud s':>7} {'jaw@t%':>6} {'jaw@0%':>6} {'still%':>6} {'flow#':>5} {'flow s':>6}")
         worst = 0.0
         for seed, ws, gt in zip(args.seeds, args.track_videos, gts, strict=False):
-            rows = bench_track_videos(ws, gt, seed, args.faces, args.frames_level, args.track_align)
+            rows = bench_track_videos(ws, gt, seed, args.faces, args.frames_level, args.track_align, args.flow_weight)
             if rows:
                 print(f"   {seed} gauge ({args.track_align}): the truth moved from the camera centres' place by scale {rows[0]['gauge_scale']:.4f}, "
                       f"{rows[0]['gauge_deg']:.2f} deg, {rows[0]['gauge_shift_pct']:.2f}% of the diagonal", flush=True)
@@ -402,7 +410,7 @@ def main(argv: list[str] | None = None) -> int:
                 worst = max(worst, r["p90_seen"])
                 print(f"{r['seed']:>4} {r['instant']:15} {r['t']:5.2f} {r['p90_seen']:6.3f} {r['mean_seen']:6.3f} {r['p90_all']:7.3f} "
                       f"{r['p90_held']:6.3f} {r['seen']:5.1f} {r['matched']:6.1f} {r['points']:>6} {r['seconds']:7.1f} "
-                      f"{r['cloud_jaw_t']:6.2f} {r['cloud_jaw_rest']:6.2f} {r['cloud_still']:6.2f}", flush=True)
+                      f"{r['cloud_jaw_t']:6.2f} {r['cloud_jaw_rest']:6.2f} {r['cloud_still']:6.2f} {r['flow_targets']:>5} {r['flow_s']:6.2f}", flush=True)
         print(f"bound: p90 <= 1.5% at every instant (over the vertices 2+ phones see at that instant); worst {worst:.3f}%")
         return 0
 

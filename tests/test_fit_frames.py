@@ -239,3 +239,69 @@ def test_frames_of_a_workspace_that_is_not_rig_mode(rig_ws: tuple[Path, np.ndarr
     assert "--frames needs a rig-mode workspace" in flat and "1 instant(s)" in flat and "--mode rig" in flat, out
     after = files()
     assert after == before and (ws / "fit" / "fitted.obj").read_text() == "v 0 0 0\n"  # nothing written, nothing lost
+
+
+def test_flow_targets_follow_the_jaw_along_the_surface(rig_ws: tuple[Path, np.ndarray, np.ndarray, float]) -> None:
+    """The image correspondences (sfm_face.fit.flow): the template's true rest vertices carried by each phone's optical flow
+    from the rest images to the open ones and triangulated land nearer their true open places than the nearest points of the
+    open instant's cloud (what the tracking matches without them), on the vertices the jaw and the ears move."""
+    import pycolmap
+
+    from sfm_face.dense.ply import read_points_ply
+    from sfm_face.fit.flow import FlowConfig, flow_targets
+    from sfm_face.fit.frames import rig_instants
+    from sfm_face.fit.nonrigid import vertex_normals
+    from sfm_face.workspace import Workspace
+
+    root, tv, tf, diag = rig_ws
+    cloud = root / "dense" / "instants" / "frame_0002.ply"
+    if not cloud.exists():
+        pytest.skip("needs the command's run above")
+    rec = pycolmap.Reconstruction(str(root / "sparse" / "0"))
+    ids = rig_instants(Workspace(root), rec)
+    tris = tf if np.median(np.einsum("ij,ij->i", vertex_normals(tv, tf), tv - tv.mean(axis=0))) > 0 else tf[:, [0, 2, 1]]
+    idx, targets, fig = flow_targets(root / "images", rec, ids["frame_0001.png"], ids["frame_0002.png"], tv, tris, FlowConfig(weight=1.0))[:3]
+    truth = deform_sample_head(tv, TIMES[1], MOTION)
+    moving = np.linalg.norm(truth[idx] - tv[idx], axis=1) > 0.01 * diag
+    assert fig["phones"] == 4 and moving.sum() >= 10, (fig, moving.sum())
+    flow_err = np.linalg.norm(targets - truth[idx], axis=1)[moving] / diag
+    pts = read_points_ply(cloud)
+    from scipy.spatial import cKDTree
+
+    xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=1).astype(np.float64)
+    nearest_err = np.linalg.norm(xyz[cKDTree(xyz).query(tv[idx][moving])[1]] - truth[idx][moving], axis=1) / diag
+    # measured: 247 targets, 23 of them on vertices that move more than 1% of the diagonal (one step from rest to fully
+    # open): there the flow targets lie 0.40% (median; p90 1.08%) from the truth, the cloud's nearest points 1.92% (p90 2.27%)
+    assert np.median(flow_err) < 0.01 and np.median(flow_err) < 0.6 * np.median(nearest_err), (np.median(flow_err), np.median(nearest_err))
+
+
+def test_frames_with_the_flow_on(rig_ws: tuple[Path, np.ndarray, np.ndarray, float], tmp_path: Path) -> None:
+    """The tracking with the image correspondences on (FramesConfig.flow.weight 1) on a copy of the workspace: the open
+    instant gets flow targets, and the vertices the motion moves end nearer the truth than the tracking without them."""
+    import shutil
+
+    from sfm_face.fit.flow import FlowConfig
+    from sfm_face.fit.frames import FramesConfig, run_frames
+    from sfm_face.workspace import Workspace
+
+    root, tv, _, diag = rig_ws
+    if not (root / "fit" / "frames" / "frames.json").exists():
+        pytest.skip("needs the command's run above")
+    shutil.copytree(root, tmp_path / "ws", symlinks=True)
+    ws = Workspace(tmp_path / "ws")
+    with ws.lock():
+        run_frames(ws, FramesConfig(flow=FlowConfig(weight=1.0)))
+    doc = json.loads((ws.fit_frames_dir / "frames.json").read_text())
+    assert "flow" not in doc["frames"]["frame_0001.png"] and doc["frames"]["frame_0002.png"]["flow"]["targets"] > 100, doc["frames"]
+
+    def vertices(path: Path) -> np.ndarray:
+        return np.array([ln.split()[1:4] for ln in path.read_text().splitlines() if ln.startswith("v ")], np.float64)
+
+    truth = deform_sample_head(tv, TIMES[1], MOTION)
+    moving = np.linalg.norm(truth - tv, axis=1) > 0.01 * diag
+    on, off, held = (np.linalg.norm(vertices(p) - truth, axis=1) / diag for p in
+                     (ws.fit_frames_dir / "frame_0002.obj", root / "fit" / "frames" / "frame_0002.obj", ws.fitted_mesh_path))
+    # measured: on the vertices moving more than 1%, p90 4.33% with the flow, 6.98% without; over all vertices 1.85% with
+    # it, 1.6% without (the flow holds back the parts that move less than it sees: docs/fit.md), the fit held still 1.99%
+    assert np.percentile(on[moving], 90) < 0.8 * np.percentile(off[moving], 90), (np.percentile(on[moving], 90), np.percentile(off[moving], 90))
+    assert np.percentile(on, 90) < np.percentile(held, 90) + 0.002, (np.percentile(on, 90), np.percentile(held, 90))

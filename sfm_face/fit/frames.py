@@ -16,7 +16,9 @@ frame: the images ``phoneK/frame_NNNN.png`` of one file name are one instant. `s
 2. **Tracking** (stage ``frames``, :func:`run_frames`): the fit of the workspace's mesh (``fit/fitted.obj``, the `fit`
    stage) is refined onto the first instant's cloud, then each instant from the previous one
    (:func:`sfm_face.fit.track.track_clouds`), the clouds brought into the model frame (``orientation.json``) and every
-   weight's length a share of the mesh's diagonal (fixed over the instants). Writes ``fit/frames/frame_NNNN.obj``
+   weight's length a share of the mesh's diagonal (fixed over the instants); with ``FramesConfig.flow.weight`` > 0 the
+   vertices' image correspondences from the previous instant (:func:`sfm_face.fit.flow.flow_targets`: optical flow in
+   each phone, triangulated with the rig's poses) are soft targets beside the cloud. Writes ``fit/frames/frame_NNNN.obj``
    (the template's vertices and triangles, one topology), ``fit/frames/frames.json`` (per instant: time, points,
    matched share, distance to the cloud) and ``fit/animation.glb`` (:func:`sfm_face.fit.track.write_animation_glb`: a
    morph target per frame after the first, a STEP ``weights`` animation at the instants' times).
@@ -41,6 +43,8 @@ from numpy.typing import NDArray
 
 from sfm_face.dense.config import DenseConfig
 from sfm_face.errors import InputError
+from sfm_face.fit.flow import FlowConfig, flow_targets
+from sfm_face.fit.flow import natural_key as _natural
 from sfm_face.fit.track import TrackConfig, track_clouds, write_animation_glb
 from sfm_face.progress import Progress
 from sfm_face.workspace import StageResult, Workspace, atomic_dir, atomic_path
@@ -70,6 +74,12 @@ class FramesConfig:
     # --track-videos, the still-surface gauge (docs/fit.md), seed 0 tuned on: worst instant 2.84 -> 2.75%, near rest
     # 1.05-1.24 -> 0.66-0.76%; seeds 1, 2: worst 2.99 -> 2.78%, 2.66 -> 2.50%, mean over the instants 1.92 -> 1.85%,
     # 1.93 -> 1.72%; tests/test_fit_frames.py's open instant 1.57% (the fit not tracked 1.99%)
+    flow: FlowConfig = field(default_factory=FlowConfig)  # image correspondences from instant to instant (scene flow,
+    # sfm_face.fit.flow): the fit's vertices carried by each phone's optical flow and triangulated, a soft target each
+    # in the refinement beside the cloud (`weight`; 0, the default: off, the nearest-point tracking alone). Weight 1,
+    # scripts/bench_fit.py --track-videos --flow-weight 1, seeds 0-2: worst instant 2.56 -> 2.42%, 3.13 -> 3.13%,
+    # 2.49 -> 2.37%, but the mean over the instants 1.61 -> 1.68%, 1.90 -> 2.10%, 1.73 -> 1.78% (near rest the targets'
+    # noise pulls the fit off; docs/fit.md), +1.1-1.4 s per instant: not better on every seed, so off
     min_images: int = 2  # an instant needs this many registered images (phones) for a cloud; others are left out
     min_points: int = 200  # an instant whose cloud has fewer points is left out of the tracking (named in the log)
 
@@ -107,10 +117,6 @@ def rig_instants(workspace: Workspace, rec: Any, *, min_images: int = 2) -> dict
         raise InputError(f"{workspace.root}: --frames needs a rig-mode workspace (synchronized videos: images/phoneK/frame_NNNN.png, "
                          f"2+ instants), but {why}; run `sfm-face run VIDEO... -o {workspace.root} --mode rig`, or fit without --frames")
     return dict(sorted(kept.items(), key=lambda kv: _natural(kv[0])))
-
-
-def _natural(s: str) -> tuple[Any, ...]:
-    return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s))
 
 
 def instant_times(workspace: Workspace, names: list[str]) -> list[float]:
@@ -241,7 +247,7 @@ def run_frames(workspace: Workspace, config: FramesConfig, *, overwrite: bool = 
     folder = workspace.instant_clouds_dir
     names = sorted((f"{p.stem}.png" for p in folder.glob("*.ply") if p.with_suffix(".json").exists()) if folder.is_dir() else [],
                    key=_natural)
-    st = workspace.stage(STAGE_FRAMES, config.track, config.min_points, FORMAT, inputs=[workspace.orientation_path],
+    st = workspace.stage(STAGE_FRAMES, config.track, config.min_points, config.flow, FORMAT, inputs=[workspace.orientation_path],
                          after=[FIT_STAGE, STAGE_CLOUDS], outputs=[workspace.fit_frames_dir, workspace.fit_animation_path],
                          overwrite=overwrite)
     if st.current:
@@ -274,8 +280,28 @@ def run_frames(workspace: Workspace, config: FramesConfig, *, overwrite: bool = 
     _, near = cKDTree(clouds[0][0]).query(vertices)
     if np.median(np.einsum("ij,ij->i", vertex_normals(vertices, tris), clouds[0][1][near])) < 0:
         tris = tris[:, [0, 2, 1]]
+    flow_figures: dict[str, Any] = {}
+    targets = None
+    if config.flow.weight > 0:
+        rec = workspace.read_sparse_model(min_registered=2, needed_by="the tracking's image correspondences (--frames)")
+        ids = rig_instants(workspace, rec, min_images=config.min_images)
+        colmap_from_model = model_from_colmap.inverse()
+        tracks: dict[str, NDArray[np.float64]] = {}
+
+        def targets(k: int, x: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+            nonlocal tracks
+            t_flow = time.perf_counter()
+            idx, goal, fig, tracks = flow_targets(workspace.images_dir, rec, ids[used[k - 1]], ids[used[k]], colmap_from_model.apply(x),
+                                                  tris, config.flow, tracks)
+            goal = model_from_colmap.apply(goal) if len(goal) else goal
+            if config.flow.on_cloud > 0 and len(goal):
+                near = cKDTree(clouds[k][0]).query(goal)[0] < config.flow.on_cloud * diag  # the target lies on the instant's cloud
+                idx, goal = idx[near], goal[near]
+            flow_figures[used[k]] = {**fig, "targets": len(idx), "seconds": round(time.perf_counter() - t_flow, 3)}
+            return idx, goal
+
     with progress.task("fit --frames: tracking", total=1) as task:
-        results = track_clouds(vertices, tris, clouds, config.track, diagonal=diag)
+        results = track_clouds(vertices, tris, clouds, config.track, diagonal=diag, targets=targets, target_weight=config.flow.weight)
         task.advance()
     times = instant_times(workspace, used)
     from sfm_face.fit.stage import _write_plain_obj, distance_to_surface
@@ -288,7 +314,7 @@ def run_frames(workspace: Workspace, config: FramesConfig, *, overwrite: bool = 
         near_pts = d[d < config.track.refine.reject]
         per[name] = {"time_s": round(t, 6), "points": len(pts), "matched": float(r.matched.mean()), "iterations": r.iterations,
                      "cloud_to_fit_p90_rel": float(np.percentile(near_pts, 90)) if len(near_pts) else None,
-                     "matched_vertices": r.matched.astype(np.int8)}
+                     "matched_vertices": r.matched.astype(np.int8), **({"flow": flow_figures[name]} if name in flow_figures else {})}
     frames = [r.vertices for r in results]
     with atomic_dir(workspace.fit_frames_dir) as tmp:
         for name, x in zip(used, frames, strict=True):

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import json
 import struct
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -61,7 +61,9 @@ def track(start: NDArray[np.float64], triangles: NDArray[np.int64], scans: Seque
 
 
 def track_clouds(start: NDArray[np.float64], triangles: NDArray[np.int64], clouds: Sequence[tuple[NDArray[np.float64], NDArray[np.float64]]],
-                 config: TrackConfig | None = None, *, diagonal: float | None = None) -> list[Refined]:
+                 config: TrackConfig | None = None, *, diagonal: float | None = None,
+                 targets: Callable[[int, NDArray[np.float64]], tuple[NDArray[np.int64], NDArray[np.float64]]] | None = None,
+                 target_weight: float = 0.0) -> list[Refined]:
     """:func:`track` on oriented point clouds: each instant's refinement, fitted from the previous one.
 
     Args:
@@ -71,6 +73,9 @@ def track_clouds(start: NDArray[np.float64], triangles: NDArray[np.int64], cloud
         config: the per-instant refinement.
         diagonal: the length every weight's distance is a share of; None: each cloud's own bounding-box diagonal
             (a partial cloud's box changes from instant to instant: give the mesh's to keep the weights fixed).
+        targets: ``targets(k, x)`` -> (M,) vertex indices and (M, 3) their targets at instant k (k >= 1), given the
+            (V, 3) fit ``x`` of instant k - 1 (the image correspondences, :func:`sfm_face.fit.flow.flow_targets`);
+            they enter the refinement as its landmark term with the weight ``target_weight``. None: none.
     Returns:
         One refinement per cloud (``vertices`` (V, 3), ``matched`` (V,), the energies).
     Raises:
@@ -85,7 +90,11 @@ def track_clouds(start: NDArray[np.float64], triangles: NDArray[np.int64], cloud
         pts = np.asarray(pts, np.float64)
         if len(pts) == 0:
             raise InputError(f"track: instant {k} has no scan points; give every instant a cloud (or leave the instant out)")
-        r = refine(x, triangles, pts, np.asarray(nrm, np.float64), no_index, no_points, cfg.refine, diagonal=diagonal,
+        idx, goal, rcfg = no_index, no_points, cfg.refine
+        if targets is not None and k > 0 and target_weight > 0:
+            idx, goal = targets(k, x)
+            rcfg = replace(cfg.refine, landmark=target_weight)
+        r = refine(x, triangles, pts, np.asarray(nrm, np.float64), idx, goal, rcfg, diagonal=diagonal,
                    rest=first if cfg.rest_first else None)
         x = r.vertices
         out.append(r)
