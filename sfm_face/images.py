@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 import logging
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -73,6 +74,11 @@ class ImageInfo:
         that would get one name.
         """
         return str(PurePosixPath(self.name).with_suffix(".png")) if self.needs_copy else self.name
+
+
+def natural_key(name: str) -> tuple[Any, ...]:
+    """Sort key that orders the digits in a name as numbers (``frame_2`` before ``frame_10``, ``phone10`` after ``phone9``)."""
+    return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name))
 
 
 def _looks_truncated(path: Path) -> bool:

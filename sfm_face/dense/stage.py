@@ -48,6 +48,17 @@ def resolve_level(config: DenseConfig, rec: object) -> DenseConfig:
     return dataclasses.replace(config, level=level)
 
 
+def resolve_protrusion(config: DenseConfig, workspace: Workspace) -> DenseConfig:
+    """``config`` with ``protrusion`` off when it is None and the masks are not the subject stage's own (``auto``).
+
+    Masks the user or the videos' motion gave are taken as they are: nothing beyond them is the subject. Used by the
+    dense stage and by ``fit --frames``' per-instant clouds.
+    """
+    if config.protrusion is None and workspace.read_subject().get("masks_source") != "auto":
+        return dataclasses.replace(config, protrusion=False)
+    return config
+
+
 def stage_inputs(workspace: Workspace) -> list[Path]:
     """What the cloud is made from besides the images: the model's files, the masks and ``subject.json`` (those present)."""
     model = workspace.sparse_model_dir(0)
@@ -141,10 +152,7 @@ def run(workspace: Workspace, config: DenseConfig, *, overwrite: bool = False, p
     if st.current:
         return st.skipped(out)
     t0 = time.perf_counter()
-    config = resolve_level(config, rec)
-    if config.protrusion is None and workspace.read_subject().get("masks_source") != "auto":
-        # Masks the user or the videos' motion gave are taken as they are: nothing beyond them is the subject.
-        config = dataclasses.replace(config, protrusion=False)
+    config = resolve_protrusion(resolve_level(config, rec), workspace)
     views, index = load_views(workspace, rec, levels=config.level + 3, mask_margin_px=config.mask_margin_px)  # type: ignore[operator]
     t1 = time.perf_counter()
     points, tracks = seed_points(rec, index)

@@ -24,7 +24,6 @@ Pixels follow COLMAP's convention (the centre of the top-left pixel at (0.5, 0.5
 from __future__ import annotations
 
 import logging
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,7 +32,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from sfm_face.errors import InputError
+from sfm_face.images import natural_key, read_image
 
 logger = logging.getLogger(__name__)
 
@@ -74,16 +73,6 @@ class FlowConfig:
         check_value(self, "preset", lo=0, hi=2, integer=True, why="cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, _FAST or _MEDIUM")
 
 
-def natural_key(s: str) -> tuple[Any, ...]:
-    """Sort key that orders the digits in a name as numbers (``frame_2`` before ``frame_10``)."""
-    return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s))
-
-
-def _gray(path: Path) -> NDArray[np.uint8]:
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise InputError(f"{path}: cannot read the image for the tracking's flow; check the file, or set the flow's weight to 0")
-    return img
 
 
 def carry(images: list[NDArray[np.uint8]], uv: NDArray[np.float64], *, preset: int = 2, fb_px: float = 1.0) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
@@ -200,7 +189,7 @@ def flow_targets(images_dir: Path, rec: Any, ids_a: list[int], ids_b: list[int],
             lo, hi = sorted([natural_key(name_a), natural_key(name_b)])
             between = sorted((p.name for p in folder.glob("*.png") if lo < natural_key(p.name) < hi), key=natural_key)
             names = [name_a, *(between if natural_key(name_a) < natural_key(name_b) else between[::-1]), name_b]
-        uv_b, ok = carry([_gray(folder / nm) for nm in names], uv, preset=config.preset, fb_px=config.fb_px)
+        uv_b, ok = carry([read_image(folder / nm, grayscale=True) for nm in names], uv, preset=config.preset, fb_px=config.fb_px)
         ok &= seen
         Tb = np.asarray(im_b.cam_from_world().matrix())
         centre_b = -Tb[:, :3].T @ Tb[:, 3]

@@ -44,8 +44,8 @@ from numpy.typing import NDArray
 from sfm_face.dense.config import DenseConfig
 from sfm_face.errors import InputError
 from sfm_face.fit.flow import FlowConfig, flow_targets
-from sfm_face.fit.flow import natural_key as _natural
 from sfm_face.fit.track import TrackConfig, track_clouds, write_animation_glb
+from sfm_face.images import natural_key
 from sfm_face.progress import Progress
 from sfm_face.workspace import StageResult, Workspace, atomic_dir, atomic_path
 
@@ -116,7 +116,7 @@ def rig_instants(workspace: Workspace, rec: Any, *, min_images: int = 2) -> dict
                f"{len(kept)} instant(s) with {min_images}+ registered images")
         raise InputError(f"{workspace.root}: --frames needs a rig-mode workspace (synchronized videos: images/phoneK/frame_NNNN.png, "
                          f"2+ instants), but {why}; run `sfm-face run VIDEO... -o {workspace.root} --mode rig`, or fit without --frames")
-    return dict(sorted(kept.items(), key=lambda kv: _natural(kv[0])))
+    return dict(sorted(kept.items(), key=lambda kv: natural_key(kv[0])))
 
 
 def instant_times(workspace: Workspace, names: list[str]) -> list[float]:
@@ -145,14 +145,11 @@ def instant_cloud(workspace: Workspace, rec: Any, image_ids: list[int], config: 
         {"points": (N, 3), "normals": (N, 3), "colours": (N, 3) uint8, "score": (N,), "support": (N,)}, COLMAP's frame.
     """
     from sfm_face.dense.pmvs import densify
-    from sfm_face.dense.stage import patch_colours, resolve_level, seed_points
+    from sfm_face.dense.stage import patch_colours, resolve_level, resolve_protrusion, seed_points
     from sfm_face.dense.views import load_views
 
     model = _InstantModel(rec, image_ids)
-    cfg = resolve_level(config, model)
-    if cfg.protrusion is None and workspace.read_subject().get("masks_source") != "auto":
-        # the dense stage's rule (dense.stage.run): masks the user or the videos' motion gave are taken as they are
-        cfg = dataclasses.replace(cfg, protrusion=False)
+    cfg = resolve_protrusion(resolve_level(config, model), workspace)  # the dense stage's rules: level, no protrusion beyond given masks
     views, index = load_views(workspace, model, levels=cfg.level + 3, mask_margin_px=cfg.mask_margin_px)  # type: ignore[operator]
     points, tracks_all = seed_points(rec, index)
     keep = [k for k, tr in enumerate(tracks_all) if len(np.unique(tr)) >= 2]  # seeds: points 2+ of this instant's images observe
@@ -246,7 +243,7 @@ def run_frames(workspace: Workspace, config: FramesConfig, *, overwrite: bool = 
         raise InputError(f"{fitted}: no fit to track; run `sfm-face fit {workspace.root}` first")
     folder = workspace.instant_clouds_dir
     names = sorted((f"{p.stem}.png" for p in folder.glob("*.ply") if p.with_suffix(".json").exists()) if folder.is_dir() else [],
-                   key=_natural)
+                   key=natural_key)
     st = workspace.stage(STAGE_FRAMES, config.track, config.min_points, config.flow, FORMAT, inputs=[workspace.orientation_path],
                          after=[FIT_STAGE, STAGE_CLOUDS], outputs=[workspace.fit_frames_dir, workspace.fit_animation_path],
                          overwrite=overwrite)

@@ -29,9 +29,12 @@ from collections import defaultdict
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 import pycolmap
 from numpy.typing import NDArray
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
 from sfm_face.scale.board import Detection
 from sfm_face.scale.spec import BoardSpec
@@ -66,16 +69,8 @@ class RigBoardFit:
     rotation_moved_deg: dict[str, float]  # per phone, how far the fit turned its rotation in the rig from the mapped one
 
 
-def _rodrigues(v: NDArray[np.float64]) -> NDArray[np.float64]:
-    import cv2
-
-    return np.asarray(cv2.Rodrigues(np.asarray(v, np.float64).reshape(3, 1))[0], np.float64)
-
-
 def _homography_sigma(object_xy: NDArray[np.float64], uv: NDArray[np.float64]) -> float:
     """Corner noise (px) of one view: the RMS of a homography fitted to its (N, 2) corners, per degree of freedom."""
-    import cv2
-
     H, _ = cv2.findHomography(object_xy, uv, 0)
     if H is None:
         return float("inf")
@@ -121,9 +116,6 @@ def rig_board_focal(detections: list[Detection], rec: pycolmap.Reconstruction, b
     Returns:
         The fit, or None when fewer than ``min_cameras`` phones of the rig see the board.
     """
-    import cv2
-    from scipy.optimize import least_squares
-
     object_mm = np.asarray(board.board().getChessboardCorners(), np.float64).reshape(-1, 3)
     sensors = _sensors(rec)
     by_name = {im.name: im for im in rec.images.values() if im.has_pose and im.camera_id in sensors}
@@ -155,7 +147,7 @@ def rig_board_focal(detections: list[Detection], rec: pycolmap.Reconstruction, b
         return None
     Rk, tk = sensors[cid]
     u0 = 1.0 / mm_per_unit
-    R_board0 = Rk.T @ _rodrigues(rvec)  # rig_from_board's rotation
+    R_board0 = Rk.T @ Rotation.from_rotvec(np.asarray(rvec, np.float64).ravel()).as_matrix()  # rig_from_board's rotation
     t_board0 = Rk.T @ (u0 * np.asarray(tvec, np.float64).ravel() - tk)
     # every corner observation at once: its board point (mm), pinhole pixel, view's sensor_from_rig, size group, noise
     obs_view = np.concatenate([np.full(len(v[1]), k) for k, v in enumerate(views)])
@@ -175,11 +167,11 @@ def rig_board_focal(detections: list[Detection], rec: pycolmap.Reconstruction, b
 
     def residuals(x: NDArray[np.float64]) -> NDArray[np.float64]:
         f = f0 * np.exp(x[:G])
-        Rb = _rodrigues(x[G + 1 : G + 4]) @ R_board0
+        Rb = Rotation.from_rotvec(x[G + 1 : G + 4]).as_matrix() @ R_board0
         X_rig = np.exp(x[G]) * obs_mm @ Rb.T + x[G + 4 : G + 7]
         R = obs_R
         if movable:
-            dR = np.concatenate([np.array([_rodrigues(x[P + 3 * i : P + 3 * i + 3]) for i in range(len(movable))]), np.eye(3)[None]])
+            dR = np.concatenate([Rotation.from_rotvec(x[P:].reshape(-1, 3)).as_matrix(), np.eye(3)[None]])
             R = np.einsum("mij,mjk->mik", dR[obs_slot], obs_R)  # slot -1: the identity (the reference phone)
         X = np.einsum("mij,mj->mi", R, X_rig) + obs_t  # (M, 3) in each observation's camera frame
         r = ((f[obs_g][:, None] * X[:, :2] / X[:, 2:3] + centre[obs_g] - obs_uv) / obs_sig[:, None]).ravel()

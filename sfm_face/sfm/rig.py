@@ -30,7 +30,6 @@ import contextlib
 import copy
 import logging
 import os
-import re
 import sys
 from collections import defaultdict
 from collections.abc import Iterator
@@ -43,6 +42,7 @@ import pycolmap
 from sfm_face.config import MapperConfig, RobustLoss
 from sfm_face.errors import ConfigError
 from sfm_face.geometry.transforms import rotation_angle_deg
+from sfm_face.images import natural_key
 from sfm_face.sfm.adjust import adjustment_options
 
 logger = logging.getLogger(__name__)
@@ -60,14 +60,10 @@ def rig_sensors(names: list[str]) -> list[str]:
             f"{loose[0]}: rig mode needs the keyframe layout images/phoneK/frame_NNNN.png (one folder per phone); "
             "run from videos (`sfm-face run VIDEO...`) or use --mode static"
         )
-    folders = sorted({n.split("/")[0] for n in names}, key=_natural)
+    folders = sorted({n.split("/")[0] for n in names}, key=natural_key)
     if len(folders) < 2:
         raise ConfigError(f"{folders[0]}/: rig mode needs two or more phone folders; use --mode static")
     return folders
-
-
-def _natural(s: str) -> tuple[Any, ...]:
-    return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s))
 
 
 def _rotation_deg(r: np.ndarray) -> float:
