@@ -161,7 +161,8 @@ def share_focal_lengths(rec: pycolmap.Reconstruction) -> dict[str, float]:
 #: Shared focal length search (:func:`search_shared_focal`): first steps either side of the median (share of f), the
 #: farthest it may go, the step below which it stops, and the relative cost change that ends each trial adjustment.
 FOCAL_SEARCH_STEP = 0.02
-FOCAL_SEARCH_RANGE = 0.10
+FOCAL_SEARCH_RANGE = 0.25  # the median start came out 18.7% long on a deforming head (8 instants, 640x360, seed 1): at
+# 0.10 the walk stopped at its edge (+6.9%); on that model the cost falls on to 560 px (+1.1%) and rises at 545
 FOCAL_SEARCH_TOL = 0.001
 FOCAL_SEARCH_FUNCTION_TOL = 1e-7
 

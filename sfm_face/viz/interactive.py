@@ -139,7 +139,8 @@ def scene_figure(*, scene: SparseScene | None = None, cloud: DenseCloud | tuple[
                                 showlegend=True, flatshading=False, lighting={"ambient": 0.5, "diffuse": 0.8}, **kw))
     fig = go.Figure(data=traces)
     fig.update_layout(title=title, scene={"aspectmode": "data"}, margin={"l": 0, "r": 0, "t": 30 if title else 0, "b": 0},
-                      legend={"itemsizing": "constant"}, height=600)
+                      legend={"itemsizing": "constant", "orientation": "h", "x": 0.0, "xanchor": "left", "y": 0.0,
+                              "yanchor": "bottom"}, height=600)  # bottom left: the top right is the toolbar's
     return fig
 
 
