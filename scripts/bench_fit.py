@@ -37,7 +37,8 @@ length error), and ``orientation.json``; the given landmarks sit in the same pla
 cameras): the alignment uses the true camera centres and the true rest surface. Per instant it also prints the cloud's
 median distance on the jaw to the truth at that instant and at rest, and on the still parts (``jaw@t%``, ``jaw@0%``,
 ``still%``), and with ``--flow-weight W`` (the tracking's image correspondences, ``FramesConfig.flow.weight``; 0: off)
-the instant's flow targets and their seconds (``flow#``, ``flow s``). The bench writes into WS (the fit, the clouds,
+the instant's flow targets and their seconds (``flow#``, ``flow s``); ``--track-before`` tracks as before 2026-12-24 night
+(``frames.TRACK_BEFORE``: one refinement an instant, no rotations, no sliding term). The bench writes into WS (the fit, the clouds,
 the frames): give it a copy of a workspace you want to keep as it is.
 """
 
@@ -255,7 +256,7 @@ def still_surface_alignment(points: NDArray[np.float64], truth: NDArray[np.float
 
 
 def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, level: int | None,
-                       align: str = "surface", flow_weight: float | None = None) -> list[dict[str, Any]]:
+                       align: str = "surface", flow_weight: float | None = None, before: bool = False) -> list[dict[str, Any]]:
     """`sfm-face fit WS --frames` on a rig reconstruction of the deforming head, per instant against the truth (module
     docstring). Returns one row per instant: its true time, p90 / mean vertex error over the vertices 2+ phones see at
     that instant (:func:`seen_vertices`) and p90 over all (% of the diagonal), p90 of the first fit held still (not
@@ -326,7 +327,7 @@ def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, lev
     still = {k: i for k, i in lms.items() if np.linalg.norm(at_first[i] - tv[i]) < 1e-9}
     (tmp / "lm.json").write_text(json.dumps({k: first[i].tolist() for k, i in still.items()}))
     fcfg = FitConfig(template=str(tmp / "template.obj"), landmarks=str(tmp / "lm.json"), texture=None)
-    cfg = frames_stage.FramesConfig()
+    cfg = frames_stage.FramesConfig(track=frames_stage.TRACK_BEFORE) if before else frames_stage.FramesConfig()
     if level is not None:
         cfg = dataclasses.replace(cfg, dense=dataclasses.replace(cfg.dense, level=level))
     if flow_weight is not None:
@@ -390,6 +391,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames-level", type=int, default=None, help="the per-instant clouds' pyramid level (default: FramesConfig's)")
     ap.add_argument("--flow-weight", type=float, default=None,
                     help="the tracking's image correspondences' weight (FramesConfig.flow.weight; 0: off; default: FramesConfig's)")
+    ap.add_argument("--track-before", action="store_true",
+                    help="with --track-videos: the tracking before 2026-12-24 night (sfm_face.fit.frames.TRACK_BEFORE), for a paired comparison")
     ap.add_argument("--track-align", choices=["surface", "cameras"], default="surface",
                     help="where the truth (and the given landmarks) sit in the workspace: the camera centres' similarity refined on the "
                          "still parts of the workspace's mesh (surface), or the camera centres' alone (cameras: the figures before)")
@@ -402,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{'points':>6} {'cloud s':>7} {'jaw@t%':>6} {'jaw@0%':>6} {'still%':>6} {'flow#':>5} {'flow s':>6}")
         worst = 0.0
         for seed, ws, gt in zip(args.seeds, args.track_videos, gts, strict=False):
-            rows = bench_track_videos(ws, gt, seed, args.faces, args.frames_level, args.track_align, args.flow_weight)
+            rows = bench_track_videos(ws, gt, seed, args.faces, args.frames_level, args.track_align, args.flow_weight, args.track_before)
             if rows:
                 print(f"   {seed} gauge ({args.track_align}): the truth moved from the camera centres' place by scale {rows[0]['gauge_scale']:.4f}, "
                       f"{rows[0]['gauge_deg']:.2f} deg, {rows[0]['gauge_shift_pct']:.2f}% of the diagonal", flush=True)

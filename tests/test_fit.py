@@ -135,6 +135,53 @@ def test_energy_decreases() -> None:
         NonrigidConfig(iterations=-1)
 
 
+def test_rotation_springs_let_a_part_turn() -> None:
+    """As-rigid-as-possible springs (``NonrigidConfig.rotations``, tracking's turning ears and jaw): an ellipsoid turned by
+    20 degrees is followed where springs on the displacement resist the turn; point to point, every step still lowers E."""
+    import open3d as o3d
+    from scipy.spatial.transform import Rotation
+
+    from sfm_face.fit.nonrigid import _Problem
+
+    axes = np.array([1.6, 1.0, 0.6])
+    scan = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=40)
+    tpl = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=12)
+    tv, tf = np.asarray(tpl.vertices) * axes, np.asarray(tpl.triangles, np.int64)
+    turn = Rotation.from_euler("z", 20, degrees=True).as_matrix()
+    sv, sf = np.asarray(scan.vertices) * axes @ turn.T, np.asarray(scan.triangles, np.int64)
+    truth, diag = tv @ turn.T, float(np.linalg.norm(sv.max(axis=0) - sv.min(axis=0)))
+    none = (np.zeros(0, np.int64), np.zeros((0, 3)))
+    cfg = NonrigidConfig(spring=10.0, slide=0.0, reject=0.5, coverage=0.5, iterations=40)
+    p90 = {rot: np.percentile(np.linalg.norm(refine(tv, tf, sv, vertex_normals(sv, sf), *none, dataclasses.replace(cfg, rotations=rot)).vertices
+                                             - truth, axis=1), 90) / diag for rot in (False, True)}
+    # measured: 12.5% of the diagonal at the start; 11.8% with springs on the displacement, 6.5% as rigid as possible
+    assert p90[True] < 0.7 * p90[False], p90
+    r = refine(tv, tf, sv, vertex_normals(sv, sf), *none, dataclasses.replace(cfg, rotations=True, plane=0.0, point=1.0, iterations=8,
+                                                                            tolerance=0.0))
+    assert np.all(np.diff(r.energies) <= 1e-9 * r.energies[0]), r.energies
+    prob = _Problem(tv, tf, sv, vertex_normals(sv, sf), *none, dataclasses.replace(cfg, rotations=True))
+    prob.correspond(truth)  # the local step on the turned template: every vertex's rotation is the turn, the springs at rest
+    assert np.abs(prob.rot - turn).max() < 1e-9 and np.abs(truth[prob.edges[:, 0]] - truth[prob.edges[:, 1]] - prob._rest_edges()).max() < 1e-9
+
+
+def test_hold_weights_free_only_what_moved() -> None:
+    """``TrackConfig.hold``: the sliding term weighs 1 where the rest shape lies on the instant's cloud, 0 where the cloud
+    moved away from it (here half the shape shifted by 12% of its diagonal)."""
+    import open3d as o3d
+
+    from sfm_face.fit.track import hold_weights
+
+    tpl = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=20)
+    tv, tf = np.asarray(tpl.vertices) * [1.6, 1.0, 0.6], np.asarray(tpl.triangles, np.int64)
+    diag = float(np.linalg.norm(tv.max(axis=0) - tv.min(axis=0)))
+    cloud = np.concatenate([tv[tv[:, 0] > 0], tv[tv[:, 0] < 0] + [0.0, 0.0, 0.5]])
+    w = hold_weights(tv, tf, cloud, 0.01 * diag)
+    assert w.shape == (len(tv),) and np.all((w >= 0) & (w <= 1))
+    assert np.all(w[tv[:, 0] > 0.8] == 1.0) and np.all(w[tv[:, 0] < -0.8] == 0.0), (w[tv[:, 0] > 0.8].min(), w[tv[:, 0] < -0.8].max())
+    with pytest.raises(InputError, match="slide_weights"):
+        refine(tv, tf, tv, vertex_normals(tv, tf), np.zeros(0, np.int64), np.zeros((0, 3)), NonrigidConfig(), slide_weights=-w)
+
+
 def test_vertex_error_bound_on_synthetic_case(head: tuple[np.ndarray, np.ndarray, dict[str, int]]) -> None:
     """Template = the head decimated to 1700 faces and moved by a known smooth field; the truth is the decimated mesh."""
     import open3d as o3d
@@ -332,6 +379,13 @@ def test_tracking_does_not_drift_and_follows_the_jaw(head: tuple[np.ndarray, np.
     frames = track(first, tf, [(still, gf)] * 6)
     p90 = [np.percentile(np.linalg.norm(x - tv, axis=1), 90) / diag for x in frames]
     assert p90[-1] <= 1.1 * p90[0] and p90[-1] < 0.01, p90  # a still subject: measured 0.37% -> 0.37% in 6 instants (slide 0: +10%)
+    from sfm_face.fit.frames import TRACK
+    from sfm_face.fit.track import track_clouds
+
+    # `fit --frames`' tracking on the same still scan as a cloud (as rigid as possible, the sliding term where it lies on it)
+    held = [np.percentile(np.linalg.norm(r.vertices - tv, axis=1), 90) / diag
+            for r in track_clouds(first, tf, [(still, vertex_normals(still, gf))] * 4, TRACK)]
+    assert held[-1] <= 1.1 * held[0] and held[-1] < 0.01, held  # measured 0.377% at every instant
     motion = DeformConfig(parts=(DeformPart.JAW, DeformPart.EARS))
     times = [0.0, 0.25, 0.5, 0.75, 1.0]  # rest to fully open
     scans = [(deform_sample_head(gv, t, motion) + rng.normal(0, 0.001 * diag, gv.shape), gf) for t in times]

@@ -134,11 +134,11 @@ def test_frames_track_the_jaw_one_topology_and_the_glb_loads(rig_ws: tuple[Path,
         truth = deform_sample_head(tv, t, MOTION)
         errors.append(np.percentile(np.linalg.norm(v - truth, axis=1), 90) / diag)
         held.append(np.percentile(np.linalg.norm(fitted - truth, axis=1), 90) / diag)  # the fit not tracked
-    # measured (all vertices, the unseen back included): p90 0.42% at rest, 1.57% fully open (the jaw and the ears
-    # move the truth by up to 7.5%), where the fit not tracked is 0.38% and 1.99%: the tracking follows a little of the
-    # motion; the issue's 1.5% at every instant is not met (docs/fit.md)
-    assert errors[0] < 0.01 and errors[1] < 0.025, errors
-    assert errors[1] < held[1], (errors, held)  # never worse than the fit held still (measured 0.79 of it)
+    # measured (all vertices, the unseen back included): p90 0.58% at rest, 1.26% fully open (the jaw and the ears
+    # move the truth by up to 7.5%), where the fit not tracked is 0.38% and 1.99% (the tracking before frames.TRACK:
+    # 0.42% and 1.57%); on these exact clouds the issue's 1.5% is met, on the videos' not (docs/fit.md)
+    assert errors[0] < 0.01 and errors[1] < 0.016, errors
+    assert errors[1] < 0.8 * held[1], (errors, held)  # the motion followed, in part (measured 0.63 of the fit held still)
     g = pygltflib.GLTF2().load(str(root / "fit" / "animation.glb"))
     prim = g.meshes[0].primitives[0]
     assert len(prim.targets) == len(TIMES) - 1  # a morph target per frame after the first
@@ -154,6 +154,36 @@ def test_frames_track_the_jaw_one_topology_and_the_glb_loads(rig_ws: tuple[Path,
                      "--no-texture", "--frames")
     assert code == 0 and "up to date" in out, out
     assert (root / "fit" / "animation.glb").read_bytes() == before
+
+
+def test_tracking_follows_the_turning_parts_better_than_before(rig_ws: tuple[Path, np.ndarray, np.ndarray, float],
+                                                              tmp_path: Path) -> None:
+    """The tracking of now (``frames.TRACK``: a stiff, wide, as-rigid-as-possible refinement first, the sliding term only
+    where the fit already lies on the cloud) against the tracking before it (``frames.TRACK_BEFORE``) on a copy of the
+    workspace: the vertices the jaw and the ears move end nearer the truth, the others no further."""
+    import shutil
+
+    from sfm_face.fit.frames import TRACK_BEFORE, FramesConfig, run_frames
+    from sfm_face.workspace import Workspace
+
+    root, tv, _, diag = rig_ws
+    if not (root / "fit" / "frames" / "frames.json").exists():
+        pytest.skip("needs the command's run above")
+    shutil.copytree(root, tmp_path / "ws", symlinks=True)
+    ws = Workspace(tmp_path / "ws")
+    with ws.lock():
+        run_frames(ws, FramesConfig(track=TRACK_BEFORE))
+
+    def vertices(path: Path) -> np.ndarray:
+        return np.array([ln.split()[1:4] for ln in path.read_text().splitlines() if ln.startswith("v ")], np.float64)
+
+    truth = deform_sample_head(tv, TIMES[1], MOTION)
+    moving = np.linalg.norm(truth - tv, axis=1) > 0.01 * diag
+    now, before = (np.linalg.norm(vertices(p) - truth, axis=1) / diag for p in
+                   (root / "fit" / "frames" / "frame_0002.obj", ws.fit_frames_dir / "frame_0002.obj"))
+    p90 = {k: (np.percentile(e[moving], 90), np.percentile(e[~moving], 90)) for k, e in (("now", now), ("before", before))}
+    # measured (rest -> fully open in one step, p90 on the moving / the other vertices): now 3.82% / 0.67%, before 7.07% / 0.78%
+    assert p90["now"][0] < 0.85 * p90["before"][0] and p90["now"][1] < p90["before"][1] + 0.002, p90
 
 
 def test_instant_clouds_stay_inside_the_given_masks(rig_ws: tuple[Path, np.ndarray, np.ndarray, float]) -> None:
@@ -277,20 +307,24 @@ def test_flow_targets_follow_the_jaw_along_the_surface(rig_ws: tuple[Path, np.nd
 
 def test_frames_with_the_flow_on(rig_ws: tuple[Path, np.ndarray, np.ndarray, float], tmp_path: Path) -> None:
     """The tracking with the image correspondences on (FramesConfig.flow.weight 1) on a copy of the workspace: the open
-    instant gets flow targets, and the vertices the motion moves end nearer the truth than the tracking without them."""
+    instant gets flow targets, and the vertices the motion moves end nearer the truth than the tracking without them
+    (both the tracking before ``frames.TRACK``, with which the flow was measured; with it the flow gains less, docs/fit.md)."""
     import shutil
 
     from sfm_face.fit.flow import FlowConfig
-    from sfm_face.fit.frames import FramesConfig, run_frames
+    from sfm_face.fit.frames import TRACK_BEFORE, FramesConfig, run_frames
     from sfm_face.workspace import Workspace
 
     root, tv, _, diag = rig_ws
     if not (root / "fit" / "frames" / "frames.json").exists():
         pytest.skip("needs the command's run above")
     shutil.copytree(root, tmp_path / "ws", symlinks=True)
-    ws = Workspace(tmp_path / "ws")
-    with ws.lock():
-        run_frames(ws, FramesConfig(flow=FlowConfig(weight=1.0)))
+    shutil.copytree(root, tmp_path / "without", symlinks=True)
+    ws, without = Workspace(tmp_path / "ws"), Workspace(tmp_path / "without")
+    with ws.lock():  # the tracking before (one refinement): the one the flow was measured with (docs/fit.md)
+        run_frames(ws, FramesConfig(track=TRACK_BEFORE, flow=FlowConfig(weight=1.0)))
+    with without.lock():
+        run_frames(without, FramesConfig(track=TRACK_BEFORE))
     doc = json.loads((ws.fit_frames_dir / "frames.json").read_text())
     assert "flow" not in doc["frames"]["frame_0001.png"] and doc["frames"]["frame_0002.png"]["flow"]["targets"] > 100, doc["frames"]
 
@@ -300,8 +334,8 @@ def test_frames_with_the_flow_on(rig_ws: tuple[Path, np.ndarray, np.ndarray, flo
     truth = deform_sample_head(tv, TIMES[1], MOTION)
     moving = np.linalg.norm(truth - tv, axis=1) > 0.01 * diag
     on, off, held = (np.linalg.norm(vertices(p) - truth, axis=1) / diag for p in
-                     (ws.fit_frames_dir / "frame_0002.obj", root / "fit" / "frames" / "frame_0002.obj", ws.fitted_mesh_path))
-    # measured: on the vertices moving more than 1%, p90 4.33% with the flow, 6.98% without; over all vertices 1.85% with
-    # it, 1.6% without (the flow holds back the parts that move less than it sees: docs/fit.md), the fit held still 1.99%
+                     (ws.fit_frames_dir / "frame_0002.obj", without.fit_frames_dir / "frame_0002.obj", ws.fitted_mesh_path))
+    # measured: on the vertices moving more than 1%, p90 4.43% with the flow, 7.07% without; over all vertices 1.81% with
+    # it, 1.64% without (the flow holds back the parts that move less than it sees: docs/fit.md), the fit held still 1.99%
     assert np.percentile(on[moving], 90) < 0.8 * np.percentile(off[moving], 90), (np.percentile(on[moving], 90), np.percentile(off[moving], 90))
     assert np.percentile(on, 90) < np.percentile(held, 90) + 0.002, (np.percentile(on, 90), np.percentile(held, 90))

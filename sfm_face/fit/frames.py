@@ -15,8 +15,9 @@ frame: the images ``phoneK/frame_NNNN.png`` of one file name are one instant. `s
    only the others.
 2. **Tracking** (stage ``frames``, :func:`run_frames`): the fit of the workspace's mesh (``fit/fitted.obj``, the `fit`
    stage) is refined onto the first instant's cloud, then each instant from the previous one
-   (:func:`sfm_face.fit.track.track_clouds`), the clouds brought into the model frame (``orientation.json``) and every
-   weight's length a share of the mesh's diagonal (fixed over the instants); with ``FramesConfig.flow.weight`` > 0 the
+   (:func:`sfm_face.fit.track.track_clouds`: :data:`TRACK`, two as-rigid-as-possible refinements an instant, the sliding
+   term only where the fit already lies on the cloud), the clouds brought into the model frame (``orientation.json``) and
+   every weight's length a share of the mesh's diagonal (fixed over the instants); with ``FramesConfig.flow.weight`` > 0 the
    vertices' image correspondences from the previous instant (:func:`sfm_face.fit.flow.flow_targets`: optical flow in
    each phone, triangulated with the rig's poses) are soft targets beside the cloud. Writes ``fit/frames/frame_NNNN.obj``
    (the template's vertices and triangles, one topology), ``fit/frames/frames.json`` (per instant: time, points,
@@ -56,6 +57,26 @@ STAGE_FRAMES = "frames"
 FORMAT = 2  # format of dense/instants/*.ply + .json and of fit/frames/frames.json (2: no protrusion beyond given masks)
 
 
+_FINE = dataclasses.replace(TrackConfig().refine, tangent=0.01, reject=0.02)
+TRACK_BEFORE = TrackConfig(refine=dataclasses.replace(_FINE, spring=1.0, slide=0.0), rest_first=True)
+# (before) a one-sided, noisy cloud: vertices beyond its rim (1% of the diagonal along it) unmatched, the springs resting on
+# the first fit (not on the previous instant: the noise does not add up), no sliding term (`slide` 0: TrackConfig's 1 held
+# the jaw back, worst instants 3.06 / 3.51 / 2.82% against 2.76 / 3.35 / 2.57%, seeds 0-2, the camera gauge), and a
+# cloud point further than 2% of the diagonal not matched (`reject`; a tenth of a cloud's points lie 1-2% off the surface,
+# and at 5% they pulled the still parts), springs 1
+TRACK = TrackConfig(
+    coarse=dataclasses.replace(_FINE, rotations=True, spring=10.0, reject=0.06, coverage=2.0, slide=10.0),
+    refine=dataclasses.replace(_FINE, rotations=True, spring=3.0, coverage=2.0, slide=10.0), rest_first=True, hold=0.01)
+# (now) each instant in two refinements, both with as-rigid-as-possible springs (`rotations`: a turning ear or jaw bends
+# nothing), the scan -> template term (`coverage` 2: the cloud's points on a part that moved further than the matching
+# distance pull the template there), and the sliding term only where the first fit already lies on the instant's cloud
+# (`hold` 1% of the diagonal: the still parts keep their place along the surface, the moving ones are free): first stiff
+# and wide (springs 10, matches up to 6% of the diagonal: the ears turn 7%), then as before (2%, springs 3).
+# scripts/bench_fit.py --track-videos (--track-before for TRACK_BEFORE), seed 0 tuned on, the surface gauge, nothing given:
+# worst instant 2.69 -> 2.13%, mean over the 8 instants 1.65 -> 1.33%; seeds 1, 2: worst 3.13 -> 2.20%, 2.52 -> 2.19%, mean
+# 1.89 -> 1.61%, 1.76 -> 1.48%; +0.8-1.3 s of tracking per instant (docs/fit.md); the bound, 1.5%, is not met
+
+
 @dataclass(frozen=True, kw_only=True)
 class FramesConfig:
     """How `sfm-face fit WS --frames` makes each instant's cloud and tracks the fit through them."""
@@ -63,17 +84,8 @@ class FramesConfig:
     dense: DenseConfig = field(default_factory=lambda: DenseConfig(level=1))  # each instant's dense cloud (3-4 images);
     # level 1 (half size): scripts/bench_fit.py --track-videos, 640x360, measured 4-8 s per instant at level 1 against
     # 15-30 s at level 0 on 2 loaded cores, the vertex error within 0.1% of the diagonal of level 0's (docs/fit.md)
-    track: TrackConfig = field(default_factory=lambda: TrackConfig(  # the per-instant refinement (sfm_face.fit.track)
-        refine=dataclasses.replace(TrackConfig().refine, tangent=0.01, spring=1.0, slide=0.0, reject=0.02), rest_first=True))
-    # a one-sided, noisy cloud: vertices beyond its rim (1% of the diagonal along it) unmatched, the springs resting on the
-    # first fit (not on the previous instant: the noise does not add up), no sliding term (`slide` 0: TrackConfig's 1 held
-    # the jaw back, worst instants 3.06 / 3.51 / 2.82% against 2.76 / 3.35 / 2.57%, seeds 0-2, the camera gauge), and a
-    # cloud point further than 2% of the diagonal not matched (`reject`; a tenth of a cloud's points lie 1-2% off the
-    # surface, and at 5% they pulled the still parts: near rest the tracked frames were worse than the fit not tracked,
-    # 1.0-1.4% against 0.75-0.94% on seeds 0 and 2), which lets the springs be softer (1; 10 before). scripts/bench_fit.py
-    # --track-videos, the still-surface gauge (docs/fit.md), seed 0 tuned on: worst instant 2.84 -> 2.75%, near rest
-    # 1.05-1.24 -> 0.66-0.76%; seeds 1, 2: worst 2.99 -> 2.78%, 2.66 -> 2.50%, mean over the instants 1.92 -> 1.85%,
-    # 1.93 -> 1.72%; tests/test_fit_frames.py's open instant 1.57% (the fit not tracked 1.99%)
+    track: TrackConfig = field(default_factory=lambda: TRACK)  # the per-instant refinement (sfm_face.fit.track): TRACK below;
+    # TRACK_BEFORE, the tracking before 2026-12-24 night (`scripts/bench_fit.py --track-before`)
     flow: FlowConfig = field(default_factory=FlowConfig)  # image correspondences from instant to instant (scene flow,
     # sfm_face.fit.flow): the fit's vertices carried by each phone's optical flow and triangulated, a soft target each
     # in the refinement beside the cloud (`weight`; 0, the default: off, the nearest-point tracking alone). Weight 1,
@@ -344,5 +356,5 @@ def run(workspace: Workspace, config: FramesConfig, *, overwrite: bool = False, 
     return clouds, run_frames(workspace, config, overwrite=overwrite, progress=progress)
 
 
-__all__ = ["STAGE_CLOUDS", "STAGE_FRAMES", "FramesConfig", "check_rig", "instant_cloud", "instant_times", "rig_instants", "run",
+__all__ = ["STAGE_CLOUDS", "STAGE_FRAMES", "TRACK", "TRACK_BEFORE", "FramesConfig", "check_rig", "instant_cloud", "instant_times", "rig_instants", "run",
            "run_clouds", "run_frames"]

@@ -32,6 +32,12 @@ rest shape's surface (``m_i`` its unit normal at vertex i), so the fit moves a v
 along it only against ``mu``. The data term charges every vertex its truncated distance; the normal and rim tests only
 choose which vertices the solve pulls (a vertex flipping between matched and not at a rim would make E jump).
 
+With ``rotations`` (tracking a face whose parts turn) the springs are as rigid as possible (Sorkine & Alexa 2007):
+``alpha sum_(i,j) |(x_i - x_j) - (R_i + R_j) / 2 (x0_i - x0_j)|^2``, ``R_i`` the rotation that best carries vertex i's rest
+edges onto its current ones (the polar part of their covariance, one batched SVD per step, fixed during the solve: the
+local step), so a part that turns bends no spring; without it ``R_i = I``. ``slide_weights`` (tracking) scale ``mu`` per
+vertex.
+
 Each step fixes the correspondences and solves the quadratic in X exactly: a (3V, 3V) sparse symmetric positive
 definite system (SuperLU, scipy.sparse). With ``plane = 0`` every step lowers E (the closest points minimise each
 term for fixed X, the solve for fixed correspondences; the truncation at ``tau`` keeps it so, as long as the normal and rim
@@ -86,6 +92,8 @@ class NonrigidConfig:
     # to slide along the scan and the springs only resist a bend: on the demo's and Spot's reconstructions 0 gives p90
     # vertex errors of 1.3-1.7%, 10 gives 0.3-0.55% (scripts/bench_fit.py, seeds 0-2; the demo's seed 0: 1 gives 0.74%, 30
     # 0.34% as 10); the normal part stays free
+    rotations: bool = False  # the springs rest on the rest shape's edges turned by each vertex's best rotation (as rigid as
+    # possible, Sorkine & Alexa 2007): a part that turns (a jaw, an ear) bends nothing; False: on the edges as they are
     samples: int = 20000  # scan points in the scan -> template term (a seeded subsample)
     seed: int = 0  # seed of that subsample
 
@@ -143,7 +151,7 @@ class _Problem:
 
     def __init__(self, x0: NDArray[np.float64], triangles: NDArray[np.int64], scan_points: NDArray[np.float64],
                  scan_normals: NDArray[np.float64], landmark_index: NDArray[np.int64], landmark_points: NDArray[np.float64],
-                 config: NonrigidConfig) -> None:
+                 config: NonrigidConfig, slide_weights: NDArray[np.float64] | None = None) -> None:
         self.cfg = config
         self.triangles = triangles
         self.n = len(x0)
@@ -156,10 +164,14 @@ class _Problem:
         self.samples = scan_points[np.sort(take)]
         self.lm_index = landmark_index
         self.lm_points = landmark_points
-        self.L = laplacian(edges_of(triangles), self.n)
+        self.edges = edges_of(triangles)
+        self.L = laplacian(self.edges, self.n)
         self.spring_rhs = self.L @ x0  # (V, 3): the springs' rest displacements
+        self.rot: NDArray[np.float64] | None = None  # (V, 3, 3) each vertex's rotation of its rest edges (``rotations``)
         m = vertex_normals(x0, triangles)
         self.tangential = np.eye(3)[None] - m[:, :, None] * m[:, None, :]  # (V, 3, 3): projector on the rest shape's tangent plane
+        if slide_weights is not None:  # per vertex: mu_i = mu w_i (the tangential term's Hessian block stays PSD for w_i >= 0)
+            self.tangential = self.tangential * np.asarray(slide_weights, np.float64)[:, None, None]
         self.tau2 = config.reject**2
         self.cov_scale = config.coverage * self.n / len(self.samples)
 
@@ -175,8 +187,33 @@ class _Problem:
             along = r - np.einsum("ij,ij->i", r, nrm)[:, None] * nrm
             ok &= np.einsum("ij,ij->i", along, along) < self.cfg.tangent**2
         w = ok.astype(np.float64)
+        if self.cfg.rotations:
+            self.rot = self._rotations(x)
         dk, jk = cKDTree(x).query(self.samples)
         return p, nrm, w, jk.astype(np.int64), dk**2 < self.tau2
+
+    def _rotations(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(V, 3, 3) the rotation R_i minimising sum_j |(x_i - x_j) - R_i (x0_i - x0_j)|^2 over i's edges (the ARAP
+        local step: the polar part of the edges' covariance, one batched SVD, reflections turned back)."""
+        i, j = self.edges[:, 0], self.edges[:, 1]
+        e0, e = self.x0[i] - self.x0[j], x[i] - x[j]
+        cov = np.zeros((self.n, 3, 3))
+        outer = e0[:, :, None] * e[:, None, :]
+        np.add.at(cov, i, outer)
+        np.add.at(cov, j, outer)
+        U, _, Vt = np.linalg.svd(cov)
+        d = np.sign(np.linalg.det(np.einsum("vji,vkj->vik", Vt, U)))
+        d[d == 0] = 1.0
+        Vt[:, 2, :] *= d[:, None]
+        return np.einsum("vji,vkj->vik", Vt, U)  # V U^T
+
+    def _rest_edges(self) -> NDArray[np.float64]:
+        """(E, 3) the springs' rest edge vectors: x0_i - x0_j, turned by the mean of the ends' rotations (``rotations``)."""
+        i, j = self.edges[:, 0], self.edges[:, 1]
+        e0 = self.x0[i] - self.x0[j]
+        if self.rot is None:
+            return e0
+        return 0.5 * np.einsum("eab,eb->ea", self.rot[i] + self.rot[j], e0)
 
     def energy(self, x: NDArray[np.float64], p: NDArray[np.float64], nrm: NDArray[np.float64], w: NDArray[np.float64],
                jk: NDArray[np.int64], near: NDArray[np.bool_]) -> float:
@@ -190,7 +227,11 @@ class _Problem:
         rk = np.einsum("ij,ij->i", x[jk] - self.samples, x[jk] - self.samples)
         cover = self.cov_scale * np.sum(np.where(near, rk, self.tau2))
         disp = x - self.x0
-        spring = c.spring * float(np.einsum("ij,ij->", disp, self.L @ disp))
+        if self.rot is None:
+            spring = c.spring * float(np.einsum("ij,ij->", disp, self.L @ disp))
+        else:
+            r_e = x[self.edges[:, 0]] - x[self.edges[:, 1]] - self._rest_edges()
+            spring = c.spring * float(np.einsum("ij,ij->", r_e, r_e))
         lm = c.landmark * float(np.sum((x[self.lm_index] - self.lm_points) ** 2))
         slide = c.slide * float(np.einsum("vi,vij,vj->", disp, self.tangential, disp)) if c.slide > 0 else 0.0
         return float(data + cover + spring + lm + slide + _ANCHOR * np.sum(disp**2))
@@ -214,7 +255,14 @@ class _Problem:
         lm_diag = np.bincount(self.lm_index, minlength=n).astype(np.float64) * c.landmark
         diag = diag + lm_diag
         np.add.at(rhs, self.lm_index, c.landmark * self.lm_points)
-        rhs += c.spring * self.spring_rhs
+        if self.rot is None:
+            rhs += c.spring * self.spring_rhs
+        else:  # d/dx of sum_e |x_i - x_j - r_e|^2 = 2 (L x - sum_e r_e (e_i - e_j))
+            r_e = self._rest_edges()
+            b = np.zeros((n, 3))
+            np.add.at(b, self.edges[:, 0], r_e)
+            np.add.at(b, self.edges[:, 1], -r_e)
+            rhs += c.spring * b
         I3 = sp.identity(3, format="csr")
         H = sp.kron(c.spring * self.L + sp.diags(diag), I3, format="csr")
         rows = (3 * np.arange(n)[:, None, None] + np.arange(3)[None, :, None]).repeat(3, axis=2)
@@ -228,7 +276,8 @@ class _Problem:
 
 def refine(start: NDArray[np.float64], triangles: NDArray[np.int64], scan_points: NDArray[np.float64], scan_normals: NDArray[np.float64],
            landmark_index: NDArray[np.int64], landmark_points: NDArray[np.float64], config: NonrigidConfig,
-           *, diagonal: float | None = None, rest: NDArray[np.float64] | None = None) -> Refined:
+           *, diagonal: float | None = None, rest: NDArray[np.float64] | None = None,
+           slide_weights: NDArray[np.float64] | None = None) -> Refined:
     """Refine the morphed template ``start`` onto the scan (see the module docstring).
 
     Args:
@@ -242,6 +291,8 @@ def refine(start: NDArray[np.float64], triangles: NDArray[np.int64], scan_points
         diagonal: the length every distance is divided by; None: the scan's bounding-box diagonal.
         rest: (V, 3) the springs' rest shape when it is not ``start`` (tracking: the first instant's fit, started from
             the previous instant's); None: ``start``.
+        slide_weights: (V,) >= 0, each vertex's share of the sliding term's weight ``mu`` (tracking: slide only where the
+            rest shape does not already lie on the scan); None: 1 everywhere.
     Returns:
         The refined vertices and the energy of every step.
     Raises:
@@ -264,7 +315,10 @@ def refine(start: NDArray[np.float64], triangles: NDArray[np.int64], scan_points
     x_rest = x0 if rest is None else np.asarray(rest, np.float64)
     if x_rest.shape != x0.shape:
         raise InputError(f"refine: rest shape {x_rest.shape} but start {x0.shape}; give one (V, 3) array for both")
-    prob = _Problem(norm(x_rest), np.asarray(triangles, np.int64), norm(scan), np.asarray(scan_normals, np.float64), lm_i, norm(lm_p), config)
+    if slide_weights is not None and (np.shape(slide_weights) != (len(x0),) or np.any(np.asarray(slide_weights) < 0)):
+        raise InputError(f"refine: slide_weights must be ({len(x0)},) and >= 0, got shape {np.shape(slide_weights)}")
+    prob = _Problem(norm(x_rest), np.asarray(triangles, np.int64), norm(scan), np.asarray(scan_normals, np.float64), lm_i, norm(lm_p), config,
+                    slide_weights)
     x = norm(x0)
     corr = prob.correspond(x)
     energies = [prob.energy(x, *corr)]

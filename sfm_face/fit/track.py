@@ -9,7 +9,10 @@ the first (``POSITION`` displacements from frame 0) and an animation whose ``wei
 target on at its time (``STEP`` interpolation; glTF 2.0 specification, "Morph targets" and "Animations").
 
 The scans are meshes (:func:`track`: the ground-truth benchmark) or oriented point clouds (:func:`track_clouds`: the
-per-instant dense clouds of a rig workspace, :mod:`sfm_face.fit.frames`).
+per-instant dense clouds of a rig workspace, :mod:`sfm_face.fit.frames`). ``TrackConfig.coarse`` adds a first
+refinement per instant (in `fit --frames` stiff, wide and as rigid as possible: a turned ear is caught before the fine
+one), ``TrackConfig.hold`` weighs the sliding term per vertex by how near the rest shape already lies to the instant's
+cloud (:func:`hold_weights`).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from sfm_face.config import check_value
 from sfm_face.errors import InputError
 from sfm_face.fit.nonrigid import NonrigidConfig, Refined, refine, vertex_normals
 
@@ -42,6 +46,16 @@ class TrackConfig:
     # 0 lets a still subject drift (+10% in 6 instants in tests/test_fit.py, 0.27% -> 0.30%; slide 1: +0.6%)
     rest_first: bool = False  # the springs' rest shape is the first fit (``start``), not the previous instant's: each
     # instant is started from the previous one but bends only from the fit, so noise does not add up over the instants
+    coarse: NonrigidConfig | None = None  # a first refinement of each instant before ``refine`` (None: none): e.g. stiff
+    # as-rigid-as-possible springs, a wide matching distance and the scan -> template term, so that a part that turned
+    # further than ``refine``'s matching distance (an ear) is caught before the fine refinement
+    hold: float = 0.0  # the sliding term only where the rest shape already lies on the instant's cloud: each vertex's
+    # weight of ``mu`` is 1 where the rest vertex lies within ``hold`` of the cloud (its nearest point, averaged over its
+    # neighbours 3 times), falling to 0 at 2 ``hold``: the parts that did not move keep their place along the surface,
+    # the moving ones are free (0: the same weight everywhere)
+
+    def __post_init__(self) -> None:
+        check_value(self, "hold", lo=0.0, hi=1.0, why="share of the diagonal (0: off)")
 
 
 def track(start: NDArray[np.float64], triangles: NDArray[np.int64], scans: Sequence[tuple[NDArray[np.float64], NDArray[np.int64]]],
@@ -83,6 +97,7 @@ def track_clouds(start: NDArray[np.float64], triangles: NDArray[np.int64], cloud
     """
     cfg = config or TrackConfig()
     x = first = np.asarray(start, np.float64)
+    tri = np.asarray(triangles, np.int64)
     out: list[Refined] = []
     no_index = np.zeros(0, np.int64)
     no_points = np.zeros((0, 3))
@@ -90,15 +105,46 @@ def track_clouds(start: NDArray[np.float64], triangles: NDArray[np.int64], cloud
         pts = np.asarray(pts, np.float64)
         if len(pts) == 0:
             raise InputError(f"track: instant {k} has no scan points; give every instant a cloud (or leave the instant out)")
-        idx, goal, rcfg = no_index, no_points, cfg.refine
+        nrm = np.asarray(nrm, np.float64)
+        idx, goal, rcfg, ccfg = no_index, no_points, cfg.refine, cfg.coarse
         if targets is not None and k > 0 and target_weight > 0:
             idx, goal = targets(k, x)
             rcfg = replace(cfg.refine, landmark=target_weight)
-        r = refine(x, triangles, pts, np.asarray(nrm, np.float64), idx, goal, rcfg, diagonal=diagonal,
-                   rest=first if cfg.rest_first else None)
+            ccfg = replace(ccfg, landmark=target_weight) if ccfg is not None else None
+        rest = first if cfg.rest_first else x
+        diag = float(diagonal) if diagonal is not None else float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
+        weights = hold_weights(rest, tri, pts, cfg.hold * diag) if cfg.hold > 0 else None
+        if ccfg is not None:
+            x = refine(x, tri, pts, nrm, idx, goal, ccfg, diagonal=diagonal, rest=rest, slide_weights=weights).vertices
+        r = refine(x, tri, pts, nrm, idx, goal, rcfg, diagonal=diagonal, rest=rest, slide_weights=weights)
         x = r.vertices
         out.append(r)
     return out
+
+
+def hold_weights(rest: NDArray[np.float64], triangles: NDArray[np.int64], points: NDArray[np.float64], hold: float) -> NDArray[np.float64]:
+    """(V,) the sliding term's weight per vertex (``TrackConfig.hold``): 1 where the rest vertex lies within ``hold`` of
+    the cloud (the distance to its nearest point, averaged with its neighbours' 3 times), 0 beyond 2 ``hold``, linear between.
+
+    Args:
+        rest: (V, 3) the rest shape (the first fit).
+        triangles: (F, 3) its triangles.
+        points: (S, 3) the instant's cloud.
+        hold: a length in the cloud's unit (> 0).
+    """
+    import scipy.sparse as sp
+    from scipy.spatial import cKDTree
+
+    from sfm_face.fit.nonrigid import edges_of
+
+    n = len(rest)
+    e = edges_of(triangles)
+    adj = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr() + sp.identity(n)
+    avg = sp.diags(1.0 / np.asarray(adj.sum(axis=1)).ravel()) @ adj  # each vertex and its neighbours, alike
+    d = cKDTree(points).query(rest)[0]
+    for _ in range(3):
+        d = avg @ d
+    return np.clip((2.0 * hold - d) / hold, 0.0, 1.0)
 
 
 _FLOAT, _UINT32, _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 5126, 5125, 34962, 34963
