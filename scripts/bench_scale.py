@@ -17,7 +17,11 @@ Rows (each run renders its own capture with ``seed``: the phones' heights and th
 - ``spot``: the Spot benchmark capture of tests/test_dense_spot.py (4 phones 960x540, no board), `sfm-face run
   --scale distance:phone1,phone4,D --until mesh` (Spot read as metres: D in mm), then `sfm-face measure`: its box
   against the GT mesh's box, and against the box of the GT surface seen by 2+ phones (the back of the cow is
-  seen by none).
+  seen by none); the same mesh's box in the GT world (brought there by the camera centres' similarity: no turn of the
+  model frame against the GT axes) and what `measure` says the cameras support (``coverage``).
+- ``spot_ring``: the same with 15 phones on a 280-degree arc (20 degrees apart), distance phone1-phone15, GT masks
+  given (`--subject auto` wants sparse points every phone sees: none on a ring): a capture that sees the cow's extent
+  on every axis, for the 1% bound on the box.
 
 Truth: the true millimetres per unit of sparse/0 are the scale of the similarity from the estimated camera
 centres to the GT ones (Umeyama), times the scene's mm per unit (1000); in rig mode the similarity of each
@@ -204,20 +208,31 @@ def row_videos(out: Path, seed: int) -> dict:
             "run_s": t1 - t0, "scale_s": t2 - t1}
 
 
-def row_spot(out: Path, seed: int) -> dict:
-    from sfm_face import measure, pipeline, scale
+def row_spot(out: Path, seed: int, *, phones: int = 4, arc: float = 90.0, name: str = "spot", gt_masks: bool = False) -> dict:
+    from sfm_face import dense, measure, pipeline, scale, sparse
+    from sfm_face import surface as surface_stage
+    from sfm_face.config import SparseConfig
+    from sfm_face.evaluate.masks import write_gt_masks
+    from sfm_face.geometry import frame
     from sfm_face.synthetic.camera import PhoneRigConfig
     from sfm_face.synthetic.stills import StillsConfig, render_stills
 
-    cfg = StillsConfig(rig=PhoneRigConfig(width=960, height=540, num_phones=4, seed=seed), seed=seed)
-    cap = out / f"spot_{seed}"
+    cfg = StillsConfig(rig=PhoneRigConfig(width=960, height=540, num_phones=phones, arc_deg=arc, seed=seed), seed=seed)
+    cap = out / f"{name}_{seed}"
     if not (cap / "gt" / "images.txt").exists():
         render_stills(SPOT, cap, cfg)
-    ws = Workspace(out / f"spot_{seed}_ws")
-    spec = f"distance:phone1,phone4,{gt_distance_mm(cap / 'gt'):.3f}"
+    ws = Workspace(out / f"{name}_{seed}_ws")
+    spec = f"distance:phone1,phone{phones},{gt_distance_mm(cap / 'gt', b=f'phone{phones}.png'):.3f}"
     pcfg = dataclasses.replace(pipeline.PipelineConfig(), until=pipeline.Stage.MESH, scale=scale.ScaleConfig(spec=scale.parse_scale(spec)))
     t0 = time.perf_counter()
-    pipeline.run([cap / "images"], ws, pcfg)
+    if gt_masks:  # the stages one by one, the GT silhouettes as the masks ("GT masks given")
+        sparse.run(cap / "images", ws, SparseConfig())
+        write_gt_masks(ws, cap)
+        scale.run(ws, scale.ScaleConfig(spec=scale.parse_scale(spec)))
+        dense.run(ws, dense.DenseConfig())
+        surface_stage.run(ws, surface_stage.MeshConfig())
+    else:
+        pipeline.run([cap / "images"], ws, pcfg)
     t1 = time.perf_counter()
     truth = truth_stills(ws, cap / "gt")
     mm = json.loads(ws.scale_path.read_text())["mm_per_unit"]
@@ -230,13 +245,38 @@ def row_spot(out: Path, seed: int) -> dict:
     seen = vis["points_in_world"][vis["visible"].sum(1) >= 2] * MM_PER_UNIT
     seen_box = seen.max(0) - seen.min(0)
     box = np.asarray(fig["box_size"])
-    return {"row": "spot", "seed": seed, "scale_err_pct": 100 * (mm / truth - 1), "frame": fig["frame"],
+    # the same mesh in the GT world (model frame -> sparse/0 -> GT by the camera centres' similarity): what the surface
+    # adds or misses, without the model frame's turn against the GT axes (a box is not rotation-invariant)
+    v, _ = _mesh(Path(fig["mesh"]))
+    s_gt, R_gt, t_gt = _init_stills(ws, cap / "gt")
+    v_gt = (s_gt * frame.in_colmap(ws, v) @ R_gt.T + t_gt) * MM_PER_UNIT
+    box_gt_frame = v_gt.max(0) - v_gt.min(0)
+    cov = fig["coverage"] or {}
+    return {"row": name, "seed": seed, "phones": phones, "arc_deg": arc, "given": "GT masks" if gt_masks else "nothing (auto masks)", "scale_err_pct": 100 * (mm / truth - 1), "frame": fig["frame"],
             "box_mm": box.round(1).tolist(), "gt_box_mm": gt_box.round(1).tolist(), "seen_box_mm": seen_box.round(1).tolist(),
             "box_err_pct": (100 * (box / gt_box - 1)).round(2).tolist(), "box_vs_seen_pct": (100 * (box / seen_box - 1)).round(2).tolist(),
+            "box_in_gt_frame_err_pct": (100 * (box_gt_frame / gt_box - 1)).round(2).tolist(),
+            "gt_lo_hi_mm": [gt_v.min(0).round(1).tolist(), gt_v.max(0).round(1).tolist()],
+            "mesh_in_gt_lo_hi_mm": [v_gt.min(0).round(1).tolist(), v_gt.max(0).round(1).tolist()],
+            "unsupported_axes": cov.get("unsupported_axes"), "seen_area_share": round(cov.get("seen_area_share", float("nan")), 4),
+            "unseen_extent_share": cov.get("unseen_extent_share"),
             "area_cm2": round(fig["area"], 1), "watertight": fig["watertight"], "run_s": t1 - t0}
 
 
-ROWS = {"stills": row_stills, "videos": row_videos, "spot": row_spot}
+RING_PHONES, RING_ARC_DEG = 15, 280.0  # 20 degrees apart. Seed 0: 10 phones on 270 degrees (30 apart) mapped into a broken ring
+# (scale -37%); 13 on 240: z -5% (the rear's dense points stop short); 17 on 320: the model's +Z (the phones' mean direction)
+# hardly defined, x +18% along the model's axes (docs/scale.md)
+
+
+def row_spot_ring(out: Path, seed: int) -> dict:
+    """Spot filmed from around: 15 phones on a 280-degree arc, 20 degrees apart, so every side of the cow that bounds its
+    box is seen by two phones or more (its rear by the last two on each side); the gap of 80 degrees behind keeps a
+    forward direction for the model frame (a closed ring has no mean direction). GT masks given: `--subject auto` finds the subject where
+    every phone looks, and no point is seen by phones on opposite sides (docs/subject.md)."""
+    return row_spot(out, seed, phones=RING_PHONES, arc=RING_ARC_DEG, name="spot_ring", gt_masks=True)
+
+
+ROWS = {"stills": row_stills, "videos": row_videos, "spot": row_spot, "spot_ring": row_spot_ring}
 
 
 def main() -> None:

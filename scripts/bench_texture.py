@@ -4,6 +4,7 @@
     python scripts/bench_texture.py demo spot [--work /tmp/bench_texture] [--runs 3] [--set KEY=VALUE ...]
     python scripts/bench_texture.py WS [WS ...]          # workspaces that hold capture/gt, a mesh and sparse/0
     python scripts/bench_texture.py WS --pair docs/img/texture_pair.png   # photo 2 | textured model | atlas
+    python scripts/bench_texture.py WS [WS ...] --mesh-set hull=false   # mesh the workspaces again with a MeshConfig setting first
 
 ``demo`` is the demo capture (`sfm-face demo`: the sample head, 4 phones 960x540, every stage to the mesh);
 ``spot`` is ../shared/data/spot_cow in the same rig (sparse, GT silhouettes as masks, dense, mesh: what
@@ -193,6 +194,9 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/bench_texture"), help="where demo and spot are built")
     ap.add_argument("--runs", type=int, default=1, help="texture each capture this many times (times vary, figures not)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="TextureConfig field (JSON value; repeatable)")
+    ap.add_argument("--mesh-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="MeshConfig field (JSON value; repeatable): mesh each workspace again with it first (in place, "
+                         "`sfm-face mesh --overwrite`; e.g. hull=false for the mesh before the silhouettes' step)")
     ap.add_argument("--json", type=Path, help="write the figures here")
     ap.add_argument("--pair", type=Path, help="only write this PNG from the first workspace's WS/texture outputs: photo 2, the "
                     "textured model rendered from its camera, the atlas (docs/img/texture_pair.png)")
@@ -210,12 +214,28 @@ def main() -> None:
         except json.JSONDecodeError:
             over[key] = val
     cfg = replace(TextureConfig(), **over)
+    from sfm_face.surface import MeshConfig
+
+    mesh_known = {f.name for f in fields(MeshConfig)}
+    mesh_over: dict[str, Any] = {}
+    for kv in args.mesh_set:
+        key, val = kv.split("=", 1)
+        if key not in mesh_known:
+            raise SystemExit(f"--mesh-set {key}: not a MeshConfig field ({', '.join(sorted(mesh_known))})")
+        try:
+            mesh_over[key] = json.loads(val)
+        except json.JSONDecodeError:
+            mesh_over[key] = val
     if args.pair:
         pair_png(Path(args.captures[0]), args.pair)
         return
     rows = []
     for name in args.captures:
         root = Path(name) if Path(name).is_dir() else build(name, args.work)
+        if args.mesh_set:
+            from sfm_face import surface as surface_stage
+
+            surface_stage.run(Workspace(root), replace(MeshConfig(), **mesh_over), overwrite=True)
         for run in range(args.runs):
             f = figures(root, cfg)
             f["capture"], f["run"] = name, run + 1

@@ -894,6 +894,12 @@ def measure_cmd(
     else:
         console.print(f"[bold]volume[/] none: not watertight ({fig['boundary_edges']} boundary, {fig['non_manifold_edges']} non-manifold, "
                       f"{fig['misoriented_edges']} misoriented edges)", highlight=False)
+    cov = fig.get("coverage")
+    if cov is not None:
+        cs = cov["seen_box_size"]
+        console.print(f"[bold]seen[/] by {cov['min_views']}+ of the {cov['images']} images: {100 * cov['seen_area_share']:.1f}% of the area, "
+                      f"box {cs[0]:.1f} x {cs[1]:.1f} x {cs[2]:.1f} {u}; axes not seen to their ends: "
+                      f"{', '.join(cov['unsupported_axes']) or 'none'}", highlight=False)
     for d in fig.get("landmarks", []):
         console.print(f"{_e(d['a'])} - {_e(d['b'])}: {d['distance']:.2f} {u}", highlight=False)
     for w in fig["warnings"]:

@@ -19,6 +19,15 @@ same position are merged (the copies at UV seams), every edge has exactly two fa
 directions (consistently oriented). Landmarks (``--landmarks L.json``) are points in the mesh file's frame and
 unit, as picked in MeshLab or Blender on that file: ``{"muzzle": [x, y, z], "eye_left": [x, y, z], ...}`` (every
 pair measured), or ``{"points": {...}, "pairs": [["muzzle", "eye_left"], ...]}``.
+
+What the cameras support (:func:`coverage`, when the workspace has ``sparse/0``): a face is seen when
+``min_views`` (2) registered images see it (in frame, from the front, unoccluded); the share of the area seen,
+the box of the seen faces, and per axis the share of the box's size that lies beyond them at either end. An axis
+with more than ``extent_tolerance`` (1%) there is named in ``unsupported_axes`` with a warning: that end of the
+box is the surface stage's closing of what no two phones filmed (the back of a cow filmed from its front). Surface
+missing from the mesh altogether is not seen by that test (the box stops where the mesh does), so an end is also
+unsupported when fewer than ``min_views`` cameras look at it from outside: within ``max_end_angle_deg`` (115) of its
+outward axis, seen from the end's extreme vertex (:func:`end_view_angles`).
 """
 
 from __future__ import annotations
@@ -27,6 +36,7 @@ import itertools
 import json
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,6 +46,7 @@ from numpy.typing import NDArray
 
 from sfm_face.config import read_json_file
 from sfm_face.errors import InputError
+from sfm_face.geometry.camera import Camera
 from sfm_face.workspace import Workspace
 
 logger = logging.getLogger(__name__)
@@ -48,6 +59,14 @@ class MeasureConfig:
     mesh: str | None = None  # the mesh to measure (.ply, .obj) in the workspace's model frame; None: texture/model.ply,
     # else the last `sfm-face mesh` output
     landmarks: str | None = None  # JSON of named points in the mesh's frame and unit (module docstring); None: none
+    min_views: int = 2  # a face is "seen" when this many registered images see it (in frame, from the front, unoccluded):
+    # two, as a point needs two views to be triangulated (a surface one view sees is Poisson's guess in depth)
+    extent_tolerance: float = 0.01  # an end of the box lies on surface no min_views images saw when the seen faces stop more
+    # than this share of the box's size short of it (the issue's 1% bound on the box: beyond it the figure is not measured)
+    max_end_angle_deg: float = 115.0  # an end of the box is filmed when min_views cameras lie within this angle of its outward
+    # axis, seen from its extreme point. Measured (2nd nearest camera): the top and the bottom seen by phones at the subject's
+    # height 99-102 deg; the back of a subject filmed from its front 137-143 deg (Spot, the demo); Spot's back from 15
+    # phones on 280 deg 48-49 deg
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -274,10 +293,156 @@ def measure_mesh(vertices: NDArray[np.float64], triangles: NDArray[np.int64], *,
     return out
 
 
+AXES = ("x", "y", "z")
+
+
+def views_seeing(vertices: NDArray[np.float64], triangles: NDArray[np.int64], cameras: Sequence[Camera], *,
+                 epsilon_rel: float = 1e-3) -> NDArray[np.int64]:
+    """(F,) how many of ``cameras`` see each face: its centroid in the image and in front of the camera, the face
+    turned towards it (outward normal by the winding), and the ray from the camera to the centroid meeting no other
+    face more than ``epsilon_rel`` x the mesh's diagonal before it (Open3D ray casting, as the texture stage does).
+
+    Args:
+        vertices: (V, 3) in the cameras' world frame.
+        triangles: (F, 3) indices, counter-clockwise seen from outside.
+        cameras: the registered images' cameras (distortion applied by :meth:`Camera.project`).
+        epsilon_rel: ray-hit tolerance, share of the bounding-box diagonal.
+    """
+    import open3d as o3d
+
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(triangles, np.int64).reshape(-1, 3)
+    count = np.zeros(len(f), np.int64)
+    if len(f) == 0 or not cameras:
+        return count
+    p = v[f]
+    centroid = p.mean(axis=1)
+    normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    eps = epsilon_rel * float(np.linalg.norm(v.max(0) - v.min(0)))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
+    for cam in cameras:  # a handful of images (a rig run: tens); vectorised over the faces
+        d = cam.centre - centroid
+        dist = np.linalg.norm(d, axis=1)
+        uv, depth = cam.project(centroid)
+        ok = ((np.einsum("ij,ij->i", normal, d) > 0) & (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= cam.width)
+              & (uv[:, 1] >= 0) & (uv[:, 1] <= cam.height))
+        idx = np.flatnonzero(ok)
+        if idx.size == 0:
+            continue
+        rays = np.hstack([np.broadcast_to(cam.centre, (idx.size, 3)), -d[idx] / dist[idx, None]]).astype(np.float32)
+        hit = scene.cast_rays(o3d.core.Tensor(rays))
+        first = hit["primitive_ids"].numpy().astype(np.int64)
+        t_hit = hit["t_hit"].numpy()
+        count[idx[(first == idx) | (t_hit >= dist[idx] - eps)]] += 1
+    return count
+
+
+def box_support(vertices: NDArray[np.float64], triangles: NDArray[np.int64], seen: NDArray[np.bool_], *, tolerance: float,
+                mm_per_unit: float | None) -> dict[str, Any]:
+    """Which ends of the mesh's box lie on surface that was seen (faces flagged in ``seen``) and which do not.
+
+    An end (the min or the max of an axis) is unsupported when the seen faces' vertices stop more than ``tolerance`` x
+    the box's size on that axis short of it: that part of the box is Poisson's closing of surface no camera filmed
+    (the back of a cow filmed from its front), not a measurement. Surface that is not in the mesh at all (a side the
+    dense stage found no points on, trimmed away) cannot be told this way: the box stops where the mesh does.
+
+    Args:
+        vertices: (V, 3) in the measured file's frame and unit.
+        triangles: (F, 3).
+        seen: (F,) bool.
+        tolerance: share of the box's size.
+        mm_per_unit: as :func:`measure_mesh` (lengths in mm when given).
+    Returns:
+        ``seen_area_share`` (share of the area seen), ``seen_box_size`` (the seen faces' box, mm or the file's unit),
+        ``unseen_extent_share`` ({axis: [at its min, at its max]}, share of the box's size beyond the seen faces) and
+        ``unsupported_axes`` (the axes with an unsupported end, x, y, z order).
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(triangles, np.int64).reshape(-1, 3)
+    k = 1.0 if mm_per_unit is None else float(mm_per_unit)
+    p = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    lo, hi = p.reshape(-1, 3).min(0), p.reshape(-1, 3).max(0)
+    size = np.maximum(hi - lo, 1e-300)
+    if seen.any():
+        q = p[seen].reshape(-1, 3)
+        slo, shi = q.min(0), q.max(0)
+    else:
+        slo, shi = hi, lo
+    short_lo, short_hi = (slo - lo) / size, (hi - shi) / size
+    unseen = {a: [round(float(short_lo[i]), 6), round(float(short_hi[i]), 6)] for i, a in enumerate(AXES)}
+    return {"seen_area_share": float(area[seen].sum() / max(area.sum(), 1e-300)),
+            "seen_box_size": (np.maximum(shi - slo, 0.0) * k).tolist(), "unseen_extent_share": unseen,
+            "unsupported_axes": [a for i, a in enumerate(AXES) if max(short_lo[i], short_hi[i]) > tolerance]}
+
+
+def registered_cameras(workspace: Workspace) -> list[Camera]:
+    """The cameras of ``sparse/0``'s registered images (sorted by name), or [] without a sparse model."""
+    import pycolmap
+
+    model = workspace.sparse_model_dir(0)
+    if not (model / "images.bin").exists():
+        return []
+    rec = pycolmap.Reconstruction(str(model))
+    cams = []
+    for im in sorted((i for i in rec.images.values() if i.has_pose), key=lambda i: i.name):
+        try:
+            cams.append(Camera.from_pycolmap(im, where=str(model)))
+        except InputError:  # fisheye, FOV: projected as a pinhole with its K (a coarse visibility test is enough here)
+            cams.append(Camera.from_pycolmap(im, where=str(model), pinhole=True))
+    return cams
+
+
 def landmark_distances(points: dict[str, NDArray[np.float64]], pairs: list[tuple[str, str]], *, mm_per_unit: float | None) -> list[dict[str, Any]]:
     """Distances between the named points (file units) of each pair, in mm when ``mm_per_unit`` is given."""
     k = 1.0 if mm_per_unit is None else float(mm_per_unit)
     return [{"a": a, "b": b, "distance": float(np.linalg.norm(points[a] - points[b]) * k)} for a, b in pairs]
+
+
+def coverage(workspace: Workspace, vertices: NDArray[np.float64], triangles: NDArray[np.int64], config: MeasureConfig, *,
+             mm_per_unit: float | None) -> dict[str, Any] | None:
+    """How much of the mesh (vertices (V, 3) in the measured file's frame, triangles (F, 3)) the registered images saw,
+    and which axes of its box that supports (:func:`views_seeing`, :func:`box_support`); None without a sparse model."""
+    from sfm_face.geometry import frame
+
+    cams = registered_cameras(workspace)
+    if not cams:
+        return None
+    v, f = weld(vertices, triangles)
+    seen = views_seeing(frame.in_colmap(workspace, v), f, cams) >= config.min_views
+    out = {"images": len(cams), "min_views": config.min_views,
+           **box_support(v, f, seen, tolerance=config.extent_tolerance, mm_per_unit=mm_per_unit)}
+    angles = end_view_angles(workspace, v, np.array([c.centre for c in cams]), config.min_views)
+    out["end_view_angle_deg"] = {a: [round(float(angles[i, 0]), 2), round(float(angles[i, 1]), 2)] for i, a in enumerate(AXES)}
+    unfilmed = [a for i, a in enumerate(AXES) if angles[i].max() > config.max_end_angle_deg]
+    out["unsupported_axes"] = [a for a in AXES if a in out["unsupported_axes"] or a in unfilmed]
+    return out
+
+
+def end_view_angles(workspace: Workspace, vertices: NDArray[np.float64], centres_in_colmap: NDArray[np.float64], k: int) -> NDArray[np.float64]:
+    """(3, 2) per axis and end (min, max) of the box of ``vertices`` (V, 3, the measured file's frame): the angle between the
+    end's outward axis and the direction from the end's extreme vertex to the ``k``-th nearest (in angle) of the cameras at
+    ``centres_in_colmap`` (C, 3, sparse/0's frame), in degrees; 180 with fewer than ``k`` cameras.
+
+    A camera within 90 degrees of the outward axis looks at the end from outside it; the back of a subject filmed
+    from its front is at 140 degrees.
+    """
+    from sfm_face.geometry import frame
+
+    out = np.full((3, 2), 180.0)
+    if len(centres_in_colmap) < k or len(vertices) == 0:
+        return out
+    for a in range(3):
+        for e, i in enumerate((int(np.argmin(vertices[:, a])), int(np.argmax(vertices[:, a])))):
+            step = np.zeros(3)
+            step[a] = (1.0 if e else -1.0) * max(float(np.ptp(vertices[:, a])), 1e-12)
+            p, q = frame.in_colmap(workspace, np.stack([vertices[i], vertices[i] + step]))
+            outward = (q - p) / max(float(np.linalg.norm(q - p)), 1e-300)
+            d = centres_in_colmap - p
+            cos = d @ outward / np.maximum(np.linalg.norm(d, axis=1), 1e-300)
+            out[a, e] = float(np.degrees(np.arccos(np.clip(np.sort(cos)[::-1][k - 1], -1.0, 1.0))))
+    return out
 
 
 def run(workspace: Workspace, config: MeasureConfig) -> dict[str, Any]:
@@ -285,7 +450,9 @@ def run(workspace: Workspace, config: MeasureConfig) -> dict[str, Any]:
 
     Returns:
         The figures: ``mesh``, ``frame``, ``scale`` (source, mm_per_unit, uncertainty_rel), ``warnings``, the box, area,
-        volume (None unless watertight), ``landmarks`` (distances).
+        volume (None unless watertight), ``coverage`` (:func:`coverage`: the share of the area the images saw, the seen
+        faces' box, the axes of the box that lie on unseen surface, each with a warning; None without sparse/0),
+        ``landmarks`` (distances).
     Raises:
         InputError: no workspace or mesh, an unreadable scale.json / orientation.json / landmarks file.
     """
@@ -296,6 +463,17 @@ def run(workspace: Workspace, config: MeasureConfig) -> dict[str, Any]:
     figures = {"mesh": str(path), "frame": units.frame,
                "scale": {"source": units.source, "mm_per_unit": units.mm_per_unit, "uncertainty_rel": units.uncertainty_rel},
                "warnings": list(units.warnings), **measure_mesh(v, f, mm_per_unit=units.mm_per_unit)}
+    figures["coverage"] = coverage(workspace, v, f, config, mm_per_unit=units.mm_per_unit)
+    cov = figures["coverage"]
+    for axis in [] if cov is None else cov["unsupported_axes"]:
+        share = max(cov["unseen_extent_share"][axis])
+        why = [f"{100 * share:.1f}% of its size lies on surface fewer than {config.min_views} of the {cov['images']} images saw"] if (
+            share > config.extent_tolerance) else []
+        ends = [e for e, ang in zip(("min", "max"), cov["end_view_angle_deg"][axis], strict=True) if ang > config.max_end_angle_deg]
+        why += [f"no {config.min_views} cameras look at its {' and '.join(ends)} end from outside (within {config.max_end_angle_deg:g} deg)"] if ends else []
+        w = f"box {axis}: {'; '.join(why)}: not measured; film the subject from around it for this axis (docs/scale.md)"
+        figures["warnings"].append(w)
+        logger.info("measure: %s", w)
     if config.landmarks:
         points, pairs = read_landmarks(Path(config.landmarks))
         figures["landmarks"] = landmark_distances(points, pairs, mm_per_unit=units.mm_per_unit)

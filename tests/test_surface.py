@@ -314,3 +314,54 @@ def test_fill_holes_closes_small_loops_outward_and_leaves_the_open_side() -> Non
     m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(out.vertices), o3d.utility.Vector3iVector(out.triangles.astype(np.int32)))
     assert m.is_edge_manifold()
     assert fill_holes(mesh, 0)[1] == 0 and fill_holes(mesh, ring - 1)[1] == 0  # off, and a loop longer than the limit
+
+
+def _sphere_views(radius: float, n: int = 4, arc_deg: float = 90.0, distance: float = 6.0) -> list:
+    """``n`` 320x240 cameras on a horizontal arc (centred on +z) looking at the origin, each with the exact silhouette of
+    the sphere of ``radius`` at the origin (the pixels whose ray passes within ``radius`` of it)."""
+    import math
+
+    from sfm_face.geometry.camera import Camera
+    from sfm_face.surface.hull import silhouette
+    from sfm_face.synthetic.camera import look_at
+
+    w, h, f = 320, 240, 300.0
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]])
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rays = np.stack([(u - w / 2) / f, (v - h / 2) / f, np.ones_like(u)], -1)
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    out = []
+    for k in range(n):
+        az = math.radians(-arc_deg / 2 + k * arc_deg / max(n - 1, 1))
+        m = look_at(distance * np.array([math.sin(az), 0.0, math.cos(az)]), np.zeros(3))
+        cam = Camera(K=K, R=m[:3, :3], t=m[:3, 3], width=w, height=h, name=f"v{k}")
+        # distance of the origin (at depth `distance` on the axis) from each pixel's ray, in the camera frame
+        along = rays[..., 2] * distance
+        miss = np.sqrt(np.maximum(distance**2 - along**2, 0.0))
+        out.append(silhouette(cam, miss <= radius, np.zeros((0, 3)), margin_px=1.0))
+    return out
+
+
+def test_pull_into_hull_brings_a_bloated_rim_inside_the_silhouettes_and_drops_what_it_cannot() -> None:
+    import open3d as o3d
+
+    from sfm_face.surface import Mesh
+    from sfm_face.surface.hull import outside_count, pull_into_hull
+
+    sils = _sphere_views(1.0)
+    m = o3d.geometry.TriangleMesh.create_sphere(radius=1.08, resolution=40)  # 8% proud of the subject all round
+    v, t = np.asarray(m.vertices), np.asarray(m.triangles, np.int64)
+    spike = np.array([[1.6, 0.0, 0.2], [1.6, 0.05, 0.25], [1.6, -0.05, 0.25]])  # a flap 0.6 outside, beyond max_move
+    mesh = Mesh(vertices=np.vstack([v, spike]), triangles=np.vstack([t, [[len(v), len(v) + 1, len(v) + 2]]]))
+    before = outside_count(mesh.vertices, sils)
+    assert (before[: len(v)] > 0).mean() > 0.3 and np.all(before[len(v):] > 0)  # the rims the phones see are outside
+    out, counts = pull_into_hull(mesh, sils, max_move=0.2, steps=20, drop_rest=True)
+    assert np.all(outside_count(out.vertices, sils) == 0)
+    assert counts["hull_removed_vertices"] == 3 and len(out.triangles) == len(t), counts  # the flap went, the sphere kept every face
+    r = np.linalg.norm(out.vertices, axis=1)
+    moved = before[: len(v)] > 0
+    # moved vertices end within a step and the 1 px margin (6 / 300 * 1 = 0.02 at the subject) of the true silhouette's cone
+    assert np.all(r[moved] < 1.08 - 1e-9) and np.all(r[moved] > 0.98), (r[moved].min(), r[moved].max())
+    assert np.allclose(r[~moved], 1.08)  # what no silhouette rules out (the side facing the phones) is left alone
+    same, none = pull_into_hull(mesh, [], max_move=0.2, steps=20, drop_rest=True)
+    assert same is mesh and none["hull_outside_vertices"] == 0

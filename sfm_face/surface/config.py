@@ -58,6 +58,14 @@ class MeshConfig:
     # blend 30.80 -> 30.52 dB, a fan is too flat for them); on the demo it closes 19 loops of 3-77 edges: chart 27.89 ->
     # 28.32, blend 28.92 -> 29.34 dB; mesh accuracy 90% and completeness within 0.0003 points of before (docs/surface.md,
     # "Holes and the texture PSNR")
+    hull: bool = True  # pull the trimmed surface back inside the subject's silhouettes (WS/masks; surface/hull.py): vertices outside
+    # one move inwards along their normals, those no move brings inside go. Spot, GT masks: the box's x / y ends stood 6-30 mm outside
+    # the true surface, outside the masks in 2-4 views (docs/surface.md, "Inside the silhouettes")
+    hull_margin_px: float = 1.0  # the masks (and the dense points' footprint) grown by this many pixels: a vertex on the rim stays
+    hull_max_move_rel: float = 0.03  # the longest inward move, as a share of the trimmed mesh's diagonal (farther out: removed)
+    hull_steps: int = 30  # depths tried up to hull_max_move_rel (the first that is inside every silhouette is taken)
+    hull_footprint: bool | None = None  # add the dense points' footprint to the masks; None: only with the subject stage's own
+    # masks (they can miss a horn the dense stage found beyond them), not with masks the user gave
     keep_component_ratio: float = 0.1  # keep connected components with at least this share of the largest's triangles
     target_faces: int = 0  # quadric edge collapse to this many triangles (Garland & Heckbert 1997); 0 = keep all;
     # seed 001 animates faces at ~1700 polygons
@@ -75,6 +83,9 @@ class MeshConfig:
         check_value(self, "crop_quantile", lo=0, hi=0.49)
         check_value(self, "keep_component_ratio", lo=0, hi=1)
         check_value(self, "fill_hole_edges", lo=0, integer=True, why="0 = off; the longest boundary loop closed")
+        check_value(self, "hull_steps", lo=1, integer=True)
+        check_value(self, "hull_margin_px", lo=0)
+        check_value(self, "hull_max_move_rel", lo=0, hi=1)
         for name in ("point_weight", "crop_margin_rel", "max_distance_rel", "max_distance_spacings", "thin_voxel_cells",
                      "subject_radius_frames"):
             check_value(self, name, lo=0)

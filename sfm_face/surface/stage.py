@@ -21,7 +21,8 @@ from sfm_face.progress import Progress
 from sfm_face.scale import read_scale
 from sfm_face.surface.cloud import crop, dense_path, load_cloud, subject_box
 from sfm_face.surface.config import MeshConfig
-from sfm_face.surface.poisson import fill_holes, mesh_from_cloud, write_mesh_ply
+from sfm_face.surface.hull import pull_into_hull, workspace_silhouettes
+from sfm_face.surface.poisson import fill_holes, largest_components, mesh_from_cloud, write_mesh_ply
 from sfm_face.workspace import StageResult, Workspace
 
 logger = logging.getLogger(__name__)
@@ -36,9 +37,10 @@ def mesh_path(workspace: Workspace, depth: int) -> Path:
 
 
 def _inputs(workspace: Workspace) -> list[Path]:
-    """The cloud (dense, else the sparse model's files), ``subject.json``, the model's cameras and ``scale.json``: those present."""
+    """The cloud (dense, else the sparse model's files), ``subject.json``, the masks (the hull), the model's cameras and ``scale.json``:
+    those present."""
     model = workspace.sparse_model_dir(0)
-    paths = [dense_path(workspace), workspace.subject_path] + [model / f for f in ("cameras.bin", "images.bin", "points3D.bin")]
+    paths = [dense_path(workspace), workspace.subject_path, workspace.masks_dir] + [model / f for f in ("cameras.bin", "images.bin", "points3D.bin")]
     return [p for p in paths + [workspace.scale_path] if p.exists()]
 
 
@@ -153,6 +155,15 @@ def run(workspace: Workspace, config: MeshConfig, *, overwrite: bool = False, pr
         keep, removed = edge_manifold_faces(mesh.vertices, mesh.triangles)
         if not keep.all():
             mesh = dataclasses.replace(mesh, triangles=mesh.triangles[keep])
+        counts.update(hull_outside_vertices=0, hull_moved_vertices=0, hull_removed_vertices=0, hull_views=0)
+        if config.hull:
+            sils = workspace_silhouettes(workspace, rec, sub.points, margin_px=config.hull_margin_px, footprint=config.hull_footprint)
+            if sils:
+                mesh, moved = pull_into_hull(mesh, sils, max_move=config.hull_max_move_rel * mesh.diagonal, steps=config.hull_steps,
+                                             drop_rest=True)
+                counts.update(moved, hull_views=len(sils))
+                if moved["hull_removed_vertices"]:
+                    mesh = largest_components(mesh, config.keep_component_ratio)
         mesh, counts["hole_faces_added"] = fill_holes(mesh, config.fill_hole_edges)  # needs the edge-manifold mesh
         t2 = time.perf_counter()
         task.advance()
