@@ -13,7 +13,7 @@ from sfm_face.dense import DenseConfig, run
 from sfm_face.dense.photo import Cameras, ncc_matrix, optimise
 from sfm_face.dense.ply import read_points_ply, write_points_ply
 from sfm_face.dense.views import View
-from sfm_face.errors import InputError, ReconstructionError
+from sfm_face.errors import ConfigError, InputError, ReconstructionError
 from sfm_face.geometry.camera import Camera
 from sfm_face.workspace import Workspace
 
@@ -433,6 +433,49 @@ def test_rescue_brings_back_removed_patches_on_the_surface_in_empty_cells_only()
     uvb, _ = project(cams, 1, back.centre)
     assert (np.linalg.norm(uvb - hole_centre, axis=1) <= 7).all()
     assert len(rescue_removed(cams, grid, P, pool[1:], cfg)) == 0
+
+
+def test_island_sweep_finds_the_plane_inside_an_uncovered_island_only() -> None:
+    """`pmvs.sweep_candidates`: patches on the true plane with a round island of radius 16 px in view 1, and a ring of
+    wrong patches 3% nearer that widens the depths swept; the island's cells (every 2nd, >= 2 cells from a patch) get
+    candidates from their partners' NCC along the ray, on the true plane to a small share of a footprint, the cells
+    near the patches none; with the true plane's texture smeared out (no NCC peak) none is kept above ``ncc_before``."""
+    import dataclasses
+
+    from sfm_face.dense.patches import Grid, Patches
+    from sfm_face.dense.photo import project
+    from sfm_face.dense.pmvs import sweep_candidates
+
+    block = np.zeros((H, W), bool)
+    block[20:100, 40:120] = True  # the subject's mask in view 1: the patches' block
+    views = [dataclasses.replace(v, mask=block if k == 1 else np.ones((H, W), bool)) for k, v in enumerate(plane_views())]
+    cams = Cameras.of(views)
+    cfg = DenseConfig(level=0, cell_size=2, max_stretch=1.0)
+    u, v = np.meshgrid(np.arange(40, 120, 2.0) + 1, np.arange(20, 100, 2.0) + 1)
+    uv = np.stack([u.ravel(), v.ravel()], axis=1)
+    centre = np.array([80.0, 60.0])
+    r = np.linalg.norm(uv - centre, axis=1)
+    X = np.stack([_plane_point_seen_from(cams, 1, p, PLANE_NORMAL) for p in uv[r > 16]])
+    wrong = (r > 16) & (r < 19)
+    X[wrong[r > 16]] = cams.C[1] + 0.9 * (X[wrong[r > 16]] - cams.C[1])  # 3-4 px off in the partners
+    P = Patches(centre=X, normal=np.repeat(PLANE_NORMAL[None], len(X), axis=0), ref=np.ones(len(X), np.int64),
+                vstar=np.ones((len(X), 3), bool), score=np.ones(len(X)))
+    grid = Grid(views, cfg, np.array([False, True, False]))
+    grid.rebuild(cams, P)
+    c, n, ref = sweep_candidates(views, cams, grid, P, cfg)
+    assert (ref == 1).all()
+    uvc, _ = project(cams, 1, c)
+    assert (np.linalg.norm(uvc - centre, axis=1) < 16).all()  # inside the island, >= 2 cells from the patches
+    cells = {(int(a), int(b)) for a, b in np.floor(uvc / 2)}
+    assert len(cells) >= 20  # of about 24 cells at stride 2 (the partners 0 and 2 give one candidate each)
+    true = np.stack([_plane_point_seen_from(cams, 1, p, PLANE_NORMAL) for p in uvc])  # the plane on the candidates' rays
+    off = np.minimum(*(np.linalg.norm(project(cams, j, c)[0] - project(cams, j, true)[0], axis=1) for j in (0, 2)))
+    assert np.median(off) < 0.5 and np.quantile(off, 0.9) < 0.75, off  # px in the partners: on the plane within the sweep's step
+    flat = [dataclasses.replace(v, pyramid=[np.full_like(p, 127.0) for p in v.pyramid]) for v in views]
+    assert len(sweep_candidates(flat, cams, grid, P, cfg)[2]) == 0  # no texture: no candidate
+    for bad in ({"island_stride": 0}, {"island_step_px": 0.0}, {"island_tilts_deg": (30.0, 95.0)}, {"island_partner_share": 1.5}):
+        with pytest.raises(ConfigError, match="island_"):
+            DenseConfig(**bad)
 
 
 def test_expansion_candidate_comes_from_the_best_scoring_neighbour() -> None:

@@ -7,11 +7,11 @@ Two rows, scored as `sfm-face evaluate` scores them (similarity of camera centre
   the rescue of removed patches; not re-measured with it, passes).
 - nothing given (the product path: sparse -> subject auto -> camera refinement -> dense): mask IoU, share of
   the cloud on the subject, accuracy < 0.3%, completeness >= 90%. Measured (scripts/bench_subject.py spot --seeds
-  0,1,2, with the rescue, the protrusion beyond the masks and expansion from the best-scoring parent): IoU
-  0.971-0.972, 99.1-99.4% on the subject, 0.232-0.245% / 91.4-93.4%; this render is seed 0: 0.245% / 91.4% (before
-  the best parent 0.279% / 90.5%, before the protrusion 0.276% / 89.3%: the auto masks miss the horns, docs/dense.md
-  "Spot with nothing given"). Seeds 3-6: 91.6 / 92.6 / 91.3 / 89.0% (5 and 6 not seen while tuning): the issue's
-  bound (every render) is not met, this test pins the tuned render at 90.5% (docs/dense.md "Islands").
+  0,...,8, with the rescue, the protrusion beyond the masks, expansion from the best-scoring parent and the island
+  seeds): IoU 0.970-0.972, 99.0-99.6% on the subject, 0.232-0.266% / 91.8-93.2% over nine renders (7 and 8 never seen
+  while tuning); this render is seed 0: 0.255% / 92.0% (before the island seeds 0.245% / 91.4%, and seed 6 89.0%;
+  before the protrusion 0.276% / 89.3%: the auto masks miss the horns, docs/dense.md "Island seeds"). The bound
+  below keeps 0.77 points of margin on this render.
 """
 
 from __future__ import annotations
@@ -69,5 +69,5 @@ def test_spot_with_nothing_given(spot_capture: Path, tmp_path: Path) -> None:
     points = ws.read_report()["stages"]["dense"]["points"]
     assert ev["points_outside_crop"] <= 0.05 * points, (ev["points_outside_crop"], points)  # >= 95% on the subject
     assert s["accuracy_rel"] < 0.003, s
-    assert s["completeness"] >= 0.905, s
+    assert s["completeness"] >= 0.912, s
     assert ev["relative_rotation_median_deg"] < 0.05, ev

@@ -60,6 +60,24 @@ class DenseConfig:
     min_component: int = 30  # connected groups of fewer patches are removed (measured)
     reference_max_angle_deg: float = 60.0  # an expansion candidate takes the view of its cell as reference unless that view sees its plane beyond this angle: then the most frontal view of the parent's V* (pmvs.expand_candidates); 90: always the cell's view
     expand_best_parent: bool = True  # an empty cell next to several new patches takes its expansion candidate from the best-scoring one (its plane is the surest start; Spot nothing given, 7 renders end to end: accuracy90 0.270% -> 0.246%, completeness 90.9% -> 91.7% on average); False: the first in the 4-neighbour order
+    island_seeds: bool | None = None  # at the start of rounds >= `island_from_round`, the mask cells no patch covers get seed
+    # candidates from a plane sweep over the depths of the patches around them (pmvs.sweep_candidates: islands a grazing pair of
+    # views leaves empty; Spot nothing given, 9 renders: completeness 89.0-93.4% -> 91.8-93.2%, docs/dense.md "Island seeds");
+    # None: with 2-image patches (and masks)
+    island_from_round: int = 2  # ... from this round (1-based; the first round's expansion decides where the islands are)
+    island_gap_cells: float = 2.0  # ... cells at least this many cells from every occupied cell (the border is expansion's)
+    island_min_cells: int = 9  # ... in connected regions of at least this many such cells (smaller holes are hole filling's)
+    island_stride: int = 2  # ... every this many cells in x and y (expansion fills in between; measured on Spot seed 6: 3 lost 1.2 points)
+    island_neighbours: int = 32  # ... the nearest front-most patches in the cell's view (at least `fill_min_neighbours` of them
+    island_radius_cells: float = 24.0  # ... within this many cells) give the depth range and the normal
+    island_depth_pad: float = 0.05  # ... their depth range in the reference view widened by this share of their median depth
+    island_step_px: float = 1.0  # ... depths (uniform in inverse depth) this many pixels of displacement apart in the partner view
+    island_depths: int = 96  # ... at most this many depths per cell and partner
+    island_tilts_deg: tuple[float, ...] = ()  # ... normals swept besides the neighbours' mean: the reference ray tilted away
+    # from the partner in their epipolar plane by these angles (a grazing partner matches only near the right normal; measured:
+    # (30, 55) Spot seeds 6 / 7 92.3 / 92.1% instead of 91.8 / 91.9%, but the sample head 640x360's accuracy90 0.367 / 0.371%
+    # instead of 0.360 / 0.363% on seeds 0 / 2, so off)
+    island_partner_share: float = 0.25  # ... a partner view is swept where at least this share of those patches has it in V*
     max_cell_trials: int = 3  # an empty cell receives expansion candidates this many times per round at most (PMVS2 counts trials per cell); 0: no limit
     fill: bool | None = None  # holes of the surface: candidates on a paraboloid fitted to the surrounding patches, kept where photo-consistent (holes.fill_candidates); None: with 2-image patches
     fill_from_round: int = 2  # holes are filled after the expansion of this round (1-based) and of the later ones, before their filters
@@ -139,6 +157,16 @@ class DenseConfig:
             raise ConfigError(f"rescue_neighbours={self.rescue_neighbours}, rescue_passes={self.rescue_passes}, rescue_radius_cells="
                               f"{self.rescue_radius_cells}, rescue_share={self.rescue_share}: need integers >= 1, a radius > 0 and a share "
                               "in [0, 1]; use 10, 4, 6 and 0.85")
+        if (self.island_from_round < 1 or self.island_stride < 1 or self.island_min_cells < 1 or self.island_depths < 2 or self.island_neighbours < 1
+                or not self.island_step_px > 0 or not self.island_radius_cells > 0 or not self.island_depth_pad >= 0
+                or not 0.0 <= self.island_partner_share <= 1.0 or not all(0 <= t < 90 for t in self.island_tilts_deg)):
+            raise ConfigError(f"island_from_round={self.island_from_round}, island_stride={self.island_stride}, island_min_cells="
+                              f"{self.island_min_cells}, island_depths={self.island_depths}, island_neighbours={self.island_neighbours}, "
+                              f"island_step_px={self.island_step_px}, "
+                              f"island_radius_cells={self.island_radius_cells}, island_depth_pad={self.island_depth_pad}, "
+                              f"island_partner_share={self.island_partner_share}, island_tilts_deg={self.island_tilts_deg}: need integers "
+                              ">= 1 (depths >= 2), a step and a radius > 0, a pad >= 0, a share in [0, 1] and tilts in [0, 90); use 2, 2, 9, "
+                              "96, 32, 1, 24, 0.05, 0.25 and () or (30, 55)")
         if self.rounds < 1:
             raise ConfigError(f"--rounds {self.rounds}: must be >= 1; use 3")
         if self.cell_size < 1 or self.optimise_iterations < 1:

@@ -130,6 +130,145 @@ def seed_candidates(views: list[View], cams: Cameras, rec_points: NDArray[np.flo
     return np.concatenate(out_c), np.concatenate(out_n), np.concatenate(out_r)
 
 
+def sweep_candidates(views: list[View], cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, stats: Stats | None = None) -> tuple[
+        NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+    """Seed candidates inside the islands of the masks that no patch covers: a plane sweep over the depths the patches
+    around them suggest (a second seeding pass, run by :func:`densify` before the expansion of rounds >= ``island_from_round``).
+
+    With two images of a surface, one of them grazing, expansion enters a region of 20-80 px only when one candidate at
+    its border is accepted, and the epipolar seeds find few features on a dark part (a hind leg in shadow): whole islands
+    stayed empty from render to render by chance (Spot with nothing given, seed 6: 3287 of the 5011 missed GT points
+    seen by two phones never had a candidate near them). Here every ``island_stride``-th cell (in x and y) of a reference
+    view i's mask that lies at least ``island_gap_cells`` cells from every occupied cell, in a connected region of at
+    least ``island_min_cells`` such cells, with at least ``fill_min_neighbours`` of its ``island_neighbours`` nearest front-most
+    patches in i (i in V*) within ``island_radius_cells`` cells, is swept along its ray: depths uniform in inverse depth over those patches' depth
+    range in i widened by ``island_depth_pad`` of their median, ``island_step_px`` of displacement apart in each partner j
+    (the ``seed_neighbours`` views nearest in optical axis, where ``island_partner_share`` of the patches have j in V*;
+    at most ``island_depths``), kept where j could see the point (inside j's mask, not behind its front-most patch).
+    The normals tried: the patches' mean and (optionally) i's ray tilted away from j in their epipolar plane by ``island_tilts_deg``
+    (where j sees the surface near grazing, NCC holds only near the right normal: on a GT point of Spot's hind leg seen
+    by the partner at 82 degrees, 0.84 at the GT normal, 0.52 at the best depth facing i). Per (cell, j) the best
+    depth and normal, NCC (stretched grids) above ``ncc_before`` and textured reference samples, is a candidate; the
+    usual optimisation and acceptance (:func:`refine`) follow.
+
+    Args:
+        views, cams, grid: the views, their cameras and cells (of the patches ``P``); stats: counts ``island_sweep_samples``.
+    Returns:
+        centres (S, 3), normals (S, 3), reference views (S,).
+    """
+    out_c, out_n, out_r = [], [], []
+    axes = cams.R[:, 2]
+    cosax = axes @ axes.T
+    st = max(1, int(cfg.island_stride))
+    n_eval = 0
+    for i in np.nonzero(grid.reference)[0]:
+        i = int(i)
+        m = grid.mask[i]
+        if m is None:
+            continue
+        sel = np.nonzero(P.vstar[:, i])[0]
+        cx, cy, z, ok = grid.cells(cams, i, P.centre[sel])
+        front = ok & (z <= grid.depth[i][cy, cx] + _margin(cams, i, P.centre[sel], P.normal[sel], z, cfg))
+        sel, z = sel[front], z[front]
+        if len(sel) < cfg.fill_min_neighbours:
+            continue
+        gap = cv2.distanceTransform((grid.count[i] == 0).astype(np.uint8), cv2.DIST_L2, 3)
+        cand = m & (gap >= cfg.island_gap_cells)
+        if cfg.island_min_cells > 1:  # small holes are the hole filling's
+            _, lab, area, _ = cv2.connectedComponentsWithStats(cand.astype(np.uint8), connectivity=8)
+            cand &= (area[:, cv2.CC_STAT_AREA] >= cfg.island_min_cells)[lab] & (lab > 0)
+        sub = np.zeros_like(cand)
+        sub[::st, ::st] = True
+        ey, ex = np.nonzero(cand & sub)
+        if len(ex) == 0:
+            continue
+        uv = np.stack([(ex + 0.5) * grid.cs, (ey + 0.5) * grid.cs], axis=1)
+        uvp, _ = project(cams, i, P.centre[sel])
+        k = min(cfg.island_neighbours, len(sel))
+        dist, idx = cKDTree(uvp).query(uv, k=k, distance_upper_bound=cfg.island_radius_cells * grid.cs)
+        dist, idx = dist.reshape(len(uv), k), idx.reshape(len(uv), k)
+        valid = np.isfinite(dist)
+        enough = valid.sum(1) >= cfg.fill_min_neighbours
+        uv, idx, valid = uv[enough], np.where(valid, idx, 0)[enough], valid[enough]
+        if len(uv) == 0:
+            continue
+        zn = np.where(valid, z[idx], np.nan)
+        zmed = np.nanmedian(zn, axis=1)
+        zlo = np.nanmin(zn, axis=1) - cfg.island_depth_pad * zmed
+        zhi = np.nanmax(zn, axis=1) + cfg.island_depth_pad * zmed
+        zlo = np.maximum(zlo, 0.1 * zmed)  # in front of the camera whatever the pad
+        nrm = (P.normal[sel][idx] * valid[..., None]).sum(1)
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+        d = np.hstack([uv, np.ones((len(uv), 1))]) @ cams.A[i].T  # world ray directions, unit depth along i's axis
+        d = d / (d @ cams.R[i, 2])[:, None]
+        # a mean normal that i sees beyond ~84 degrees (neighbours on two sides of an edge) is replaced by i's ray
+        back = np.einsum("bi,bi->b", nrm, -d) <= 0.1 * np.linalg.norm(d, axis=1)
+        nrm[back] = -d[back] / np.linalg.norm(d[back], axis=1, keepdims=True)
+        partners = [int(j) for j in np.argsort(-cosax[i]) if j != i and cosax[i, j] > np.cos(np.radians(80))][: cfg.seed_neighbours]
+        ray = d / np.linalg.norm(d, axis=1, keepdims=True)
+        share = (P.vstar[sel][idx] & valid[..., None]).sum(1) / valid.sum(1)[:, None]  # (B, V) neighbours that j sees
+        for j in partners:
+            near_j = share[:, j] >= cfg.island_partner_share  # j sees the surface around the cell
+            a_, _ = project(cams, j, cams.C[i] + zlo[:, None] * d)
+            b_, _ = project(cams, j, cams.C[i] + zhi[:, None] * d)
+            span = np.nan_to_num(np.linalg.norm(b_ - a_, axis=1), nan=0.0, posinf=0.0)
+            nd = np.clip(np.ceil(span / cfg.island_step_px).astype(np.int64) + 1, 2, cfg.island_depths)
+            owner = np.repeat(np.arange(len(uv)), nd)
+            step = np.arange(len(owner)) - np.repeat(np.cumsum(nd) - nd, nd)
+            t = step / (nd[owner] - 1.0)
+            zz = 1.0 / ((1 - t) / zlo[owner] + t / zhi[owner])  # uniform in inverse depth
+            X = cams.C[i] + zz[:, None] * d[owner]
+            # Normals: the neighbours' mean, and i's ray tilted away from j in the epipolar plane by `island_tilts_deg`
+            # (where j sees the surface near grazing, the NCC holds only near the right normal).
+            e = cams.C[j] - cams.C[i]
+            axis = np.cross(ray, e)
+            axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
+            away = np.cross(axis, -ray)  # in the epipolar plane, perpendicular to the ray, pointing away from j
+            away *= np.where(np.einsum("bi,i->b", away, e) > 0, -1.0, 1.0)[:, None]
+            hyps = [nrm] + [np.cos(np.radians(tl)) * -ray + np.sin(np.radians(tl)) * away for tl in cfg.island_tilts_deg]
+            # Only depths inside j's mask and not behind j's front-most patch: the ray's part that j can see.
+            cxj, cyj, zj, okj = grid.cells(cams, j, X)
+            if grid.mask[j] is not None:
+                okj &= grid.mask[j][cyj, cxj]
+            okj &= zj <= grid.depth[j][cyj, cxj] + cfg.depth_margin_cells * footprint(cams, j, np.maximum(zj, 1e-9), cfg)
+            okj &= near_j[owner]
+            keep = np.nonzero(okj)[0]
+            if len(keep) == 0:
+                continue
+            best_s = np.full(len(uv), -np.inf)
+            best_x = np.zeros((len(uv), 3))
+            best_n = np.zeros((len(uv), 3))
+            for h in hyps:
+                Xk, ow = X[keep], owner[keep]
+                nk = h[ow]
+                which = np.zeros((len(Xk), len(views)), bool)
+                which[:, j] = True
+                ref = np.full(len(Xk), i, np.int64)
+                sc = np.empty(len(Xk))
+                for a in range(0, len(Xk), 20000):
+                    sl = slice(a, a + 20000)
+                    ncc, std = ncc_matrix(views, cams, ref[sl], Xk[sl], nk[sl], which[sl], mu=cfg.patch_size, level=cfg.level,
+                                          max_stretch=cfg.max_stretch, stretch_px=cfg.stretch_px, stretch_filter=cfg.stretch_filter)
+                    sc[sl] = np.where(std > cfg.min_texture, np.nan_to_num(ncc[:, j], nan=-1.0), -1.0)
+                n_eval += len(Xk)
+                o = np.lexsort((-sc, ow))
+                u, first = np.unique(ow[o], return_index=True)
+                bi = o[first]
+                better = sc[bi] > best_s[u]
+                best_s[u[better]] = sc[bi][better]
+                best_x[u[better]] = Xk[bi][better]
+                best_n[u[better]] = nk[bi][better]
+            good = best_s > cfg.ncc_before
+            out_c.append(best_x[good])
+            out_n.append(best_n[good])
+            out_r.append(np.full(int(good.sum()), i, np.int64))
+    if stats is not None:
+        stats.counts["island_sweep_samples"] = stats.counts.get("island_sweep_samples", 0) + n_eval
+    if not out_c:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
+    return np.concatenate(out_c), np.concatenate(out_n), np.concatenate(out_r)
+
+
 def sparse_seed_candidates(cams: Cameras, points: NDArray[np.float64], tracks: list[NDArray[np.int64]],
                            reference: NDArray[np.bool_] | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
     """Seeds from the sparse model's points: normal towards the mean of the track's cameras, reference the most frontal
@@ -339,9 +478,19 @@ def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray
     stats.seconds["seed_matching"] = t1 - t0
     stats.seconds["seed_optimisation"] = time.perf_counter() - t1
     logger.info("dense: %d seeds from %d candidates in %.2f s", len(P), len(r), time.perf_counter() - t0)
+    islands = cfg.island_seeds if cfg.island_seeds is not None else two_view
     for rnd in range(cfg.rounds):
         tr = time.perf_counter()
         tau = cfg.ncc_after - cfg.ncc_relax_per_round * rnd
+        if islands and rnd + 1 >= cfg.island_from_round and any(m is not None for m in grid.mask):
+            c, n, r = sweep_candidates(views, cams, grid, P, cfg, stats)
+            new = keep_best_per_cell(cams, grid, refine(views, cams, grid, c, n, r, cfg, tau=tau, two_view=two_view, depth_test=True,
+                                                        stats=stats))
+            grid.add(cams, new)
+            P = P.concat(new)
+            stats.counts["island_candidates"] = stats.counts.get("island_candidates", 0) + len(r)
+            stats.counts["island_seeds"] = stats.counts.get("island_seeds", 0) + len(new)
+            stats.seconds["island_seeds"] = stats.seconds.get("island_seeds", 0.0) + time.perf_counter() - tr
         frontier = P
         waves, added = 0, 0
         for t in grid.tried:
