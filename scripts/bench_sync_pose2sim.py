@@ -6,11 +6,12 @@ first s_k frames (PTS from 0), so the true offsets are s_k - s_1 frames. Then ``
 calibration, written as a cameras JSON for the videos' pixels: cam01/cam02 are 1080 px wide while the
 calibration is for 1088, so their K is mapped through the affine between each video's median frame and
 its 1088x1920 extrinsics still, as in ``bench_pose2sim.py``), and with ``--bootstrap`` also without a calibration (the
-rig calibrated from the videos, capture/bootstrap.py). Prints per trim set the recovered
+rig calibrated from the videos, capture/bootstrap.py), with ``--epipolar`` by the epipolar delays of keypoint
+trajectories (capture/epipolar_sync.py, no calibration either). Prints per trim set the recovered
 offsets in frames, their errors, confidences and seconds.
 
     python scripts/bench_sync_pose2sim.py [--sets 0,7,3,12 7,8,12,15 ...] [--random N --seed S] [--out /tmp/bench_sync]
-        [--bootstrap] [--skip-motion] [--skip-cameras]
+        [--bootstrap] [--epipolar] [--skip-motion] [--skip-cameras]
 """
 
 from __future__ import annotations
@@ -43,6 +44,8 @@ def main() -> None:
     ap.add_argument("--skip-cameras", action="store_true", help="no run with the Qualisys calibration (--cameras)")
     ap.add_argument("--bootstrap", action="store_true", help="also sync without --cameras, calibrating from the videos "
                     "(capture/bootstrap.py, issue 17)")
+    ap.add_argument("--epipolar", action="store_true", help="also sync without --cameras by the epipolar delays "
+                    "(capture/epipolar_sync.py, issue 17)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     out = args.out
@@ -64,9 +67,10 @@ def main() -> None:
         true = np.array([s - trims[0] for s in trims], dtype=np.float64)
         for label, cfg in (("motion", SyncConfig(method=SyncMethod.VISUAL)),
                            ("silhouette", SyncConfig(method=SyncMethod.VISUAL, cameras=str(cams))),
-                           ("bootstrap", SyncConfig(method=SyncMethod.VISUAL, bootstrap=True))):
+                           ("bootstrap", SyncConfig(method=SyncMethod.VISUAL, bootstrap=True)),
+                           ("epipolar", SyncConfig(method=SyncMethod.VISUAL, epipolar=True))):
             if (label == "motion" and args.skip_motion) or (label == "silhouette" and args.skip_cameras) or (
-                    label == "bootstrap" and not args.bootstrap):
+                    label == "bootstrap" and not args.bootstrap) or (label == "epipolar" and not args.epipolar):
                 continue
             t0 = time.perf_counter()
             res = sync.measure_offsets(copies, cfg)
@@ -76,6 +80,9 @@ def main() -> None:
             exact = bool((np.round(got) == true).all())
             rows.append({"trims": trims, "method": label, "frames": got.round(2).tolist(), "error": (got - true).round(2).tolist(),
                          "exact": exact, "confidence": conf, "seconds": round(sec, 1)})
+            if label == "epipolar":
+                e = res.get("epipolar", {})
+                print(f"  epipolar: phones {e.get('phones')}; {e.get('seconds')} s")
             if label == "bootstrap":
                 b = res.get("bootstrap", {})
                 rows[-1].update(path=b.get("path"), reason=b.get("reason"), bootstrap_seconds=b.get("seconds"))

@@ -1,12 +1,14 @@
-"""Visual sync without audio and without a calibration: motion alone vs the bootstrap (issue 17).
+"""Visual sync without audio and without a calibration: motion alone vs the epipolar delays vs the bootstrap (issue 17).
 
 Renders ``sfm-face synth --videos --no-audio 1,2,3,4`` captures (4 phones, 960x540, 3 s at 30 fps, random start
 offsets up to 1 s drawn from the seed; the turning, nodding procedural head and Spot), then runs
 ``sync.measure_offsets(--method visual)`` on all 4 phones and on the first 3 of them (a 3-phone capture of the same
 scene: phones 1-3 span 60 degrees of the 90-degree arc). Prints per run the error of every phone's offset against
-``gt/sync.json`` in ms, the path taken (``bootstrap.path``), the confidences and the seconds, and the worst error.
+``gt/sync.json`` in ms, the path taken (``bootstrap.path``, or the phones' methods), the confidences and the seconds,
+and the worst error. Nothing is given: no audio, no cameras, no masks.
 
     python scripts/bench_sync_visual.py [--seeds 1 2 3] [--subjects head spot] [--phones 3 4] [--out /tmp/bench_sync_visual]
+    python scripts/bench_sync_visual.py --runs epipolar motion ...   # the epipolar delays and motion alone, alternated
     python scripts/bench_sync_visual.py --render-only ...   # only the renders (cached in OUT)
 """
 
@@ -53,6 +55,8 @@ def main() -> None:
     ap.add_argument("--phones", type=int, nargs="*", default=[4, 3], choices=[3, 4])
     ap.add_argument("--render-only", action="store_true")
     ap.add_argument("--motion", action="store_true", help="also run motion alone (the method without the bootstrap)")
+    ap.add_argument("--runs", nargs="*", default=None, choices=["bootstrap", "epipolar", "motion"],
+                    help="methods to run, in this order per capture (default: bootstrap, and motion with --motion)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     args.out.mkdir(parents=True, exist_ok=True)
@@ -67,9 +71,11 @@ def main() -> None:
                 videos = sorted((root / "videos").glob("phone*.mp4"))[:n]
                 names = [v.stem for v in videos]
                 true = np.array([gt["phones"][k]["offset_s"] - gt["phones"][names[0]]["offset_s"] for k in names])
-                runs = [("bootstrap", SyncConfig(method=SyncMethod.VISUAL, bootstrap=True))]
-                if args.motion:
-                    runs.append(("motion", SyncConfig(method=SyncMethod.VISUAL, bootstrap=False)))
+                configs = {"bootstrap": SyncConfig(method=SyncMethod.VISUAL, bootstrap=True),
+                           "epipolar": SyncConfig(method=SyncMethod.VISUAL, epipolar=True),
+                           "motion": SyncConfig(method=SyncMethod.VISUAL)}
+                names_run = args.runs or (["bootstrap"] + (["motion"] if args.motion else []))
+                runs = [(r, configs[r]) for r in names_run]
                 for label, cfg in runs:
                     t0 = time.perf_counter()
                     res = sync.measure_offsets(videos, cfg)
@@ -78,18 +84,22 @@ def main() -> None:
                     err_ms = (got - true) * 1e3
                     conf = [p["confidence"] for p in res["phones"].values()][1:]
                     boot = res.get("bootstrap", {})
+                    path = boot.get("path") or "+".join(sorted({p["method"] for p in list(res["phones"].values())[1:]}))
                     row = {"subject": subject, "seed": seed, "phones": n, "run": label, "error_ms": err_ms.round(2).tolist(),
-                           "max_error_ms": float(np.abs(err_ms).max()), "path": boot.get("path", "-"),
+                           "max_error_ms": float(np.abs(err_ms).max()), "path": path,
                            "confidence": [None if c is None else round(c, 2) for c in conf], "low_confidence": res["low_confidence"],
                            "seconds": round(sec, 1), "bootstrap_seconds": boot.get("seconds")}
                     rows.append(row)
                     print(f"{subject} seed {seed} {n} phones {label:9s} path {row['path']:14s} error ms {row['error_ms']} "
                           f"max {row['max_error_ms']:.2f}; confidence {row['confidence']}; low_confidence {row['low_confidence']}; "
-                          f"{sec:.0f} s (bootstrap {row['bootstrap_seconds']} s)", flush=True)
+                          f"{sec:.0f} s (bootstrap {row['bootstrap_seconds']} s); load {os.getloadavg()[0]:.1f}", flush=True)
+    for label in sorted({r["run"] for r in rows}):
+        sel = [r for r in rows if r["run"] == label]
+        flagged_ok = sum(r["max_error_ms"] > 1e3 / 120 and r["low_confidence"] for r in sel)
+        print(f"{label}: worst |error| {max(r['max_error_ms'] for r in sel):.2f} ms over {len(sel)} runs (bound 8.33 ms); "
+              f"{sum(r['max_error_ms'] <= 1e3 / 120 for r in sel)} of {len(sel)} within, {flagged_ok} outside and flagged "
+              f"low-confidence; load {os.getloadavg()}")
     if rows:
-        boot = [r for r in rows if r["run"] == "bootstrap"]
-        print(f"bootstrap: worst |error| {max(r['max_error_ms'] for r in boot):.2f} ms over {len(boot)} runs "
-              f"(bound 8.33 ms); {sum(r['max_error_ms'] <= 1e3 / 120 for r in boot)} of {len(boot)} within; load {os.getloadavg()}")
         (args.out / "results.json").write_text(json.dumps(rows, indent=1))
 
 

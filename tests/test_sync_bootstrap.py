@@ -1,4 +1,5 @@
-"""Visual sync with no audio and no calibration: the bootstrap of capture/bootstrap.py (issue 17)."""
+"""Visual sync with no audio and no calibration (issue 17): the epipolar delays of capture/epipolar_sync.py (the
+default) and the bootstrap of capture/bootstrap.py (opt-in)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from sfm_face.capture import sync
+from sfm_face.capture import epipolar_sync, sync
 from sfm_face.capture.config import SyncConfig, SyncMethod
 from sfm_face.capture.decode import iter_frames
 from tests.conftest import textured_image
@@ -43,7 +44,11 @@ def test_bootstrap_still_subject_keeps_motion_estimate(silent_head: Path, tmp_pa
         first = next(iter_frames(v)).image.astype(np.int16)
         frames = [np.clip(first + rng.integers(-2, 3, first.shape), 0, 255).astype(np.uint8) for _ in range(45)]
         videos.append(_write_video(tmp_path / v.name, frames))
-    data = sync.measure_offsets(videos, SyncConfig(method=SyncMethod.VISUAL, bootstrap=True))
+    data = sync.measure_offsets(videos, SyncConfig(method=SyncMethod.VISUAL, bootstrap=True, epipolar=True))
+    # No trajectory moves: no epipolar delay, one line per phone saying why, the motion estimate stands.
+    assert not any(e["used"] for e in data["epipolar"]["pairs"]), data["epipolar"]
+    still = [w for w in data["warnings"] if "no confident epipolar delay" in w and "does not move" in w]
+    assert len(still) == 2 and all("\n" not in w for w in still), data["warnings"]
     assert data["bootstrap"]["path"] == "still-subject" and not data["bootstrap"]["refined"]
     assert data["low_confidence"]
     assert any("does not change" in w and "\n" not in w for w in data["warnings"]), data["warnings"]
@@ -63,10 +68,90 @@ def test_bootstrap_backgrounds_share_nothing(silent_head: Path, tmp_path: Path) 
         cv2.circle(f, (80 + 3 * i, 90 + int(20 * np.sin(i / 5))), 27, (20, 20, 20), -1)
         frames.append(f)
     videos.append(_write_video(tmp_path / "other_room.mp4", frames))
-    data = sync.measure_offsets(videos, SyncConfig(method=SyncMethod.VISUAL, bootstrap=True))
+    data = sync.measure_offsets(videos, SyncConfig(method=SyncMethod.VISUAL, bootstrap=True, epipolar=True))
     boot = data["bootstrap"]
     assert boot["path"] == "motion" and not boot["refined"], boot
     msgs = [w for w in data["warnings"] if "could not be registered to each other" in w]
     assert len(msgs) == 1 and "\n" not in msgs[0], data["warnings"]
     assert data["low_confidence"] and "silhouette" not in data
-    assert all(p["method"] == "visual" for p in list(data["phones"].values())[1:])
+    # The two phones of one room share trajectories (epipolar), the other room's phone shares none: its motion offset
+    # stands, with one line saying why.
+    assert data["phones"]["phone3"]["method"] == "visual"
+    assert [e["used"] for e in data["epipolar"]["pairs"] if "phone3" in (e["a"], e["b"])] == [False, False]
+    why = [w for w in data["warnings"] if "other_room.mp4: no confident epipolar delay" in w]
+    assert len(why) == 1 and "share too little" in why[0], data["warnings"]
+
+
+def _rig_tracks(offsets: list[float], *, fps: float = 30.0, duration_s: float = 2.5, noise_px: float = 0.1, nod_deg: float = 8.0,
+                seed: int = 0) -> list[epipolar_sync.VideoTracks]:
+    """Exact trajectories of static phones 30 degrees apart (960x540, f 800 px) filming a head-sized ellipsoid of
+    points that turns and nods (as `sfm-face synth`: yaw -20 cos(pi t / 4), pitch 8 sin(pi t): a nod every 2 s) in front
+    of a wall; phone k starts at world time offsets[k]. Every point has one descriptor (SIFT-like, 128 floats) seen by
+    every phone with a little noise, so the matching between phones is real and exact."""
+    rng = np.random.default_rng(seed)
+    head = rng.normal(size=(300, 3))
+    head = 0.12 * head / np.linalg.norm(head, axis=1, keepdims=True) * np.array([1.0, 1.3, 1.0])
+    wall = np.column_stack([rng.uniform(-1.5, 1.5, 150), rng.uniform(-1.0, 1.0, 150), np.full(150, -1.2)])
+    desc = rng.random((450, 128)).astype(np.float32) * 100
+    k_px = np.array([[800.0, 0.0, 480.0], [0.0, 800.0, 270.0], [0.0, 0.0, 1.0]])
+    times = np.arange(int(duration_s * fps)) / fps
+    out = []
+    for k, offset in enumerate(offsets):
+        a = np.radians(30.0 * k)
+        centre = np.array([np.sin(a), 0.0, np.cos(a)])
+        z = -centre
+        x = np.cross([0.0, 1.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        cam_from_world = np.stack([x, np.cross(z, x), z])
+        pts = np.zeros((450, len(times), 2), np.float32)
+        for j, t in enumerate(times):
+            yaw, pitch = np.radians(-20.0 * np.cos(np.pi * (offset + t) / 4.0)), np.radians(nod_deg * np.sin(np.pi * (offset + t)))
+            r = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]]) @ np.array(
+                [[1, 0, 0], [0, np.cos(pitch), -np.sin(pitch)], [0, np.sin(pitch), np.cos(pitch)]])
+            world = np.concatenate([head @ r.T, wall])
+            q = (k_px @ (cam_from_world @ (world - centre).T)).T
+            pts[:, j] = q[:, :2] / q[:, 2:]
+        pts[:300] += rng.normal(0.0, noise_px, pts[:300].shape).astype(np.float32)  # tracking noise on the moving head
+        out.append(epipolar_sync.VideoTracks(frame_times=times, points=pts, ref_of=np.zeros(450, np.int64), ref_frames=np.zeros(1, np.int64),
+                                             descriptors=[desc + rng.random((450, 128)).astype(np.float32)], track_ids=[np.arange(450)], scale=1.0))
+    return out
+
+
+def test_epipolar_delays_subframe() -> None:
+    """Three phones, true offsets 0, 0.63 and 0.55 s (never whole frames): trajectories alone, no calibration, give
+    every pair's delay within 0.1 frame (3.3 ms), confident; the sub-frame part is the linear interpolation of phone b's
+    trajectories between its frames and the parabola through the 0.05-frame costs."""
+    true = np.array([0.0, 0.63, 0.55])
+    tracks = _rig_tracks(list(true))
+    pairs, reasons = epipolar_sync.offsets_from_tracks(tracks, [(0.0, 2.5)] * 3, SyncConfig())
+    assert not reasons and len(pairs) == 3
+    for p in pairs:
+        err_frames = (p.delay_s - (true[p.b] - true[p.a])) * 30.0
+        assert abs(err_frames) < 0.1, (p, err_frames)
+        assert p.confidence >= 1.0, p
+
+
+def test_epipolar_still_subject_has_no_delay() -> None:
+    """A head that neither turns nor nods: no trajectory moves, no delay, and the reason says so."""
+    tracks = _rig_tracks([0.0, 0.3], nod_deg=0.0)
+    for t in tracks:  # and no turn either: every frame as the first
+        t.points[:] = t.points[:, :1]
+    pairs, reasons = epipolar_sync.offsets_from_tracks(tracks, [(0.0, 2.5)] * 2, SyncConfig())
+    assert pairs == [] and "does not move" in reasons[(0, 1)], reasons
+
+
+def test_epipolar_sync_never_claims_what_it_does_not_have(silent_head: Path) -> None:
+    """The small test capture (320x180, 2 s): wherever a phone is more than a quarter frame off, the result is flagged
+    low-confidence with one line per phone saying why (measured: the views share too few moving trajectories)."""
+    import json
+
+    gt = json.loads((silent_head / "gt" / "sync.json").read_text())["phones"]
+    videos = sorted((silent_head / "videos").glob("phone*.mp4"))
+    data = sync.measure_offsets(videos, SyncConfig(method=SyncMethod.VISUAL, epipolar=True))
+    assert "epipolar" in data and len(data["epipolar"]["pairs"]) == 3
+    for k, p in list(data["phones"].items())[1:]:
+        err = abs(p["offset_s"] - (gt[k]["offset_s"] - gt["phone1"]["offset_s"]))
+        if err > 0.25 / 30.0:
+            assert p["confidence"] < 1.0 and data["low_confidence"], (k, err, p)
+    off = [k for k, p in data["phones"].items() if p["method"] == "visual"]
+    assert all(sum(f"{k}.mp4: no confident epipolar delay" in w for w in data["warnings"]) == 1 for k in off), data["warnings"]

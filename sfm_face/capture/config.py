@@ -69,6 +69,29 @@ class SyncConfig:
     # enter a rig SfM on the subject (docs/rig.md: 8-10 hold the rig)
     bootstrap_max_iterations: int = 3  # calibration -> silhouette coherence rounds at most, while the offsets still move
     bootstrap_tolerance_frames: float = 0.1  # ... by more than this (frames) between rounds (issue 17)
+    epipolar: bool = False  # no --cameras and pairs synced by motion: their delays by the epipolar fit of keypoint
+    # trajectories instead, chosen jointly (capture/epipolar_sync.py, issue 17); opt-in (--epipolar): within a quarter
+    # frame on 12 of 12 synthetic 960x540 runs, not on small or real videos (flagged there; docs/capture_sync.md)
+    epipolar_max_size: int = 960  # longest side of the grey frames the trajectories are tracked on
+    epipolar_ref_frames: int = 3  # frames spread over each clip where SIFT keypoints start trajectories (and are matched)
+    epipolar_features: int = 1500  # SIFT keypoints per reference frame
+    epipolar_static_grey: int = 12  # pixels whose grey level spans less than this over the clip are the static room ...
+    epipolar_static_radius_px: int = 4  # ... unless a changing pixel is this close (analysis px); keypoints there are not tracked
+    epipolar_fb_px: float = 1.0  # a Lucas-Kanade step is kept when its forward-backward error is below this (analysis px)
+    epipolar_ratio: float = 0.8  # Lowe's ratio test of the trajectory matches between two phones
+    epipolar_min_matches: int = 30  # pairs sharing fewer (moving) trajectories get no epipolar delay (motion's stands)
+    epipolar_max_matches: int = 600  # at most this many trajectory pairs enter the fits (2/3 moving, 1/3 static, spread evenly)
+    epipolar_frame_step: int = 3  # every this many frames of phone a enter the fit
+    epipolar_moving_px: float = 1.0  # trajectories that travel farther than this (analysis px) are the subject's; under half of it, the room's
+    epipolar_irls: int = 3  # Cauchy reweighting rounds of each fundamental-matrix fit
+    epipolar_scale_px: float = 1.0  # Cauchy scale of the Sampson error in those fits (analysis px)
+    epipolar_truncate_px: float = 3.0  # Sampson errors are capped at this in the cost (outlier matches count the same at every delay)
+    epipolar_lobe_frames: float = 3.0  # a phone's confidence compares the joint result with the best one whose offset is
+    # more than this far (frames); a pair's sharpness, its cost this far either side
+    epipolar_contrast: float = 0.1  # confidence 1 = that alternative's summed relative pair costs exceed the result's by this
+    # (one pair 10% worse); a pair's confidence is also at most its sharpness / this
+    epipolar_beam: int = 20_000  # partial offset vectors kept by the joint search (exact for 4 phones of 3 s: 91^2 = 8281)
+    epipolar_scale_frames: float = 0.1  # residual scale of epipolar pairs in the robust solve, frames
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -14,9 +14,10 @@ video's own timestamps onto a fine common grid; every cell of one video is corre
 every cell of the other and the best-agreeing cell pairs pick the lag (Fisher z over the
 overlap, so short overlaps do not win).
 All pairs enter one weighted least-squares solve with Cauchy reweighting
-(:func:`sfm_face.capture.signals.solve_offsets`). Motion offsets are then refined by silhouette coherence, with the
-calibration given (``cameras``) or, opt-in (``bootstrap``), one bootstrapped from the videos
-(:mod:`sfm_face.capture.bootstrap`).
+(:func:`sfm_face.capture.signals.solve_offsets`). Without a calibration, opt-in (``epipolar``), the motion pairs are
+timed again by the epipolar geometry of keypoint trajectories (:mod:`sfm_face.capture.epipolar_sync`). Motion offsets
+are then refined by silhouette coherence, with the calibration given (``cameras``) or, opt-in (``bootstrap``), one
+bootstrapped from the videos (:mod:`sfm_face.capture.bootstrap`).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import resample_poly
 
+from sfm_face.capture import epipolar_sync
 from sfm_face.capture.bootstrap import BootstrapResult, bootstrap_offsets
 from sfm_face.capture.config import SyncConfig, SyncMethod
 from sfm_face.capture.decode import VideoInfo, iter_frames, probe, read_audio
@@ -70,7 +72,7 @@ class PairResult:
 
     a: int  # index of the first video
     b: int  # index of the second video
-    method: str  # "audio", "flash" (light switches) or "visual" (motion)
+    method: str  # "audio", "flash" (light switches), "epipolar" (keypoint trajectories) or "visual" (motion)
     delay_s: float  # local_a(event) - local_b(event) = offset_b - offset_a, seconds
     confidence: float  # normalised: >= 1 is a confident match (PSR / audio_min_psr; flash: events matched; visual: (z ratio - 1) / (visual_min_ratio - 1))
     psr: float  # peak-to-sidelobe ratio of the correlation
@@ -247,7 +249,8 @@ def _pair_scale(p: PairResult, infos: list[VideoInfo], config: SyncConfig) -> fl
     if p.method == "audio":
         return config.audio_scale_s
     fps = min(infos[p.a].fps, infos[p.b].fps)
-    return (config.flash_scale_frames if p.method == "flash" else config.visual_scale_frames) / fps
+    scale = {"flash": config.flash_scale_frames, "epipolar": config.epipolar_scale_frames}.get(p.method, config.visual_scale_frames)
+    return scale / fps
 
 
 def measure_offsets(
@@ -283,6 +286,7 @@ def measure_offsets(
     pairs: list[PairResult] = []
     silhouette: SilhouetteResult | None = None
     boot: BootstrapResult | None = None
+    epipolar: dict[str, Any] | None = None
     if method == SyncMethod.MANUAL:
         if len(config.offsets_s) != n:
             raise ConfigError(
@@ -350,7 +354,13 @@ def measure_offsets(
                     if r is not None:
                         pairs.append(r)
                         logger.info("%s-%s %s: delay %.5f s, confidence %.2f", names[a], names[b], r.method, r.delay_s, r.confidence)
+        if rig is None and config.epipolar and any(p.method == "visual" for p in pairs):
+            epi_t0 = time.perf_counter()
+            pairs, epipolar = _epipolar_pairs(videos, infos, pairs, config, progress)
+            epipolar["seconds"] = round(time.perf_counter() - epi_t0, 2)
         offsets, conf, per_method = _solve(n, pairs, infos, config, videos, warnings)
+        if epipolar is not None:
+            _epipolar_warnings(videos, per_method, epipolar, warnings)
         if rig is not None and any(m == "visual" for m in per_method[1:]):
             silhouette = _silhouette_refine(videos, infos, rig, offsets, per_method, config, progress)
             for k in range(1, n):
@@ -370,6 +380,9 @@ def measure_offsets(
             logger.warning(msg)
     methods_used = sorted(set(per_method[1:])) or ["none"]
     extra: dict[str, Any] = {} if boot is None else {"bootstrap": boot.record}
+    if epipolar is not None:
+        epipolar["phones"] = {names[k]: per_method[k] for k in range(1, n)}
+        extra["epipolar"] = epipolar
     if silhouette is not None:
         extra["silhouette"] = {
             "cameras": str(Path(config.cameras).absolute()) if config.cameras else f"bootstrap ({boot.path if boot else '-'})",
@@ -421,6 +434,60 @@ def measure_offsets(
         **extra,
         "config": config_to_dict(config),
     }
+
+
+def _epipolar_pairs(videos: list[Path], infos: list[VideoInfo], pairs: list[PairResult], config: SyncConfig,
+                    progress: Progress) -> tuple[list[PairResult], dict[str, Any]]:
+    """The motion pairs measured again by epipolar geometry, their delays chosen jointly
+    (:func:`sfm_face.capture.epipolar_sync.measure_offsets`); a confident epipolar delay replaces the pair's motion
+    delay, the others keep it. Returns the pairs and ``sync.json``'s ``epipolar`` block (per pair the delay, its
+    confidence, or why there is none)."""
+    names = phone_names(len(videos))
+    todo = {(p.a, p.b) for p in pairs if p.method == "visual"}
+    phones = sorted({k for ab in todo for k in ab})
+    found, reasons = epipolar_sync.measure_offsets(videos, infos, phones, config, progress=progress)
+    by_pair = {(e.a, e.b): e for e in found}
+    out: list[PairResult] = []
+    record: list[dict[str, Any]] = []
+    for p in pairs:
+        if (p.a, p.b) not in todo:
+            out.append(p)
+            continue
+        e = by_pair.get((p.a, p.b))
+        entry: dict[str, Any] = {"a": names[p.a], "b": names[p.b]}
+        if e is not None:
+            used = e.confidence >= config.warn_confidence
+            entry.update(delay_s=e.delay_s, confidence=round(e.confidence, 3), sharpness=round(e.ratio, 4), cost_px2=round(e.cost, 4),
+                         moving_matches=e.num_matches, used=used)
+            if used:
+                out.append(PairResult(a=p.a, b=p.b, method="epipolar", delay_s=e.delay_s, confidence=e.confidence, psr=e.ratio, peak=e.cost))
+                logger.info("%s-%s epipolar: delay %.5f s, confidence %.2f", names[p.a], names[p.b], e.delay_s, e.confidence)
+            else:
+                entry["reason"] = (f"its cost is not sharp, or another set of offsets fits almost as well (confidence "
+                                   f"{e.confidence:.2f} < {config.warn_confidence:g}): the motion delay stands")
+                out.append(p)
+        else:
+            entry.update(used=False, reason=f"{reasons.get((p.a, p.b), 'no delay')}: the motion delay stands")
+            out.append(p)
+        record.append(entry)
+    return out, {"pairs": record}
+
+
+def _epipolar_warnings(videos: list[Path], per_method: list[str], epipolar: dict[str, Any], warnings: list[str]) -> None:
+    """One line per phone left on the motion estimate although the epipolar sync ran: why (its pairs' reasons)."""
+    names = phone_names(len(videos))
+    for k in range(1, len(videos)):
+        if per_method[k] != "visual":
+            continue
+        mine = [e for e in epipolar["pairs"] if names[k] in (e["a"], e["b"]) and "reason" in e]
+        weak = [f"{e['confidence']:.2f}" for e in mine if "confidence" in e]
+        why = sorted({e["reason"].split(": the motion delay stands")[0] for e in mine if "confidence" not in e})
+        if weak:
+            why.append(f"its cost is not sharp, or another set of offsets fits almost as well: confidence {', '.join(weak)} < 1")
+        msg = (f"{videos[k]}: no confident epipolar delay with another phone ({'; '.join(why) or 'no pair measured'}): the motion "
+               "estimate stands, not sub-frame; give --offsets, --cameras or audio")
+        warnings.append(msg)
+        logger.warning(msg)
 
 
 def _silhouette_refine(videos: list[Path], infos: list[VideoInfo], cams: list[Camera], offsets: NDArray[np.float64],
@@ -507,6 +574,18 @@ def _solve(
     for k in range(1, n):
         if per_method[k] == "none":
             per_method[k] = max((p for p in usable if k in (p.a, p.b)), key=lambda p: p.confidence).method
+    # A pair between two phones vouches for their offsets only as far as one of them is tied to the reference: a
+    # phone's confidence is the weakest pair on its best path to phone1 (a confident phone2-phone3 pair does not
+    # make phone2 sure when phone1-phone2 is a guess).
+    path = np.zeros(n)
+    path[0] = np.inf
+    links = [(p.a, p.b, p.confidence if abs(r) < 3.0 * _pair_scale(p, infos, config) else 0.0) for p, r in zip(usable, sol.residuals, strict=True)]
+    for _ in range(n):
+        for a, b, c in links:
+            path[b] = max(path[b], min(path[a], c))
+            path[a] = max(path[a], min(path[b], c))
+    per_conf = np.minimum(per_conf, path)
+    per_conf[0] = np.inf
     return sol.offsets, per_conf, per_method
 
 
