@@ -188,6 +188,21 @@ def pair_png(root: Path, out: Path, view: int = 1, height: int = 320) -> None:
     print(f"wrote {out}: {v.name}, the textured model rendered from it, the {atlas.shape[0]} px atlas")
 
 
+def _overrides(pairs: list[str], cls: type, flag: str) -> dict[str, Any]:
+    """``KEY=VALUE`` strings -> the fields of the config class ``cls`` they set (VALUE read as JSON, else kept as text)."""
+    known = {f.name for f in fields(cls)}
+    out: dict[str, Any] = {}
+    for kv in pairs:
+        key, val = kv.split("=", 1)
+        if key not in known:
+            raise SystemExit(f"{flag} {key}: not a {cls.__name__} field ({', '.join(sorted(known))})")
+        try:
+            out[key] = json.loads(val)
+        except json.JSONDecodeError:
+            out[key] = val
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("captures", nargs="+", help="demo, spot, or workspace folders")
@@ -203,29 +218,10 @@ def main() -> None:
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
-    known = {f.name for f in fields(TextureConfig)}
-    over: dict[str, Any] = {}
-    for kv in args.set:
-        key, val = kv.split("=", 1)
-        if key not in known:
-            raise SystemExit(f"--set {key}: not a TextureConfig field ({', '.join(sorted(known))})")
-        try:
-            over[key] = json.loads(val)
-        except json.JSONDecodeError:
-            over[key] = val
-    cfg = replace(TextureConfig(), **over)
     from sfm_face.surface import MeshConfig
 
-    mesh_known = {f.name for f in fields(MeshConfig)}
-    mesh_over: dict[str, Any] = {}
-    for kv in args.mesh_set:
-        key, val = kv.split("=", 1)
-        if key not in mesh_known:
-            raise SystemExit(f"--mesh-set {key}: not a MeshConfig field ({', '.join(sorted(mesh_known))})")
-        try:
-            mesh_over[key] = json.loads(val)
-        except json.JSONDecodeError:
-            mesh_over[key] = val
+    cfg = replace(TextureConfig(), **_overrides(args.set, TextureConfig, "--set"))
+    mesh_over = _overrides(args.mesh_set, MeshConfig, "--mesh-set")
     if args.pair:
         pair_png(Path(args.captures[0]), args.pair)
         return

@@ -44,6 +44,21 @@ from sfm_face.geometry import frame
 logger = logging.getLogger(__name__)
 
 
+def _raise_best(keys: NDArray[np.int64], scores: NDArray[np.float64], best: NDArray[np.float64]
+                ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Per key, the highest-scoring of the (N,) candidates where it beats ``best[key]``; ``best`` is raised in place.
+
+    Returns:
+        the keys raised (K,) and the index of each one's winning candidate (K,) (ties: the first candidate).
+    """
+    o = np.lexsort((-scores, keys))
+    u, first = np.unique(keys[o], return_index=True)
+    sel = o[first]
+    better = scores[sel] > best[u]
+    best[u[better]] = scores[sel][better]
+    return u[better], sel[better]
+
+
 def seed_candidates(views: list[View], cams: Cameras, rec_points: NDArray[np.float64], cfg: DenseConfig,
                     grid: Grid) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
     """Seeds from Harris and DoG features matched along epipolar lines (Furukawa & Ponce 2010, Sec. 3).
@@ -111,13 +126,8 @@ def seed_candidates(views: list[View], cams: Cameras, rec_points: NDArray[np.flo
                 ncc, _ = ncc_matrix(views, cams, ref[a : a + 20000], X[a : a + 20000], n0[a : a + 20000], which[a : a + 20000],
                                     mu=cfg.patch_size, level=cfg.level)  # square grids: ranking only (stretching here doubled seed matching on the temple)
                 sc[a : a + 20000] = np.nan_to_num(ncc[:, j], nan=-1.0)
-            # Best candidate per feature of i.
-            o = np.lexsort((-sc, ii_a))
-            u, first = np.unique(ii_a[o], return_index=True)
-            sel = o[first]
-            better = sc[sel] > best_s[u]
-            best_s[u[better]] = sc[sel][better]
-            best_c[u[better]] = X[sel][better]
+            u, sel = _raise_best(ii_a, sc, best_s)  # best candidate per feature of i
+            best_c[u] = X[sel]
         good = best_s > cfg.ncc_before
         c = best_c[good]
         n = cams.C[i] - c
@@ -238,12 +248,12 @@ def sweep_candidates(views: list[View], cams: Cameras, grid: Grid, P: Patches, c
             best_s = np.full(len(uv), -np.inf)
             best_x = np.zeros((len(uv), 3))
             best_n = np.zeros((len(uv), 3))
+            Xk, ow = X[keep], owner[keep]
+            which = np.zeros((len(Xk), len(views)), bool)
+            which[:, j] = True
+            ref = np.full(len(Xk), i, np.int64)
             for h in hyps:
-                Xk, ow = X[keep], owner[keep]
                 nk = h[ow]
-                which = np.zeros((len(Xk), len(views)), bool)
-                which[:, j] = True
-                ref = np.full(len(Xk), i, np.int64)
                 sc = np.empty(len(Xk))
                 for a in range(0, len(Xk), 20000):
                     sl = slice(a, a + 20000)
@@ -251,13 +261,9 @@ def sweep_candidates(views: list[View], cams: Cameras, grid: Grid, P: Patches, c
                                           max_stretch=cfg.max_stretch, stretch_px=cfg.stretch_px, stretch_filter=cfg.stretch_filter)
                     sc[sl] = np.where(std > cfg.min_texture, np.nan_to_num(ncc[:, j], nan=-1.0), -1.0)
                 n_eval += len(Xk)
-                o = np.lexsort((-sc, ow))
-                u, first = np.unique(ow[o], return_index=True)
-                bi = o[first]
-                better = sc[bi] > best_s[u]
-                best_s[u[better]] = sc[bi][better]
-                best_x[u[better]] = Xk[bi][better]
-                best_n[u[better]] = nk[bi][better]
+                u, bi = _raise_best(ow, sc, best_s)
+                best_x[u] = Xk[bi]
+                best_n[u] = nk[bi]
             good = best_s > cfg.ncc_before
             out_c.append(best_x[good])
             out_n.append(best_n[good])

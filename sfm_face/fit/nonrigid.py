@@ -60,6 +60,7 @@ from scipy.spatial import cKDTree
 
 from sfm_face.config import check_value
 from sfm_face.errors import InputError
+from sfm_face.geometry.mesh import vertex_normals
 
 logger = logging.getLogger(__name__)
 
@@ -126,16 +127,6 @@ def edges_of(triangles: NDArray[np.int64]) -> NDArray[np.int64]:
     """(E, 2) unique undirected edges (i < j) of (F, 3) triangles."""
     e = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
     return np.unique(e, axis=0)
-
-
-def vertex_normals(vertices: NDArray[np.float64], triangles: NDArray[np.int64]) -> NDArray[np.float64]:
-    """(V, 3) unit area-weighted vertex normals (zero for a vertex without faces)."""
-    fn = np.cross(vertices[triangles[:, 1]] - vertices[triangles[:, 0]], vertices[triangles[:, 2]] - vertices[triangles[:, 0]])
-    n = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(n, triangles[:, k], fn)
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
-    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
 
 
 def laplacian(edges: NDArray[np.int64], n: int) -> sp.csr_matrix:

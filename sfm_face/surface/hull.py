@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 
 from sfm_face.errors import InputError
 from sfm_face.geometry.camera import Camera
+from sfm_face.geometry.mesh import vertex_normals
 from sfm_face.surface.poisson import Mesh, remove_vertices
 from sfm_face.workspace import Workspace
 
@@ -40,6 +41,15 @@ class Silhouette:
     inside: NDArray[np.bool_]  # (H, W) True where the subject may project
 
 
+def _pixels(camera: Camera, points: NDArray[np.float64], shape: tuple[int, ...]
+            ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
+    """Row, column (N,) of the pixel each point (N, 3) projects into, and whether it is in front and in the (H, W) frame."""
+    uv, depth = camera.project(points)
+    col = np.floor(uv[:, 0]).astype(np.int64)
+    row = np.floor(uv[:, 1]).astype(np.int64)
+    return row, col, (depth > 0) & (col >= 0) & (col < shape[1]) & (row >= 0) & (row < shape[0])
+
+
 def silhouette(camera: Camera, mask: NDArray[np.bool_], points_in_world: NDArray[np.float64], *, margin_px: float) -> Silhouette:
     """The view's silhouette: ``mask`` (H, W) grown by ``margin_px``, or'ed with the footprint of the (N, 3) points.
 
@@ -47,13 +57,9 @@ def silhouette(camera: Camera, mask: NDArray[np.bool_], points_in_world: NDArray
     apart in the image) and then opened by the same disc (a stray point outside the subject is no footprint), and grown
     by the margin.
     """
-    h, w = mask.shape
-    foot = np.zeros((h, w), np.uint8)
+    foot = np.zeros(mask.shape, np.uint8)
     if len(points_in_world):
-        uv, depth = camera.project(points_in_world)
-        col = np.floor(uv[:, 0]).astype(np.int64)
-        row = np.floor(uv[:, 1]).astype(np.int64)
-        ok = (depth > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        row, col, ok = _pixels(camera, points_in_world, mask.shape)
         foot[row[ok], col[ok]] = 1
         disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
         foot = cv2.morphologyEx(cv2.morphologyEx(foot, cv2.MORPH_CLOSE, disc), cv2.MORPH_OPEN, disc)
@@ -64,25 +70,11 @@ def silhouette(camera: Camera, mask: NDArray[np.bool_], points_in_world: NDArray
     return Silhouette(camera=camera, inside=both.astype(bool))
 
 
-def vertex_normals(vertices: NDArray[np.float64], triangles: NDArray[np.int64]) -> NDArray[np.float64]:
-    """(V, 3) unit area-weighted vertex normals (outward by the faces' winding; zero for unused vertices)."""
-    p = vertices[triangles]
-    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    out = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(out, triangles[:, k], n)
-    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-30)
-
-
 def outside_count(points: NDArray[np.float64], silhouettes: Sequence[Silhouette]) -> NDArray[np.int64]:
     """(N,) in how many views each point (N, 3) projects in the frame, in front, but outside the silhouette."""
     out = np.zeros(len(points), np.int64)
     for s in silhouettes:
-        h, w = s.inside.shape
-        uv, depth = s.camera.project(points)
-        col = np.floor(uv[:, 0]).astype(np.int64)
-        row = np.floor(uv[:, 1]).astype(np.int64)
-        ok = (depth > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        row, col, ok = _pixels(s.camera, points, s.inside.shape)
         bad = np.zeros(len(points), bool)
         bad[ok] = ~s.inside[row[ok], col[ok]]
         out += bad
@@ -165,4 +157,4 @@ def workspace_silhouettes(workspace: Workspace, rec: Any, points_in_world: NDArr
     return out
 
 
-__all__ = ["Silhouette", "outside_count", "pull_into_hull", "silhouette", "vertex_normals", "workspace_silhouettes"]
+__all__ = ["Silhouette", "outside_count", "pull_into_hull", "silhouette", "workspace_silhouettes"]

@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sfm_face.errors import ConfigError, InputError
+from sfm_face.geometry.mesh import vertex_normals
 from sfm_face.geometry.sampling import sample_texture
 from sfm_face.synthetic.procedural import modulate_albedo
 
@@ -281,25 +282,6 @@ def albedo_at(
     tri = mesh.triangles[face_ids]
     vc = mesh.vertex_colors
     return (b0 * vc[tri[:, 0]] + b1 * vc[tri[:, 1]] + b2 * vc[tri[:, 2]]).astype(np.float32)
-
-
-def vertex_normals(vertices: NDArray[np.float64], triangles: NDArray[np.int64]) -> NDArray[np.float64]:
-    """Area-weighted unit vertex normals.
-
-    Args:
-        vertices: (V, 3) positions.
-        triangles: (F, 3) counter-clockwise vertex indices.
-
-    Returns:
-        (V, 3) unit normals (zero for unreferenced vertices).
-    """
-    v = vertices[triangles]
-    fn = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])  # length = 2 * area
-    vn = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(vn, triangles[:, k], fn)
-    norm = np.linalg.norm(vn, axis=1, keepdims=True)
-    return vn / np.maximum(norm, 1e-30)
 
 
 def interpolate_normals(
