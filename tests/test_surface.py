@@ -82,6 +82,30 @@ def test_orientation_towards_cameras() -> None:
     assert out[0, 2] == -1.0 and out[1, 2] == 1.0
 
 
+def test_dense_normals_are_flipped_only_when_they_face_no_camera() -> None:
+    """A sphere's cloud seen by 4 phones on a 90 degree arc (as the demo's rig): the true outward normals of its sides,
+    which only an outer phone sees obliquely, face away from the mean direction to the phones; the rule of the sparse
+    points flips them inside out, the dense cloud's rule keeps every normal that faces a phone and turns one that faces none."""
+    import math
+
+    from sfm_face.surface.cloud import CameraCentres, orient_to_face_a_camera
+
+    pts, true = sphere_cloud(4000, seed=5)
+    az = np.radians([-45.0, -15.0, 15.0, 45.0])
+    centres = 6.0 * np.stack([np.sin(az), np.zeros(4), np.cos(az)], 1)
+    cams = CameraCentres(centres=centres, axes=-centres / 6.0, half_frame_tan=math.tan(math.radians(20)))
+    seen = np.any(np.einsum("ij,kj->ik", true, centres) - 1.0 > 0, axis=1)  # n . (c - p) > 0 for some phone (|p| = 1)
+    assert 0.5 < seen.mean() < 0.9
+    to_phones = sum((c - pts) / np.linalg.norm(c - pts, axis=1, keepdims=True) for c in centres)  # every phone frames the sphere
+    old = orient_towards(true, to_phones)
+    assert np.mean(np.einsum("ij,ij->i", old[seen], true[seen]) < 0) > 0.05  # the mean rule turns the sides inside out
+    new = orient_to_face_a_camera(pts, true, cams)
+    assert np.array_equal(new[seen], true[seen])
+    inward = orient_to_face_a_camera(pts, -true, cams)  # the front cap's inward normals face no phone: turned out
+    front = np.einsum("ij,j->i", pts, [0.0, 0.0, 1.0]) > 0.9
+    assert front.sum() > 50 and np.array_equal(inward[front], true[front])
+
+
 @pytest.mark.parametrize("depth", [0, 17, -3])
 def test_depth_outside_range(depth: int) -> None:
     pts, nrm = sphere_cloud(1000)
@@ -365,3 +389,31 @@ def test_pull_into_hull_brings_a_bloated_rim_inside_the_silhouettes_and_drops_wh
     assert np.allclose(r[~moved], 1.08)  # what no silhouette rules out (the side facing the phones) is left alone
     same, none = pull_into_hull(mesh, [], max_move=0.2, steps=20, drop_rest=True)
     assert same is mesh and none["hull_outside_vertices"] == 0
+
+
+def test_seen_faces_and_the_unseen_trim() -> None:
+    """The faces a view sees (inside its silhouette, first on its ray) are the sphere's front; the back no phone sees is
+    trimmed at the unseen quantile, the seen surface only at the general one."""
+    import open3d as o3d
+
+    from sfm_face.surface import Mesh
+    from sfm_face.surface.hull import seen_faces
+
+    sils = _sphere_views(1.0)
+    m = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=30)
+    v, t = np.asarray(m.vertices), np.asarray(m.triangles, np.int64)
+    seen = seen_faces(Mesh(vertices=v, triangles=t), sils, tolerance=1e-3)
+    c = v[t].mean(1)
+    facing = np.einsum("ij,kj->ik", c / np.linalg.norm(c, axis=1, keepdims=True), np.array([s.camera.centre for s in sils]))
+    assert np.all(~seen[np.all(facing < 0.0, axis=1)])  # the far side of the sphere from every phone: no view sees it
+    assert seen[np.any(facing > 1.5, axis=1)].mean() > 0.97 and 0.3 < seen.mean() < 0.7
+
+    pts, nrm = sphere_cloud(3000, seed=1)
+    cap = pts[:, 2] > -0.2  # the samples stop where the phones do: Poisson closes the back with little support
+    cfg = MeshConfig(octree_depth=5, density_quantile=0.0, unseen_density_quantile=0.3, max_distance_rel=1.0, max_distance_spacings=100)
+    full, _ = mesh_from_cloud(pts[cap], nrm[cap], None, cfg)
+    front = lambda mesh: mesh.vertices[mesh.triangles].mean(1)[:, 2] > 0  # noqa: E731 - the views see z > 0 only
+    out, counts = mesh_from_cloud(pts[cap], nrm[cap], None, cfg, seen=front)
+    assert counts["trimmed_unseen_triangles"] > 0 and len(out.triangles) < len(full.triangles)
+    assert np.sum(front(out)) == np.sum(front(full))  # the seen surface untouched
+    assert np.all(out.vertices[out.triangles].mean(1)[:, 2] > -0.6)  # the closing of the unfilmed back (z down to -1) went

@@ -3,7 +3,12 @@
 Normals of the sparse points are estimated by PCA of their k nearest neighbours (Hoppe et al.
 1992) and flipped to face the mean direction towards the cameras that observed each point, so
 that Poisson's indicator function (Kazhdan et al. 2006) has a consistent inside. Dense clouds
-keep their own normals, re-oriented the same way towards the cameras the point projects into.
+keep their own normals (a PMVS patch faces the images it was found in): only a normal that faces
+none of the cameras the point lies in front of is flipped. Flipping towards the *mean* direction to
+those cameras (the rule for the sparse points) turned the normals of the surface that only an outer
+phone sees obliquely (the side of a neck, a flank) inside out: on the demo it flipped 9.9% of the dense
+normals and left 11.9% on the wrong side of the true surface (1.9% before), on Spot 15.4% and 16.1%
+(1.2%); Poisson made inside-out sheets and low-density holes of them (docs/surface.md, "Normals that face their phones").
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from numpy.typing import NDArray
 
 from sfm_face.errors import InputError, ReconstructionError
 from sfm_face.geometry.ply import check_ply
-from sfm_face.surface.config import CloudSource, MeshConfig
+from sfm_face.surface.config import CloudSource, MeshConfig, NormalOrientation
 from sfm_face.workspace import Workspace
 
 logger = logging.getLogger(__name__)
@@ -107,6 +112,20 @@ def orient_towards(normals: NDArray[np.float64], towards: NDArray[np.float64]) -
     return out
 
 
+def orient_to_face_a_camera(points: NDArray[np.float64], normals: NDArray[np.float64], cams: CameraCentres) -> NDArray[np.float64]:
+    """The (N, 3) normals of the (N, 3) points, each flipped only when it faces none of the cameras the point lies in front of."""
+    faces = np.zeros(len(points), bool)
+    front = np.zeros(len(points), bool)
+    for c, a in zip(cams.centres, cams.axes, strict=True):
+        d = c - points
+        ahead = (-(d @ a)) > 0
+        front |= ahead
+        faces |= ahead & (np.einsum("ij,ij->i", normals, d) > 0)
+    out = normals.copy()
+    out[front & ~faces] *= -1.0
+    return out
+
+
 def _sparse_cloud(rec: object, config: MeshConfig) -> OrientedCloud:
     cams = camera_centres(rec)
     pts3d = rec.points3D  # type: ignore[attr-defined]
@@ -179,9 +198,10 @@ def load_cloud(workspace: Workspace, config: MeshConfig, rec: object | None) -> 
     if use_dense:
         cloud = read_cloud_ply(dense)
         normals = cloud.normals / np.maximum(np.linalg.norm(cloud.normals, axis=1, keepdims=True), 1e-12)
-        if cams is not None and len(cams.centres):
-            towards = _towards_visible_cameras(cloud.points, cams)
-            normals = orient_towards(normals, towards)
+        if cams is not None and len(cams.centres) and config.dense_orientation == NormalOrientation.MEAN:
+            normals = orient_towards(normals, _towards_visible_cameras(cloud.points, cams))
+        elif cams is not None and len(cams.centres):
+            normals = orient_to_face_a_camera(cloud.points, normals, cams)
         cloud = OrientedCloud(points=cloud.points, normals=normals, colours=cloud.colours, source="dense")
         return cloud, cams
     if rec is None:

@@ -23,6 +23,13 @@ class CloudSource(enum.StrEnum):
     SPARSE = "sparse"  # sparse/0 points3D with normals estimated and oriented towards their cameras
 
 
+class NormalOrientation(enum.StrEnum):
+    """How the normals of the dense cloud are turned before Poisson (surface/cloud.py)."""
+
+    FACING = "facing"  # flip only a normal that faces none of the cameras the point lies in front of
+    MEAN = "mean"  # flip every normal that faces away from the mean direction to those cameras (the sparse points' rule)
+
+
 @dataclass(frozen=True, kw_only=True)
 class MeshConfig:
     """Everything `sfm-face mesh` does (see docs/surface.md)."""
@@ -39,16 +46,26 @@ class MeshConfig:
     # 43% of the points, Poisson + trim 98 / 127* / 66 / 23 s (*loaded machine), 4.8M / 5.2M / 4.7M / 1.1M faces,
     # accuracy 90% 0.026 / 0.026 / 0.026 / 0.021% of the diagonal; Spot capture (29k dense points): accuracy
     # (`sfm-face evaluate`) 0.213 / 0.217 / - / 0.250%. 2 meets the issue's 30 s at depth 10 (docs/surface.md)
+    dense_orientation: NormalOrientation = NormalOrientation.FACING  # how the dense cloud's normals are turned: FACING flips only
+    # a normal that faces none of the cameras the point lies in front of (a PMVS patch faces its images); MEAN (before 2026-12-25)
+    # flips towards the mean direction to them, which turned 9.9% of the demo's normals (15.4% of Spot's) inside out: the sides only
+    # an outer phone sees obliquely (docs/surface.md, "Normals that face their phones")
     normal_neighbours: int = 20  # k of the k-NN normal estimation when the cloud has none (PCA, Hoppe et al. 1992)
     subject_radius_frames: float = 1.0  # keep points within this many half frame heights (at the median camera
     # distance) of the point the optical axes converge on: a subject every phone frames whole lies inside; the
     # demo's head and all its dense points lie within 0.8, the barn backdrop outside (measured, docs/surface.md)
     crop_quantile: float = 0.01  # robust bounds of the subject cloud: per-axis quantiles [q, 1 - q]
     crop_margin_rel: float = 0.05  # the robust box grown by this fraction of its diagonal on every side
-    density_quantile: float = 0.15  # trim vertices whose Poisson density is below this quantile (unsupported surface);
+    density_quantile: float = 0.07  # trim vertices whose Poisson density is below this quantile (unsupported surface);
     # demo dense cloud: 0.02 left 10.7% spurious area, 0.1 0.6%; Spot capture (29k dense points, depth 10):
     # 0.1 / 0.12 / 0.13 / 0.15 leave 1.10 / 0.70 / 0.57 / 0.39% spurious, accuracy 90% over all the mesh
-    # 0.69 / 0.50 / 0.41 / 0.29%, completeness 65.9 / 65.1 / 64.5 / 63.1% (measured, docs/surface.md)
+    # 0.69 / 0.50 / 0.41 / 0.29%, completeness 65.9 / 65.1 / 64.5 / 63.1% (measured, docs/surface.md). Those were with the normals
+    # turned inside out on the sides (dense_orientation MEAN), whose double sheets Poisson made dense; with the normals of the dense
+    # stage the sides only one phone sees are the least dense surface: demo texture PSNR 28.64 / 29.35 / 30.82 / 30.77 dB at
+    # 0.15 / 0.10 / 0.07 / 0.05, 0.07 the largest that meets the 30 dB bound (docs/surface.md, "Normals that face their phones")
+    unseen_density_quantile: float = 0.15  # ... and the surface no view sees (inside its silhouette, first along its ray) below
+    # this one: Poisson's closing of what no phone filmed, which no picture shows (needs WS/masks; else density_quantile alone);
+    # 0.15 was the quantile for all the surface before; Spot spurious area 3.01 -> 2.36%, PSNR unchanged (0.30: 2.13%)
     max_distance_rel: float = 0.01  # trim vertices further than this fraction of the cloud diagonal from any input
     # point (issue 9: no spurious surface beyond 2% of the GT diagonal over more than 1% of the area)
     max_distance_spacings: float = 6.0  # ... or further than this many median point spacings, whichever is larger
@@ -77,7 +94,8 @@ class MeshConfig:
     def __post_init__(self) -> None:
         check_value(self, "octree_depth", lo=1, hi=16, integer=True, flag="--octree-depth",
                     why="seed 002: 5 outline, 7 shape, 10-12 detail; default 10")
-        check_value(self, "density_quantile", lo=0, hi=0.99, flag="--density-quantile", why="0 keeps every vertex; default 0.15")
+        check_value(self, "density_quantile", lo=0, hi=0.99, flag="--density-quantile", why="0 keeps every vertex; default 0.07")
+        check_value(self, "unseen_density_quantile", lo=0, hi=0.99, why="the quantile for the surface no view sees")
         check_value(self, "target_faces", lo=0, integer=True, flag="--target-faces", why="0 = no simplification")
         check_value(self, "min_points", lo=4, integer=True)
         check_value(self, "crop_quantile", lo=0, hi=0.49)

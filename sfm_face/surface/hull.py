@@ -126,6 +126,35 @@ def pull_into_hull(mesh: Mesh, silhouettes: Sequence[Silhouette], *, max_move: f
     return out, counts
 
 
+def seen_faces(mesh: Mesh, silhouettes: Sequence[Silhouette], *, tolerance: float) -> NDArray[np.bool_]:
+    """(F,) whether some view sees each face: its centroid projects inside the view's silhouette and the view's ray to it
+    meets no other face of ``mesh`` more than ``tolerance`` (world units) before it (from the front or, through a hole,
+    from behind: either way the face shows in that view's picture)."""
+    import open3d as o3d
+
+    T = np.asarray(mesh.triangles, np.int64)
+    out = np.zeros(len(T), bool)
+    if len(T) == 0:
+        return out
+    cent = mesh.vertices[T].mean(1)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(T.astype(np.uint32)))
+    for s in silhouettes:
+        row, col, ok = _pixels(s.camera, cent, s.inside.shape)
+        ok[ok] = s.inside[row[ok], col[ok]]
+        idx = np.flatnonzero(ok & ~out)
+        if idx.size == 0:
+            continue
+        d = cent[idx] - s.camera.centre
+        dist = np.linalg.norm(d, axis=1)
+        rays = np.hstack([np.broadcast_to(s.camera.centre, d.shape), d / np.maximum(dist, 1e-30)[:, None]]).astype(np.float32)
+        hit = scene.cast_rays(o3d.core.Tensor(rays))  # type: ignore[attr-defined]
+        t_hit = hit["t_hit"].numpy().astype(np.float64)
+        first = (hit["primitive_ids"].numpy().astype(np.int64) == idx) | (t_hit >= dist - tolerance)
+        out[idx[first]] = True
+    return out
+
+
 def workspace_silhouettes(workspace: Workspace, rec: Any, points_in_world: NDArray[np.float64], *, margin_px: float,
                           footprint: bool | None) -> list[Silhouette]:
     """The silhouettes of the registered images of ``rec`` that have a mask in ``WS/masks`` ([] when none has).
@@ -157,4 +186,4 @@ def workspace_silhouettes(workspace: Workspace, rec: Any, points_in_world: NDArr
     return out
 
 
-__all__ = ["Silhouette", "outside_count", "pull_into_hull", "silhouette", "workspace_silhouettes"]
+__all__ = ["Silhouette", "outside_count", "pull_into_hull", "seen_faces", "silhouette", "workspace_silhouettes"]

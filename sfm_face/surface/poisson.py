@@ -10,6 +10,7 @@ density of each output vertex and by their distance to the input points.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -401,7 +402,8 @@ def simplify(mesh: Mesh, target_faces: int, *, preserve_topology: bool = False) 
 
 
 def mesh_from_cloud(points: NDArray[np.float64], normals: NDArray[np.float64], colours: NDArray[np.float64] | None,
-                    config: MeshConfig, *, box: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None) -> tuple[Mesh, dict[str, int]]:
+                    config: MeshConfig, *, box: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
+                    seen: Callable[[Mesh], NDArray[np.bool_]] | None = None) -> tuple[Mesh, dict[str, int]]:
     """Poisson + trimming + optional simplification of an oriented cloud (the library form of `sfm-face mesh`).
 
     Args:
@@ -410,6 +412,8 @@ def mesh_from_cloud(points: NDArray[np.float64], normals: NDArray[np.float64], c
         colours: (N, 3) in [0, 1] or None.
         config: options.
         box: the subject's crop box, or None.
+        seen: (F,) which faces of a mesh some view sees (the stage's :func:`sfm_face.surface.hull.seen_faces`): the faces no
+            view sees are also trimmed at ``config.unseen_density_quantile``; None: one quantile for all.
     Returns:
         The mesh and the trimming counts.
     """
@@ -426,6 +430,15 @@ def mesh_from_cloud(points: NDArray[np.float64], normals: NDArray[np.float64], c
     max_d = max(config.max_distance_rel * diag, config.max_distance_spacings * spacing)
     mesh, counts = trim(raw, points, density_quantile=config.density_quantile, max_distance=max_d, box=box,
                         keep_component_ratio=config.keep_component_ratio)
+    counts["trimmed_unseen_triangles"] = 0
+    if seen is not None and mesh.densities is not None and raw.densities is not None and config.unseen_density_quantile > config.density_quantile:
+        low = mesh.densities < np.quantile(raw.densities, config.unseen_density_quantile)
+        drop = np.any(low[mesh.triangles], axis=1)
+        if drop.any():
+            drop &= ~seen(mesh)
+            counts["trimmed_unseen_triangles"] = int(drop.sum())
+            if drop.any():
+                mesh = largest_components(compact(mesh, ~drop), config.keep_component_ratio)
     counts = {"thinned_points": n_in - len(points), "poisson_vertices": len(raw.vertices), "poisson_triangles": len(raw.triangles), **counts}
     mesh = simplify(mesh, config.target_faces)
     return mesh, counts

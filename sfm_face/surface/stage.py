@@ -21,7 +21,7 @@ from sfm_face.progress import Progress
 from sfm_face.scale import read_scale
 from sfm_face.surface.cloud import crop, dense_path, load_cloud, subject_box
 from sfm_face.surface.config import MeshConfig
-from sfm_face.surface.hull import pull_into_hull, workspace_silhouettes
+from sfm_face.surface.hull import pull_into_hull, seen_faces, workspace_silhouettes
 from sfm_face.surface.poisson import fill_holes, largest_components, mesh_from_cloud, write_mesh_ply
 from sfm_face.workspace import StageResult, Workspace
 
@@ -151,19 +151,21 @@ def run(workspace: Workspace, config: MeshConfig, *, overwrite: bool = False, pr
         sub = crop(cloud, *box)
         task.advance()
         t1 = time.perf_counter()
-        mesh, counts = mesh_from_cloud(sub.points, sub.normals, sub.colours, config, box=box)
+        # the views' silhouettes: the surface none of them sees is trimmed harder, the rest pulled inside them (hull)
+        sils = workspace_silhouettes(workspace, rec, sub.points, margin_px=config.hull_margin_px, footprint=config.hull_footprint)
+        tol = 1e-3 * float(np.linalg.norm(box[1] - box[0]))
+        seen = (lambda m: seen_faces(m, sils, tolerance=tol)) if sils else None
+        mesh, counts = mesh_from_cloud(sub.points, sub.normals, sub.colours, config, box=box, seen=seen)
         keep, removed = edge_manifold_faces(mesh.vertices, mesh.triangles)
         if not keep.all():
             mesh = dataclasses.replace(mesh, triangles=mesh.triangles[keep])
         counts.update(hull_outside_vertices=0, hull_moved_vertices=0, hull_removed_vertices=0, hull_views=0)
-        if config.hull:
-            sils = workspace_silhouettes(workspace, rec, sub.points, margin_px=config.hull_margin_px, footprint=config.hull_footprint)
-            if sils:
-                mesh, moved = pull_into_hull(mesh, sils, max_move=config.hull_max_move_rel * mesh.diagonal, steps=config.hull_steps,
-                                             drop_rest=True)
-                counts.update(moved, hull_views=len(sils))
-                if moved["hull_removed_vertices"]:
-                    mesh = largest_components(mesh, config.keep_component_ratio)
+        if config.hull and sils:
+            mesh, moved = pull_into_hull(mesh, sils, max_move=config.hull_max_move_rel * mesh.diagonal, steps=config.hull_steps,
+                                         drop_rest=True)
+            counts.update(moved, hull_views=len(sils))
+            if moved["hull_removed_vertices"]:
+                mesh = largest_components(mesh, config.keep_component_ratio)
         mesh, counts["hole_faces_added"] = fill_holes(mesh, config.fill_hole_edges)  # needs the edge-manifold mesh
         t2 = time.perf_counter()
         task.advance()
