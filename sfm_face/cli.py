@@ -955,7 +955,7 @@ def mesh_cmd(
     backend: Annotated[str | None, typer.Option(help="Poisson implementation: open3d (default) or pymeshlab.")] = None,
     source: Annotated[str | None, typer.Option(help="Cloud to mesh: auto (dense when present, else sparse), dense, sparse.")] = None,
     target_faces: Annotated[int | None, typer.Option(help="Simplify to this many triangles (quadric edge collapse, boundaries kept); default 0 = no simplification.")] = None,
-    density_quantile: Annotated[float | None, typer.Option(help="Trim vertices below this quantile of Poisson density (default 0.15).")] = None,
+    density_quantile: Annotated[float | None, typer.Option(help="Trim vertices below this quantile of Poisson density (default 0.07; the surface no view sees: 0.15).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo the stage even if the mesh is current.")] = False,
 ) -> None:
     """Oriented cloud to a trimmed screened-Poisson mesh WS/mesh/poisson_d{D}.ply (Kazhdan & Hoppe 2013), in the model frame
