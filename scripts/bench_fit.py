@@ -38,7 +38,9 @@ cameras): the alignment uses the true camera centres and the true rest surface. 
 median distance on the jaw to the truth at that instant and at rest, and on the still parts (``jaw@t%``, ``jaw@0%``,
 ``still%``), and with ``--flow-weight W`` (the tracking's image correspondences, ``FramesConfig.flow.weight``; 0: off)
 the instant's flow targets and their seconds (``flow#``, ``flow s``); ``--track-before`` tracks as before 2026-12-24 night
-(``frames.TRACK_BEFORE``: one refinement an instant, no rotations, no sliding term). The bench writes into WS (the fit, the clouds,
+(``frames.TRACK_BEFORE``: one refinement an instant, no rotations, no sliding term); ``--photo KEY=VALUE ...`` sets the
+tracking's photometric term (``sfm_face.fit.photo.PhotoConfig``; ``--photo weight=0``: the tracking by geometry alone), and
+each seed's line gives the tracking stage's seconds. The bench writes into WS (the fit, the clouds,
 the frames): give it a copy of a workspace you want to keep as it is.
 """
 
@@ -256,7 +258,8 @@ def still_surface_alignment(points: NDArray[np.float64], truth: NDArray[np.float
 
 
 def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, level: int | None,
-                       align: str = "surface", flow_weight: float | None = None, before: bool = False) -> list[dict[str, Any]]:
+                       align: str = "surface", flow_weight: float | None = None, before: bool = False,
+                       photo: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """`sfm-face fit WS --frames` on a rig reconstruction of the deforming head, per instant against the truth (module
     docstring). Returns one row per instant: its true time, p90 / mean vertex error over the vertices 2+ phones see at
     that instant (:func:`seen_vertices`) and p90 over all (% of the diagonal), p90 of the first fit held still (not
@@ -332,6 +335,8 @@ def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, lev
         cfg = dataclasses.replace(cfg, dense=dataclasses.replace(cfg.dense, level=level))
     if flow_weight is not None:
         cfg = dataclasses.replace(cfg, flow=dataclasses.replace(cfg.flow, weight=flow_weight))
+    if photo:
+        cfg = dataclasses.replace(cfg, photo=dataclasses.replace(cfg.photo, **photo))
     with ws.lock():
         fit_run(ws, fcfg)
         clouds, tracked = frames_stage.run(ws, cfg)
@@ -366,9 +371,29 @@ def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, lev
                      "cloud_jaw_t": 100 * float(np.median(d_t[on_jaw])) if on_jaw.any() else float("nan"),
                      "cloud_jaw_rest": 100 * float(np.median(d_rest[on_jaw])) if on_jaw.any() else float("nan"),
                      "cloud_still": 100 * float(np.median(d_t[on_still])) if on_still.any() else float("nan"),
-                     "gauge_scale": c, "gauge_shift_pct": 100 * float(np.linalg.norm(q)) / diag,
+                     "tracking_s": float(tracked.figures.get("seconds_tracking") or 0.0), "gauge_scale": c, "gauge_shift_pct": 100 * float(np.linalg.norm(q)) / diag,
                      "gauge_deg": float(np.degrees(np.arccos(np.clip((np.trace(Q) - 1) / 2, -1.0, 1.0))))})
     return rows
+
+
+def _photo_settings(items: list[str] | None) -> dict[str, Any] | None:
+    """``KEY=VALUE`` strings -> PhotoConfig fields (numbers as numbers, ``none`` as None)."""
+    if not items:
+        return None
+    out: dict[str, Any] = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        if value.lower() == "none":
+            out[key] = None
+        else:
+            try:
+                out[key] = int(value)
+            except ValueError:
+                try:
+                    out[key] = float(value)
+                except ValueError:
+                    out[key] = value
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -391,6 +416,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames-level", type=int, default=None, help="the per-instant clouds' pyramid level (default: FramesConfig's)")
     ap.add_argument("--flow-weight", type=float, default=None,
                     help="the tracking's image correspondences' weight (FramesConfig.flow.weight; 0: off; default: FramesConfig's)")
+    ap.add_argument("--photo", nargs="+", default=None, metavar="KEY=VALUE",
+                    help="with --track-videos: the photometric term's settings (sfm_face.fit.photo.PhotoConfig fields, e.g. weight=0 "
+                         "for the tracking without it; default: FramesConfig's)")
     ap.add_argument("--track-before", action="store_true",
                     help="with --track-videos: the tracking before 2026-12-24 night (sfm_face.fit.frames.TRACK_BEFORE), for a paired comparison")
     ap.add_argument("--track-align", choices=["surface", "cameras"], default="surface",
@@ -405,10 +433,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{'points':>6} {'cloud s':>7} {'jaw@t%':>6} {'jaw@0%':>6} {'still%':>6} {'flow#':>5} {'flow s':>6}")
         worst = 0.0
         for seed, ws, gt in zip(args.seeds, args.track_videos, gts, strict=False):
-            rows = bench_track_videos(ws, gt, seed, args.faces, args.frames_level, args.track_align, args.flow_weight, args.track_before)
+            rows = bench_track_videos(ws, gt, seed, args.faces, args.frames_level, args.track_align, args.flow_weight, args.track_before,
+                                      _photo_settings(args.photo))
             if rows:
                 print(f"   {seed} gauge ({args.track_align}): the truth moved from the camera centres' place by scale {rows[0]['gauge_scale']:.4f}, "
-                      f"{rows[0]['gauge_deg']:.2f} deg, {rows[0]['gauge_shift_pct']:.2f}% of the diagonal", flush=True)
+                      f"{rows[0]['gauge_deg']:.2f} deg, {rows[0]['gauge_shift_pct']:.2f}% of the diagonal; tracking {rows[0]['tracking_s']:.1f} s "
+                      f"for {len(rows)} instants", flush=True)
             for r in rows:
                 worst = max(worst, r["p90_seen"])
                 print(f"{r['seed']:>4} {r['instant']:15} {r['t']:5.2f} {r['p90_seen']:6.3f} {r['mean_seen']:6.3f} {r['p90_all']:7.3f} "

@@ -401,3 +401,77 @@ def test_tracking_does_not_drift_and_follows_the_jaw(head: tuple[np.ndarray, np.
     blob = g.binary_blob()
     last = np.frombuffer(blob[view.byteOffset:view.byteOffset + view.byteLength], np.float32).reshape(-1, 3)
     assert acc.count == len(tv) and np.allclose(last, moving[-1] - moving[0], atol=1e-5)  # the last frame's displacement
+
+
+def _textured_sphere_views(body_from_world: np.ndarray, width: int = 200, height: int = 150) -> list:
+    """A unit sphere whose texture is a seeded sum of sinusoids of the body point, ray-cast exactly by 4 cameras 4 units
+    away (grey 0.2 behind it), the body turned by ``body_from_world``; the photometric term's views (pyramid, K, pose)."""
+    from sfm_face.fit.photo import make_view
+
+    rng = np.random.default_rng(0)
+    dirs = rng.normal(size=(12, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    waves, phase = dirs * rng.uniform(5, 9, 12)[:, None], rng.uniform(0, 2 * np.pi, 12)
+    f = 180.0
+    K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    rays = np.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, np.ones_like(u)], -1).reshape(-1, 3)
+    views = []
+    for a in np.radians([-50.0, -10.0, 30.0, 70.0]):
+        centre = 4.0 * np.array([np.cos(a), np.sin(a), 0.5])
+        z = -centre / np.linalg.norm(centre)
+        x = np.cross([0.0, 0.0, 1.0], z)
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])  # cam_from_world's rotation: looking at the centre, z up in the image's -y
+        d = rays @ R
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        b = d @ centre
+        disc = b**2 - (centre @ centre - 1.0)
+        hit = disc > 0
+        p = centre + (-b - np.sqrt(np.maximum(disc, 0.0)))[:, None] * d
+        grey = np.full(len(d), 0.2)
+        grey[hit] = 0.5 + 0.35 * np.tanh(np.sin((p[hit] @ body_from_world.T) @ waves.T + phase).sum(axis=1) / 2)
+        views.append(make_view(grey.reshape(height, width), K, np.concatenate([R, (-R @ centre)[:, None]], axis=1)))
+    return views
+
+
+def test_photometric_tracking_sees_a_sphere_turning_along_itself() -> None:
+    """A textured sphere turning 6 degrees about its axis: every instant's cloud is the same sphere, so nearest points see
+    no motion; the photometric term (the faces' grey levels in the 4 phones kept at the rest instant's) finds the turn."""
+    import open3d as o3d
+
+    from sfm_face.fit.frames import FramesConfig
+    from sfm_face.fit.photo import PhotoTerm, reference_colours
+    from sfm_face.fit.track import track_clouds
+
+    mesh = o3d.geometry.TriangleMesh.create_sphere(1.0, resolution=14)  # 366 vertices, 728 faces
+    V, T = np.asarray(mesh.vertices), np.asarray(mesh.triangles, np.int64)
+    c, s = np.cos(np.radians(6.0)), np.sin(np.radians(6.0))
+    turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    truth = V @ turn.T
+    cloud = np.random.default_rng(1).normal(size=(6000, 3))
+    cloud /= np.linalg.norm(cloud, axis=1, keepdims=True)
+    cfg = FramesConfig()
+    pc = cfg.photo  # the defaults of `fit --frames`
+    views = [_textured_sphere_views(np.eye(3)), _textured_sphere_views(turn.T)]
+    ref = {lv: reference_colours(views[0], V, T, pc, lv) for lv in {pc.coarse_level, pc.fine_level}}
+
+    def photo(k: int, which: str, prev: np.ndarray) -> PhotoTerm:
+        lv = pc.coarse_level if which == "coarse" else pc.fine_level
+        return PhotoTerm(views[k], T, *ref[lv], pc, lv, pc.coarse_weight if which == "coarse" and pc.coarse_weight is not None else pc.weight)
+
+    seen = V[:, 0] > 0.2  # the side the phones see
+    diag = 2 * np.sqrt(3.0)
+    # the sliding term off: `fit --frames` holds it where the rest fit lies on the instant's cloud, all of a sphere turning in itself
+    free = dataclasses.replace(cfg.track, coarse=dataclasses.replace(cfg.track.coarse, slide=0.0), refine=dataclasses.replace(cfg.track.refine, slide=0.0))
+    p90 = {}
+    for name, term in (("nearest", None), ("photo", photo)):
+        out = track_clouds(V, T, [(cloud, cloud)] * 2, free, diagonal=diag, photo=term)
+        p90[name] = [np.percentile(np.linalg.norm(r.vertices - x, axis=1)[seen], 90) / diag for r, x in zip(out, (V, truth), strict=True)]
+    motion = np.percentile(np.linalg.norm(truth - V, axis=1)[seen], 90) / diag
+    assert p90["nearest"][1] > 0.9 * motion, (p90, motion)  # nearest points keep the sphere where it was: measured 2.99% (motion 2.9%)
+    assert p90["photo"][1] < 0.25 * motion and p90["photo"][0] < 0.004, (p90, motion)  # measured 0.27%; at rest 0.28%
+    # a still sphere with `fit --frames`' tracking as it is (the sliding term held where the fit lies on the cloud): no drift
+    still = [np.percentile(np.linalg.norm(r.vertices - V, axis=1)[seen], 90) / diag
+             for r in track_clouds(V, T, [(cloud, cloud)] * 3, cfg.track, diagonal=diag, photo=lambda k, which, prev: photo(0, which, prev))]
+    assert still[-1] <= 1.1 * still[0] and still[-1] < 0.004, still  # measured 0.191% at every instant

@@ -134,11 +134,11 @@ def test_frames_track_the_jaw_one_topology_and_the_glb_loads(rig_ws: tuple[Path,
         truth = deform_sample_head(tv, t, MOTION)
         errors.append(np.percentile(np.linalg.norm(v - truth, axis=1), 90) / diag)
         held.append(np.percentile(np.linalg.norm(fitted - truth, axis=1), 90) / diag)  # the fit not tracked
-    # measured (all vertices, the unseen back included): p90 0.58% at rest, 1.26% fully open (the jaw and the ears
-    # move the truth by up to 7.5%), where the fit not tracked is 0.38% and 1.99% (the tracking before frames.TRACK:
-    # 0.42% and 1.57%); on these exact clouds the issue's 1.5% is met, on the videos' not (docs/fit.md)
-    assert errors[0] < 0.01 and errors[1] < 0.016, errors
-    assert errors[1] < 0.8 * held[1], (errors, held)  # the motion followed, in part (measured 0.63 of the fit held still)
+    # measured (all vertices, the unseen back included): p90 0.55% at rest, 0.83% fully open (the jaw and the ears
+    # move the truth by up to 7.5%), where the fit not tracked is 0.38% and 1.99% (frames.TRACK without the photometric
+    # term: 0.58% and 1.26%; the tracking before frames.TRACK: 0.42% and 1.57%; docs/fit.md)
+    assert errors[0] < 0.01 and errors[1] < 0.012, errors
+    assert errors[1] < 0.6 * held[1], (errors, held)  # the motion followed (measured 0.42 of the fit held still)
     g = pygltflib.GLTF2().load(str(root / "fit" / "animation.glb"))
     prim = g.meshes[0].primitives[0]
     assert len(prim.targets) == len(TIMES) - 1  # a morph target per frame after the first
@@ -159,11 +159,13 @@ def test_frames_track_the_jaw_one_topology_and_the_glb_loads(rig_ws: tuple[Path,
 def test_tracking_follows_the_turning_parts_better_than_before(rig_ws: tuple[Path, np.ndarray, np.ndarray, float],
                                                               tmp_path: Path) -> None:
     """The tracking of now (``frames.TRACK``: a stiff, wide, as-rigid-as-possible refinement first, the sliding term only
-    where the fit already lies on the cloud) against the tracking before it (``frames.TRACK_BEFORE``) on a copy of the
-    workspace: the vertices the jaw and the ears move end nearer the truth, the others no further."""
+    where the fit already lies on the cloud; the photometric term, ``FramesConfig.photo``) against the tracking before it
+    (``frames.TRACK_BEFORE``, no photometric term) and against ``frames.TRACK`` without the photometric term, on copies of
+    the workspace: the vertices the jaw and the ears move end nearer the truth, the others no further."""
     import shutil
 
     from sfm_face.fit.frames import TRACK_BEFORE, FramesConfig, run_frames
+    from sfm_face.fit.photo import PhotoConfig
     from sfm_face.workspace import Workspace
 
     root, tv, _, diag = rig_ws
@@ -171,19 +173,26 @@ def test_tracking_follows_the_turning_parts_better_than_before(rig_ws: tuple[Pat
         pytest.skip("needs the command's run above")
     shutil.copytree(root, tmp_path / "ws", symlinks=True)
     ws = Workspace(tmp_path / "ws")
-    with ws.lock():
-        run_frames(ws, FramesConfig(track=TRACK_BEFORE))
+    shutil.copytree(root, tmp_path / "geometry", symlinks=True)
+    geometry = Workspace(tmp_path / "geometry")
+    with ws.lock():  # the tracking before: one refinement, no photometric term
+        run_frames(ws, FramesConfig(track=TRACK_BEFORE, photo=PhotoConfig(weight=0.0)))
+    with geometry.lock():  # frames.TRACK without the photometric term
+        run_frames(geometry, FramesConfig(photo=PhotoConfig(weight=0.0)))
 
     def vertices(path: Path) -> np.ndarray:
         return np.array([ln.split()[1:4] for ln in path.read_text().splitlines() if ln.startswith("v ")], np.float64)
 
     truth = deform_sample_head(tv, TIMES[1], MOTION)
     moving = np.linalg.norm(truth - tv, axis=1) > 0.01 * diag
-    now, before = (np.linalg.norm(vertices(p) - truth, axis=1) / diag for p in
-                   (root / "fit" / "frames" / "frame_0002.obj", ws.fit_frames_dir / "frame_0002.obj"))
-    p90 = {k: (np.percentile(e[moving], 90), np.percentile(e[~moving], 90)) for k, e in (("now", now), ("before", before))}
-    # measured (rest -> fully open in one step, p90 on the moving / the other vertices): now 3.82% / 0.67%, before 7.07% / 0.78%
-    assert p90["now"][0] < 0.85 * p90["before"][0] and p90["now"][1] < p90["before"][1] + 0.002, p90
+    now, before, geo = (np.linalg.norm(vertices(p) - truth, axis=1) / diag for p in
+                        (root / "fit" / "frames" / "frame_0002.obj", ws.fit_frames_dir / "frame_0002.obj", geometry.fit_frames_dir / "frame_0002.obj"))
+    p90 = {k: (np.percentile(e[moving], 90), np.percentile(e[~moving], 90)) for k, e in (("now", now), ("before", before), ("geometry", geo))}
+    # measured (rest -> fully open in one step, p90 on the moving / the other vertices): now 2.27% / 0.60%, frames.TRACK without
+    # the photometric term 3.82% / 0.67%, before 7.08% / 0.92%
+    assert p90["now"][0] < 0.5 * p90["before"][0] and p90["now"][1] < p90["before"][1] + 0.002, p90
+    assert p90["geometry"][0] < 0.85 * p90["before"][0], p90  # the springs, the coarse pass and the held sliding
+    assert p90["now"][0] < 0.8 * p90["geometry"][0] and p90["now"][1] < p90["geometry"][1] + 0.002, p90  # the pictures: the jaw along the surface
 
 
 def test_instant_clouds_stay_inside_the_given_masks(rig_ws: tuple[Path, np.ndarray, np.ndarray, float]) -> None:
@@ -313,6 +322,7 @@ def test_frames_with_the_flow_on(rig_ws: tuple[Path, np.ndarray, np.ndarray, flo
 
     from sfm_face.fit.flow import FlowConfig
     from sfm_face.fit.frames import TRACK_BEFORE, FramesConfig, run_frames
+    from sfm_face.fit.photo import PhotoConfig
     from sfm_face.workspace import Workspace
 
     root, tv, _, diag = rig_ws
@@ -322,9 +332,9 @@ def test_frames_with_the_flow_on(rig_ws: tuple[Path, np.ndarray, np.ndarray, flo
     shutil.copytree(root, tmp_path / "without", symlinks=True)
     ws, without = Workspace(tmp_path / "ws"), Workspace(tmp_path / "without")
     with ws.lock():  # the tracking before (one refinement): the one the flow was measured with (docs/fit.md)
-        run_frames(ws, FramesConfig(track=TRACK_BEFORE, flow=FlowConfig(weight=1.0)))
+        run_frames(ws, FramesConfig(track=TRACK_BEFORE, flow=FlowConfig(weight=1.0), photo=PhotoConfig(weight=0.0)))
     with without.lock():
-        run_frames(without, FramesConfig(track=TRACK_BEFORE))
+        run_frames(without, FramesConfig(track=TRACK_BEFORE, photo=PhotoConfig(weight=0.0)))
     doc = json.loads((ws.fit_frames_dir / "frames.json").read_text())
     assert "flow" not in doc["frames"]["frame_0001.png"] and doc["frames"]["frame_0002.png"]["flow"]["targets"] > 100, doc["frames"]
 

@@ -17,7 +17,9 @@ frame: the images ``phoneK/frame_NNNN.png`` of one file name are one instant. `s
    stage) is refined onto the first instant's cloud, then each instant from the previous one
    (:func:`sfm_face.fit.track.track_clouds`: :data:`TRACK`, two as-rigid-as-possible refinements an instant, the sliding
    term only where the fit already lies on the cloud), the clouds brought into the model frame (``orientation.json``) and
-   every weight's length a share of the mesh's diagonal (fixed over the instants); with ``FramesConfig.flow.weight`` > 0 the
+   every weight's length a share of the mesh's diagonal (fixed over the instants), both refinements with the photometric term
+   (``FramesConfig.photo``, :mod:`sfm_face.fit.photo`: the faces' grey levels in every phone kept at the rest instant's,
+   :func:`_photo_terms`); with ``FramesConfig.flow.weight`` > 0 the
    vertices' image correspondences from the previous instant (:func:`sfm_face.fit.flow.flow_targets`: optical flow in
    each phone, triangulated with the rig's poses) are soft targets beside the cloud. Writes ``fit/frames/frame_NNNN.obj``
    (the template's vertices and triangles, one topology), ``fit/frames/frames.json`` (per instant: time, points,
@@ -45,6 +47,7 @@ from numpy.typing import NDArray
 from sfm_face.dense.config import DenseConfig
 from sfm_face.errors import InputError
 from sfm_face.fit.flow import FlowConfig, flow_targets
+from sfm_face.fit.photo import PhotoConfig
 from sfm_face.fit.track import TrackConfig, track_clouds, write_animation_glb
 from sfm_face.images import natural_key
 from sfm_face.progress import Progress
@@ -74,7 +77,8 @@ TRACK = TrackConfig(
 # and wide (springs 10, matches up to 6% of the diagonal: the ears turn 7%), then as before (2%, springs 3).
 # scripts/bench_fit.py --track-videos (--track-before for TRACK_BEFORE), seed 0 tuned on, the surface gauge, nothing given:
 # worst instant 2.69 -> 2.13%, mean over the 8 instants 1.65 -> 1.33%; seeds 1, 2: worst 3.13 -> 2.20%, 2.52 -> 2.19%, mean
-# 1.89 -> 1.61%, 1.76 -> 1.48%; +0.8-1.3 s of tracking per instant (docs/fit.md); the bound, 1.5%, is not met
+# 1.89 -> 1.61%, 1.76 -> 1.48%; +0.8-1.3 s of tracking per instant (docs/fit.md); the bound, 1.5%, is not met by this
+# geometry alone (with FramesConfig.photo, the pictures: met on seeds 0 and 2, 1.60% on seed 1)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -92,6 +96,11 @@ class FramesConfig:
     # scripts/bench_fit.py --track-videos --flow-weight 1, seeds 0-2: worst instant 2.56 -> 2.42%, 3.13 -> 3.13%,
     # 2.49 -> 2.37%, but the mean over the instants 1.61 -> 1.68%, 1.90 -> 2.10%, 1.73 -> 1.78% (near rest the targets'
     # noise pulls the fit off; docs/fit.md), +1.1-1.4 s per instant: not better on every seed, so off
+    photo: PhotoConfig = field(default_factory=PhotoConfig)  # the photometric term (sfm_face.fit.photo): each face sample's
+    # grey level in every phone that sees it kept at its reference (the rest fit at the instant it lies on best), beside the
+    # cloud, in both refinements (the coarse one on a blurred pyramid level); `weight` 0: off. scripts/bench_fit.py
+    # --track-videos, seeds 0 / 1 / 2 (0 tuned on), off -> on: worst instant 2.07 -> 1.30, 2.23 -> 1.60, 2.19 -> 1.24%, mean
+    # 1.33 -> 1.04, 1.55 -> 1.25, 1.48 -> 0.99%; about 3x the tracking's time (docs/fit.md)
     min_images: int = 2  # an instant needs this many registered images (phones) for a cloud; others are left out
     min_points: int = 200  # an instant whose cloud has fewer points is left out of the tracking (named in the log)
 
@@ -256,7 +265,7 @@ def run_frames(workspace: Workspace, config: FramesConfig, *, overwrite: bool = 
     folder = workspace.instant_clouds_dir
     names = sorted((f"{p.stem}.png" for p in folder.glob("*.ply") if p.with_suffix(".json").exists()) if folder.is_dir() else [],
                    key=natural_key)
-    st = workspace.stage(STAGE_FRAMES, config.track, config.min_points, config.flow, FORMAT, inputs=[workspace.orientation_path],
+    st = workspace.stage(STAGE_FRAMES, config.track, config.min_points, config.flow, *([config.photo] if config.photo.weight > 0 else []), FORMAT, inputs=[workspace.orientation_path],
                          after=[FIT_STAGE, STAGE_CLOUDS], outputs=[workspace.fit_frames_dir, workspace.fit_animation_path],
                          overwrite=overwrite)
     if st.current:
@@ -309,8 +318,10 @@ def run_frames(workspace: Workspace, config: FramesConfig, *, overwrite: bool = 
             flow_figures[used[k]] = {**fig, "targets": len(idx), "seconds": round(time.perf_counter() - t_flow, 3)}
             return idx, goal
 
+    photo = _photo_terms(workspace, config, used, clouds, vertices, tris, model_from_colmap, diag) if config.photo.weight > 0 else None
     with progress.task("fit --frames: tracking", total=1) as task:
-        results = track_clouds(vertices, tris, clouds, config.track, diagonal=diag, targets=targets, target_weight=config.flow.weight)
+        results = track_clouds(vertices, tris, clouds, config.track, diagonal=diag, targets=targets, target_weight=config.flow.weight,
+                               photo=photo)
         task.advance()
     times = instant_times(workspace, used)
     from sfm_face.fit.stage import _write_plain_obj, distance_to_surface
@@ -342,6 +353,47 @@ def run_frames(workspace: Workspace, config: FramesConfig, *, overwrite: bool = 
     logger.info("fit --frames: %d frames of %d vertices -> %s, %s", len(frames), len(vertices), workspace.fit_frames_dir,
                 workspace.fit_animation_path)
     return st.done(figures, path=workspace.fit_animation_path)
+
+
+def _photo_terms(workspace: Workspace, config: FramesConfig, used: list[str], clouds: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
+                 vertices: NDArray[np.float64], triangles: NDArray[np.int64], model_from_colmap: Any, diagonal: float) -> Any:
+    """The tracking's photometric terms (``track_clouds``' ``photo``): each instant's phones as :class:`sfm_face.fit.photo.View`
+    in the model frame, the reference colours of the rest fit ``vertices`` at the instant whose cloud it lies on best."""
+    from scipy.spatial import cKDTree
+
+    from sfm_face.fit.photo import PhotoTerm, make_view, reference_colours
+    from sfm_face.images import read_image
+
+    pc = config.photo
+    rec = workspace.read_sparse_model(min_registered=2, needed_by="the tracking's photometric term (--frames)")
+    ids = rig_instants(workspace, rec, min_images=config.min_images)
+    cm = model_from_colmap.inverse()  # colmap_from_model: x_c = s R x + t
+    levels = max(pc.coarse_level, pc.fine_level) + 1
+    views = []
+    for name in used:
+        vs = []
+        for i in ids[name]:
+            im = rec.images[i]
+            T = np.asarray(im.cam_from_world().matrix())  # cam_from_colmap
+            cam_from_model = np.concatenate([T[:, :3] @ (cm.s * cm.R), (T[:, :3] @ cm.t + T[:, 3])[:, None]], axis=1)
+            K = np.asarray(rec.cameras[im.camera_id].calibration_matrix(), np.float64)
+            vs.append(make_view(read_image(workspace.images_dir / im.name, grayscale=True), K, cam_from_model, levels=levels,
+                                normalise_px=pc.normalise_px))
+        views.append(vs)
+    ref_k = int(np.argmin([np.median(cKDTree(pts).query(vertices)[0]) for pts, _ in clouds]))  # the rest fit lies on this cloud best
+    on_ref = vertices
+    if pc.settle:  # the rest fit refined onto the reference instant's cloud by the tracking alone
+        on_ref = track_clouds(vertices, triangles, [clouds[ref_k]], config.track, diagonal=diagonal)[0].vertices
+    rest_ref = {lv: reference_colours(views[ref_k], on_ref, triangles, pc, lv) for lv in {pc.coarse_level, pc.fine_level}}
+    logger.info("fit --frames: photometric reference at %s", used[ref_k])
+
+    def photo(k: int, which: str, prev: NDArray[np.float64]) -> PhotoTerm:
+        level = pc.coarse_level if which == "coarse" else pc.fine_level
+        weight = pc.coarse_weight if which == "coarse" and pc.coarse_weight is not None else pc.weight
+        ref = rest_ref[level] if pc.reference == "rest" or k == 0 else reference_colours(views[k - 1], prev, triangles, pc, level)
+        return PhotoTerm(views[k], triangles, ref[0], ref[1], pc, level, weight)
+
+    return photo
 
 
 def check_rig(workspace: Workspace, config: FramesConfig) -> dict[str, list[int]]:

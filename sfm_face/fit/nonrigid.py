@@ -36,7 +36,8 @@ With ``rotations`` (tracking a face whose parts turn) the springs are as rigid a
 ``alpha sum_(i,j) |(x_i - x_j) - (R_i + R_j) / 2 (x0_i - x0_j)|^2``, ``R_i`` the rotation that best carries vertex i's rest
 edges onto its current ones (the polar part of their covariance, one batched SVD per step, fixed during the solve: the
 local step), so a part that turns bends no spring; without it ``R_i = I``. ``slide_weights`` (tracking) scale ``mu`` per
-vertex.
+vertex. ``photo`` (tracking, :mod:`sfm_face.fit.photo`) adds a term linearised at every step's vertices (its Gauss-Newton
+Hessian and gradient join the quadratic, its energy joins E).
 
 Each step fixes the correspondences and solves the quadratic in X exactly: a (3V, 3V) sparse symmetric positive
 definite system (SuperLU, scipy.sparse). With ``plane = 0`` every step lowers E (the closest points minimise each
@@ -50,6 +51,7 @@ vertices of the lowest E are returned. Deterministic: no threads, one seeded sam
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -142,8 +144,11 @@ class _Problem:
 
     def __init__(self, x0: NDArray[np.float64], triangles: NDArray[np.int64], scan_points: NDArray[np.float64],
                  scan_normals: NDArray[np.float64], landmark_index: NDArray[np.int64], landmark_points: NDArray[np.float64],
-                 config: NonrigidConfig, slide_weights: NDArray[np.float64] | None = None) -> None:
+                 config: NonrigidConfig, slide_weights: NDArray[np.float64] | None = None,
+                 photo: Callable[[NDArray[np.float64]], tuple[sp.csr_matrix, NDArray[np.float64], float]] | None = None) -> None:
         self.cfg = config
+        self.photo = photo  # in these (diagonal) units: x -> (H, g, e), see refine
+        self.photo_lin: tuple[NDArray[np.float64], sp.csr_matrix, NDArray[np.float64], float] | None = None  # at the last correspond
         self.triangles = triangles
         self.n = len(x0)
         self.x0 = x0
@@ -180,6 +185,9 @@ class _Problem:
         w = ok.astype(np.float64)
         if self.cfg.rotations:
             self.rot = self._rotations(x)
+        if self.photo is not None:
+            H, g, e = self.photo(x)
+            self.photo_lin = (x.copy(), H, g, e)
         dk, jk = cKDTree(x).query(self.samples)
         return p, nrm, w, jk.astype(np.int64), dk**2 < self.tau2
 
@@ -225,7 +233,8 @@ class _Problem:
             spring = c.spring * float(np.einsum("ij,ij->", r_e, r_e))
         lm = c.landmark * float(np.sum((x[self.lm_index] - self.lm_points) ** 2))
         slide = c.slide * float(np.einsum("vi,vij,vj->", disp, self.tangential, disp)) if c.slide > 0 else 0.0
-        return float(data + cover + spring + lm + slide + _ANCHOR * np.sum(disp**2))
+        photo = self.photo_lin[3] if self.photo_lin is not None else 0.0
+        return float(data + cover + spring + lm + slide + photo + _ANCHOR * np.sum(disp**2))
 
     def solve(self, p: NDArray[np.float64], nrm: NDArray[np.float64], w: NDArray[np.float64], jk: NDArray[np.int64],
               near: NDArray[np.bool_]) -> NDArray[np.float64]:
@@ -259,6 +268,10 @@ class _Problem:
         rows = (3 * np.arange(n)[:, None, None] + np.arange(3)[None, :, None]).repeat(3, axis=2)
         cols = (3 * np.arange(n)[:, None, None] + np.arange(3)[None, None, :]).repeat(3, axis=1)
         H = H + sp.csr_matrix((nnT.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * n, 3 * n))
+        if self.photo_lin is not None:  # E_photo(xk + d) ~ e + 2 g.d + d.Hp.d: adds Hp, and Hp xk - g to the right side
+            xk, Hp, g, _ = self.photo_lin
+            H = H + Hp
+            rhs += (Hp @ xk.ravel() - g).reshape(n, 3)
         # a faint pull to the morph: a vertex of no face (no spring, no match) stays where the morph put it
         H = H + _ANCHOR * sp.identity(3 * n)
         rhs += _ANCHOR * self.x0
@@ -268,7 +281,8 @@ class _Problem:
 def refine(start: NDArray[np.float64], triangles: NDArray[np.int64], scan_points: NDArray[np.float64], scan_normals: NDArray[np.float64],
            landmark_index: NDArray[np.int64], landmark_points: NDArray[np.float64], config: NonrigidConfig,
            *, diagonal: float | None = None, rest: NDArray[np.float64] | None = None,
-           slide_weights: NDArray[np.float64] | None = None) -> Refined:
+           slide_weights: NDArray[np.float64] | None = None,
+           photo: Callable[[NDArray[np.float64]], tuple[sp.csr_matrix, NDArray[np.float64], float]] | None = None) -> Refined:
     """Refine the morphed template ``start`` onto the scan (see the module docstring).
 
     Args:
@@ -284,6 +298,8 @@ def refine(start: NDArray[np.float64], triangles: NDArray[np.int64], scan_points
             the previous instant's); None: ``start``.
         slide_weights: (V,) >= 0, each vertex's share of the sliding term's weight ``mu`` (tracking: slide only where the
             rest shape does not already lie on the scan); None: 1 everywhere.
+        photo: a term linearised at the vertices, ``photo(x)`` -> ((3V, 3V) sparse H, (3V,) g, energy e) with
+            ``E(x + d) ~ e + 2 g.d + d.H.d``, in the scan's frame and unit (:class:`sfm_face.fit.photo.PhotoTerm`); None: none.
     Returns:
         The refined vertices and the energy of every step.
     Raises:
@@ -308,8 +324,15 @@ def refine(start: NDArray[np.float64], triangles: NDArray[np.int64], scan_points
         raise InputError(f"refine: rest shape {x_rest.shape} but start {x0.shape}; give one (V, 3) array for both")
     if slide_weights is not None and (np.shape(slide_weights) != (len(x0),) or np.any(np.asarray(slide_weights) < 0)):
         raise InputError(f"refine: slide_weights must be ({len(x0)},) and >= 0, got shape {np.shape(slide_weights)}")
+    photo_n = None
+    if photo is not None:  # the term in the solve's units: x = diag x_n + origin, so H_n = diag^2 H, g_n = diag g
+
+        def photo_n(xn: NDArray[np.float64]) -> tuple[sp.csr_matrix, NDArray[np.float64], float]:
+            H, g, e = photo(xn * diag + origin)
+            return H * diag**2, g * diag, e
+
     prob = _Problem(norm(x_rest), np.asarray(triangles, np.int64), norm(scan), np.asarray(scan_normals, np.float64), lm_i, norm(lm_p), config,
-                    slide_weights)
+                    slide_weights, photo_n)
     x = norm(x0)
     corr = prob.correspond(x)
     energies = [prob.energy(x, *corr)]

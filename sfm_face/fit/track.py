@@ -12,7 +12,8 @@ The scans are meshes (:func:`track`: the ground-truth benchmark) or oriented poi
 per-instant dense clouds of a rig workspace, :mod:`sfm_face.fit.frames`). ``TrackConfig.coarse`` adds a first
 refinement per instant (in `fit --frames` stiff, wide and as rigid as possible: a turned ear is caught before the fine
 one), ``TrackConfig.hold`` weighs the sliding term per vertex by how near the rest shape already lies to the instant's
-cloud (:func:`hold_weights`).
+cloud (:func:`hold_weights`). ``photo`` adds a term made per instant and refinement (:mod:`sfm_face.fit.photo`: the pictures,
+which see the motion along the surface that nearest points cannot).
 """
 
 from __future__ import annotations
@@ -77,7 +78,8 @@ def track(start: NDArray[np.float64], triangles: NDArray[np.int64], scans: Seque
 def track_clouds(start: NDArray[np.float64], triangles: NDArray[np.int64], clouds: Sequence[tuple[NDArray[np.float64], NDArray[np.float64]]],
                  config: TrackConfig | None = None, *, diagonal: float | None = None,
                  targets: Callable[[int, NDArray[np.float64]], tuple[NDArray[np.int64], NDArray[np.float64]]] | None = None,
-                 target_weight: float = 0.0) -> list[Refined]:
+                 target_weight: float = 0.0,
+                 photo: Callable[[int, str, NDArray[np.float64]], Callable[[NDArray[np.float64]], Any] | None] | None = None) -> list[Refined]:
     """:func:`track` on oriented point clouds: each instant's refinement, fitted from the previous one.
 
     Args:
@@ -90,6 +92,8 @@ def track_clouds(start: NDArray[np.float64], triangles: NDArray[np.int64], cloud
         targets: ``targets(k, x)`` -> (M,) vertex indices and (M, 3) their targets at instant k (k >= 1), given the
             (V, 3) fit ``x`` of instant k - 1 (the image correspondences, :func:`sfm_face.fit.flow.flow_targets`);
             they enter the refinement as its landmark term with the weight ``target_weight``. None: none.
+        photo: ``photo(k, "coarse" | "fine", x)`` -> the photometric term of instant k for that refinement (or None), given
+            the (V, 3) fit ``x`` of instant k - 1 (the start at k = 0; :class:`sfm_face.fit.photo.PhotoTerm`). None: none.
     Returns:
         One refinement per cloud (``vertices`` (V, 3), ``matched`` (V,), the energies).
     Raises:
@@ -114,9 +118,12 @@ def track_clouds(start: NDArray[np.float64], triangles: NDArray[np.int64], cloud
         rest = first if cfg.rest_first else x
         diag = float(diagonal) if diagonal is not None else float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
         weights = hold_weights(rest, tri, pts, cfg.hold * diag) if cfg.hold > 0 else None
+        prev = x
         if ccfg is not None:
-            x = refine(x, tri, pts, nrm, idx, goal, ccfg, diagonal=diagonal, rest=rest, slide_weights=weights).vertices
-        r = refine(x, tri, pts, nrm, idx, goal, rcfg, diagonal=diagonal, rest=rest, slide_weights=weights)
+            x = refine(x, tri, pts, nrm, idx, goal, ccfg, diagonal=diagonal, rest=rest, slide_weights=weights,
+                       photo=photo(k, "coarse", prev) if photo is not None else None).vertices
+        r = refine(x, tri, pts, nrm, idx, goal, rcfg, diagonal=diagonal, rest=rest, slide_weights=weights,
+                   photo=photo(k, "fine", prev) if photo is not None else None)
         x = r.vertices
         out.append(r)
     return out
