@@ -65,10 +65,11 @@ def main() -> None:
                 trim_copy(args.data / "videos" / f"{cam}.mp4", p, s)
             copies.append(p)
         true = np.array([s - trims[0] for s in trims], dtype=np.float64)
-        for label, cfg in (("motion", SyncConfig(method=SyncMethod.VISUAL)),
+        # "epipolar" is the default visual sync without --cameras; "motion" is --no-epipolar.
+        for label, cfg in (("motion", SyncConfig(method=SyncMethod.VISUAL, epipolar=False)),
                            ("silhouette", SyncConfig(method=SyncMethod.VISUAL, cameras=str(cams))),
-                           ("bootstrap", SyncConfig(method=SyncMethod.VISUAL, bootstrap=True)),
-                           ("epipolar", SyncConfig(method=SyncMethod.VISUAL, epipolar=True))):
+                           ("bootstrap", SyncConfig(method=SyncMethod.VISUAL, bootstrap=True, epipolar=False)),
+                           ("epipolar", SyncConfig(method=SyncMethod.VISUAL))):
             if (label == "motion" and args.skip_motion) or (label == "silhouette" and args.skip_cameras) or (
                     label == "bootstrap" and not args.bootstrap) or (label == "epipolar" and not args.epipolar):
                 continue
@@ -82,7 +83,8 @@ def main() -> None:
                          "exact": exact, "confidence": conf, "seconds": round(sec, 1)})
             if label == "epipolar":
                 e = res.get("epipolar", {})
-                print(f"  epipolar: phones {e.get('phones')}; {e.get('seconds')} s")
+                rows[-1].update(path=e.get("path"), reason=e.get("reason"), epipolar_seconds=e.get("seconds"))
+                print(f"  epipolar path {e.get('path')}: phones {e.get('phones')}; {e.get('reason') or 'ok'}; {e.get('seconds')} s")
             if label == "bootstrap":
                 b = res.get("bootstrap", {})
                 rows[-1].update(path=b.get("path"), reason=b.get("reason"), bootstrap_seconds=b.get("seconds"))

@@ -5,10 +5,12 @@ offsets up to 1 s drawn from the seed; the turning, nodding procedural head and 
 ``sync.measure_offsets(--method visual)`` on all 4 phones and on the first 3 of them (a 3-phone capture of the same
 scene: phones 1-3 span 60 degrees of the 90-degree arc). Prints per run the error of every phone's offset against
 ``gt/sync.json`` in ms, the path taken (``bootstrap.path``, or the phones' methods), the confidences and the seconds,
-and the worst error. Nothing is given: no audio, no cameras, no masks.
+and the worst error, the wall and CPU seconds and the load; ``OUT/results.json`` keeps every run's ``epipolar`` block
+of sync.json (path, confidences, per pair sharpness and why a pair fell back). Nothing is given: no audio, no cameras,
+no masks.
 
     python scripts/bench_sync_visual.py [--seeds 1 2 3] [--subjects head spot] [--phones 3 4] [--out /tmp/bench_sync_visual]
-    python scripts/bench_sync_visual.py --runs epipolar motion ...   # the epipolar delays and motion alone, alternated
+    python scripts/bench_sync_visual.py --runs epipolar motion ...   # the default (epipolar delays) and --no-epipolar, alternated
     python scripts/bench_sync_visual.py --render-only ...   # only the renders (cached in OUT)
 """
 
@@ -71,15 +73,17 @@ def main() -> None:
                 videos = sorted((root / "videos").glob("phone*.mp4"))[:n]
                 names = [v.stem for v in videos]
                 true = np.array([gt["phones"][k]["offset_s"] - gt["phones"][names[0]]["offset_s"] for k in names])
-                configs = {"bootstrap": SyncConfig(method=SyncMethod.VISUAL, bootstrap=True),
-                           "epipolar": SyncConfig(method=SyncMethod.VISUAL, epipolar=True),
-                           "motion": SyncConfig(method=SyncMethod.VISUAL)}
+                # "epipolar" is what `sfm-face sync VIDEOS -o WS` does (the defaults: no usable audio, no --cameras);
+                # "motion" is `--no-epipolar`.
+                configs = {"bootstrap": SyncConfig(method=SyncMethod.VISUAL, bootstrap=True, epipolar=False),
+                           "epipolar": SyncConfig(),
+                           "motion": SyncConfig(epipolar=False)}
                 names_run = args.runs or (["bootstrap"] + (["motion"] if args.motion else []))
                 runs = [(r, configs[r]) for r in names_run]
                 for label, cfg in runs:
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.process_time()
                     res = sync.measure_offsets(videos, cfg)
-                    sec = time.perf_counter() - t0
+                    sec, cpu = time.perf_counter() - t0, time.process_time() - c0
                     got = np.array([p["offset_s"] for p in res["phones"].values()])
                     err_ms = (got - true) * 1e3
                     conf = [p["confidence"] for p in res["phones"].values()][1:]
@@ -88,11 +92,12 @@ def main() -> None:
                     row = {"subject": subject, "seed": seed, "phones": n, "run": label, "error_ms": err_ms.round(2).tolist(),
                            "max_error_ms": float(np.abs(err_ms).max()), "path": path,
                            "confidence": [None if c is None else round(c, 2) for c in conf], "low_confidence": res["low_confidence"],
-                           "seconds": round(sec, 1), "bootstrap_seconds": boot.get("seconds")}
+                           "seconds": round(sec, 1), "cpu_seconds": round(cpu, 1), "bootstrap_seconds": boot.get("seconds"),
+                           "load": round(os.getloadavg()[0], 1), "epipolar": res.get("epipolar"), "warnings": res["warnings"]}
                     rows.append(row)
                     print(f"{subject} seed {seed} {n} phones {label:9s} path {row['path']:14s} error ms {row['error_ms']} "
                           f"max {row['max_error_ms']:.2f}; confidence {row['confidence']}; low_confidence {row['low_confidence']}; "
-                          f"{sec:.0f} s (bootstrap {row['bootstrap_seconds']} s); load {os.getloadavg()[0]:.1f}", flush=True)
+                          f"{sec:.0f} s, {cpu:.0f} s CPU (bootstrap {row['bootstrap_seconds']} s); load {os.getloadavg()[0]:.1f}", flush=True)
     for label in sorted({r["run"] for r in rows}):
         sel = [r for r in rows if r["run"] == label]
         flagged_ok = sum(r["max_error_ms"] > 1e3 / 120 and r["low_confidence"] for r in sel)

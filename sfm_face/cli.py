@@ -591,7 +591,7 @@ def sync_cmd(
     min_overlap: Annotated[float | None, typer.Option(help="Seconds of common time the clips must share (default 0.5).")] = None,
     cameras: Annotated[Path | None, typer.Option(help="Calibration of the static phones (a COLMAP sparse model folder or a cameras JSON file, docs/capture_sync.md): motion offsets are refined to the frame by silhouette coherence.")] = None,
     bootstrap: Annotated[bool | None, typer.Option("--bootstrap/--no-bootstrap", help="Without --cameras: calibrate the static phones from the videos (background SfM, else rig SfM at the motion offsets) and refine the motion offsets by silhouette coherence (opt-in, default off; docs/capture_sync.md).")] = None,
-    epipolar: Annotated[bool | None, typer.Option("--epipolar/--no-epipolar", help="Without --cameras: time the motion-synced static phones by the epipolar geometry of keypoint trajectories, all pairs' delays chosen together (opt-in, default off; docs/capture_sync.md).")] = None,
+    epipolar: Annotated[bool | None, typer.Option("--epipolar/--no-epipolar", help="Without --cameras: time the static phones that audio and light switches leave to motion by the epipolar geometry of keypoint trajectories, all pairs' delays chosen together (default on; --no-epipolar: motion alone; docs/capture_sync.md).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo even if sync.json is current.")] = False,
 ) -> None:
     """Time offsets of hand-started phone videos from their audio (GCC-PHAT), a light switch or motion: WS/sync.json."""

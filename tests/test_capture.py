@@ -170,7 +170,7 @@ def test_visual_sync_flash_under_quarter_frame(flash_videos: Path) -> None:
 
 def test_visual_sync_motion_only(synthetic_videos: Path) -> None:
     """Without a visual event: the smooth turn/nod gives 1-39 ms, and says it is unsure."""
-    data = sync.measure_offsets(_videos(synthetic_videos), SyncConfig(method=SyncMethod.VISUAL))
+    data = sync.measure_offsets(_videos(synthetic_videos), SyncConfig(method=SyncMethod.VISUAL, epipolar=False))  # motion on purpose
     truth = _gt_offsets(synthetic_videos)
     err = [abs(p["offset_s"] - truth[k]) for k, p in data["phones"].items()]
     assert max(err) < 1.5 / 30.0, err
@@ -225,7 +225,7 @@ def test_pose2sim_trims_motion_sync(pose2sim_trimmed: list[Path]) -> None:
     frame-exact, so the result must say it is unsure and point to --offsets.
     """
     trims = POSE2SIM_TRIMS
-    data = sync.measure_offsets(pose2sim_trimmed, SyncConfig(method=SyncMethod.VISUAL))
+    data = sync.measure_offsets(pose2sim_trimmed, SyncConfig(method=SyncMethod.VISUAL, epipolar=False))  # motion on purpose
     got = np.asarray([p["offset_s"] * 60 for p in data["phones"].values()])
     err = got - np.asarray([t - trims[0] for t in trims])
     assert np.abs(err).max() < 7.0, got

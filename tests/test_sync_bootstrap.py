@@ -44,15 +44,16 @@ def test_bootstrap_still_subject_keeps_motion_estimate(silent_head: Path, tmp_pa
         first = next(iter_frames(v)).image.astype(np.int16)
         frames = [np.clip(first + rng.integers(-2, 3, first.shape), 0, 255).astype(np.uint8) for _ in range(45)]
         videos.append(_write_video(tmp_path / v.name, frames))
-    data = sync.measure_offsets(videos, SyncConfig(method=SyncMethod.VISUAL, bootstrap=True, epipolar=True))
+    data = sync.measure_offsets(videos, SyncConfig(method=SyncMethod.VISUAL, bootstrap=True))  # epipolar: the default
     # No trajectory moves: no epipolar delay, one line per phone saying why, the motion estimate stands.
     assert not any(e["used"] for e in data["epipolar"]["pairs"]), data["epipolar"]
+    assert data["epipolar"]["path"] == "motion" and all(f"{k}: " in data["epipolar"]["reason"] for k in ("phone2", "phone3"))
     still = [w for w in data["warnings"] if "no confident epipolar delay" in w and "does not move" in w]
     assert len(still) == 2 and all("\n" not in w for w in still), data["warnings"]
     assert data["bootstrap"]["path"] == "still-subject" and not data["bootstrap"]["refined"]
     assert data["low_confidence"]
     assert any("does not change" in w and "\n" not in w for w in data["warnings"]), data["warnings"]
-    motion = sync.measure_offsets(videos, SyncConfig(method=SyncMethod.VISUAL))  # the motion estimate alone
+    motion = sync.measure_offsets(videos, SyncConfig(method=SyncMethod.VISUAL, epipolar=False))  # the motion estimate alone
     for k, p in data["phones"].items():
         assert (p["method"], p["offset_s"], p["confidence"]) == tuple(motion["phones"][k][f] for f in ("method", "offset_s", "confidence"))
     assert "silhouette" not in data
@@ -68,7 +69,7 @@ def test_bootstrap_backgrounds_share_nothing(silent_head: Path, tmp_path: Path) 
         cv2.circle(f, (80 + 3 * i, 90 + int(20 * np.sin(i / 5))), 27, (20, 20, 20), -1)
         frames.append(f)
     videos.append(_write_video(tmp_path / "other_room.mp4", frames))
-    data = sync.measure_offsets(videos, SyncConfig(method=SyncMethod.VISUAL, bootstrap=True, epipolar=True))
+    data = sync.measure_offsets(videos, SyncConfig(method=SyncMethod.VISUAL, bootstrap=True))
     boot = data["bootstrap"]
     assert boot["path"] == "motion" and not boot["refined"], boot
     msgs = [w for w in data["warnings"] if "could not be registered to each other" in w]
@@ -147,11 +148,33 @@ def test_epipolar_sync_never_claims_what_it_does_not_have(silent_head: Path) -> 
 
     gt = json.loads((silent_head / "gt" / "sync.json").read_text())["phones"]
     videos = sorted((silent_head / "videos").glob("phone*.mp4"))
-    data = sync.measure_offsets(videos, SyncConfig(method=SyncMethod.VISUAL, epipolar=True))
+    data = sync.measure_offsets(videos, SyncConfig())  # what `sfm-face sync VIDEOS -o WS` does: no audio, no --cameras
     assert "epipolar" in data and len(data["epipolar"]["pairs"]) == 3
+    # sync.json says which path was taken, each phone's confidence and why a phone fell back to motion.
+    epi = data["epipolar"]
+    assert epi["path"] in ("epipolar", "partial", "motion") and set(epi["confidence"]) == {"phone2", "phone3"}, epi
+    assert all((f"{k}: " in epi["reason"]) == (p["method"] == "visual") for k, p in list(data["phones"].items())[1:]), epi
     for k, p in list(data["phones"].items())[1:]:
         err = abs(p["offset_s"] - (gt[k]["offset_s"] - gt["phone1"]["offset_s"]))
         if err > 0.25 / 30.0:
             assert p["confidence"] < 1.0 and data["low_confidence"], (k, err, p)
     off = [k for k, p in data["phones"].items() if p["method"] == "visual"]
     assert all(sum(f"{k}.mp4: no confident epipolar delay" in w for w in data["warnings"]) == 1 for k in off), data["warnings"]
+
+
+def test_epipolar_follows_only_shared_keypoints(silent_head: Path) -> None:
+    """The keypoints are matched before they are followed, and only the matched ones are followed: each trajectory is the
+    same as when every keypoint is followed (so the delays are too), and a still room is never followed."""
+    from sfm_face.capture.decode import probe
+
+    video = sorted((silent_head / "videos").glob("phone*.mp4"))[0]
+    cfg = SyncConfig()
+    kp = epipolar_sync.video_keypoints(video, probe(video), cfg)
+    assert kp.static is not None and 0 < int(kp.static.sum()) < len(kp.static)
+    everyone = epipolar_sync.follow_keypoints(video, kp, np.ones(len(kp.points), bool), cfg)
+    some = np.arange(len(kp.points)) % 3 == 0
+    part = epipolar_sync.follow_keypoints(video, kp, some, cfg)
+    np.testing.assert_array_equal(part.points[some], everyone.points[some])
+    moving = ~some & ~kp.static
+    assert np.isnan(part.points[moving]).sum() > np.isnan(everyone.points[moving]).sum()  # the others are not followed
+    np.testing.assert_array_equal(part.points[kp.static], everyone.points[kp.static])  # never followed

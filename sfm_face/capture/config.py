@@ -69,9 +69,10 @@ class SyncConfig:
     # enter a rig SfM on the subject (docs/rig.md: 8-10 hold the rig)
     bootstrap_max_iterations: int = 3  # calibration -> silhouette coherence rounds at most, while the offsets still move
     bootstrap_tolerance_frames: float = 0.1  # ... by more than this (frames) between rounds (issue 17)
-    epipolar: bool = False  # no --cameras and pairs synced by motion: their delays by the epipolar fit of keypoint
-    # trajectories instead, chosen jointly (capture/epipolar_sync.py, issue 17); opt-in (--epipolar): within a quarter
-    # frame on 12 of 12 synthetic 960x540 runs, not on small or real videos (flagged there; docs/capture_sync.md)
+    epipolar: bool = True  # no --cameras and pairs synced by motion (no usable audio, no light switch): their delays by the
+    # epipolar fit of keypoint trajectories instead, chosen jointly (capture/epipolar_sync.py, issue 17); on by default
+    # (--no-epipolar: motion alone): within a quarter frame on 24 of 24 synthetic 960x540 runs, small or real videos
+    # left on motion and flagged (docs/capture_sync.md)
     epipolar_max_size: int = 960  # longest side of the grey frames the trajectories are tracked on
     epipolar_ref_frames: int = 3  # frames spread over each clip where SIFT keypoints start trajectories (and are matched)
     epipolar_features: int = 1500  # SIFT keypoints per reference frame
@@ -82,6 +83,8 @@ class SyncConfig:
     epipolar_min_matches: int = 30  # pairs sharing fewer (moving) trajectories get no epipolar delay (motion's stands)
     epipolar_max_matches: int = 600  # at most this many trajectory pairs enter the fits (2/3 moving, 1/3 static, spread evenly)
     epipolar_frame_step: int = 3  # every this many frames of phone a enter the fit
+    epipolar_coarse_step: int = 4  # the one-frame grid over the whole window fits every this many trajectory pairs (the
+    # sub-frame search and the rescoring use all)
     epipolar_moving_px: float = 1.0  # trajectories that travel farther than this (analysis px) are the subject's; under half of it, the room's
     epipolar_irls: int = 3  # Cauchy reweighting rounds of each fundamental-matrix fit
     epipolar_scale_px: float = 1.0  # Cauchy scale of the Sampson error in those fits (analysis px)

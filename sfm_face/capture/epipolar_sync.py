@@ -4,13 +4,15 @@ Two static phones see the world through one fixed epipolar geometry (a fundament
 sync: the room and the subject both obey it, but the subject only when the two frames show the same instant. So
 (sequence-to-sequence alignment from feature trajectories, Caspi & Irani 2002):
 
-1. **Tracks.** Per video, SIFT keypoints (Lowe 2004) at ``epipolar_ref_frames`` frames spread over the clip, each
-   followed over the whole clip by pyramidal Lucas-Kanade (Bouguet 2000) forward and backward from its frame, kept
-   where the forward-backward error is below ``epipolar_fb_px``: a trajectory of one surface point per keypoint
-   (static room points stay put, subject points move with it).
+1. **Tracks.** Per video, SIFT keypoints (Lowe 2004) at ``epipolar_ref_frames`` frames spread over the clip
+   (:func:`video_keypoints`), each followed over the whole clip by pyramidal Lucas-Kanade (Bouguet 2000) forward and
+   backward from its frame, kept where the forward-backward error is below ``epipolar_fb_px``: a trajectory of one
+   surface point per keypoint (static room points stay put, subject points move with it). Only keypoints matched in a
+   pair that can be timed are followed (:func:`shared_keypoints`, :func:`follow_keypoints`).
 2. **Correspondences.** Every reference frame of phone a is matched to every reference frame of phone b by their
-   SIFT descriptors (exhaustive, ratio test, mutual). The two frames need not show the same instant: a match says that two
-   trajectories follow the same surface point, at all times, which is what the lag search needs.
+   SIFT descriptors (exhaustive, ratio test, mutual), before the tracking. The two frames need not show the same
+   instant: a match says that two trajectories follow the same surface point, at all times, which is what the lag
+   search needs.
 3. **Cost per delay.** For a delay ``d = offset_b - offset_a``, phone a's frame at local time ``t`` meets phone b's
    trajectory at local time ``t - d``, interpolated linearly between its frames (sub-frame, and variable frame rates).
    One F is fitted to all those point pairs (normalised 8-point, Hartley 1997, Cauchy-reweighted); the cost is their
@@ -24,7 +26,8 @@ sync: the room and the subject both obey it, but the subject only when the two f
    through the minimum (:func:`refine_delay`); the caller solves the pair delays by robust least squares.
 
 Confidence of a phone = (summed relative cost of its best alternative more than ``epipolar_lobe_frames`` away - the
-result's) / ``epipolar_contrast``; of a pair, the lower of its phones' and of its own sharpness / ``epipolar_contrast``.
+result's) / ``epipolar_contrast``; of a pair, the lower of its phones' and of its own sharpness (its cost a few frames
+either side, with all its trajectory pairs) / ``epipolar_contrast``.
 No correspondences (backgrounds that share nothing) or no moving ones (a still subject): no delay, and the reason.
 Measured in docs/capture_sync.md ("No audio, no calibration: epipolar delays").
 """
@@ -32,7 +35,7 @@ Measured in docs/capture_sync.md ("No audio, no calibration: epipolar delays").
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +46,7 @@ from numpy.typing import NDArray
 from sfm_face.capture.config import SyncConfig
 from sfm_face.capture.decode import VideoInfo, iter_frames
 from sfm_face.capture.motion import sample_indices
+from sfm_face.errors import InputError
 from sfm_face.progress import Progress
 
 logger = logging.getLogger(__name__)
@@ -62,6 +66,7 @@ class VideoTracks:
     descriptors: list[NDArray[np.float32]]  # per reference frame, (T_r, 128) SIFT descriptors of its tracks
     track_ids: list[NDArray[np.int64]]  # per reference frame, (T_r,) indices of its tracks in ``points``
     scale: float  # analysis pixels per video pixel
+    static: NDArray[np.bool_] | None = None  # (T,) keypoints on the still room (never followed; None: not known)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -77,22 +82,24 @@ class EpipolarPair:
     ratio: float  # sharpness: the lower relative excess cost a few frames either side of the delay
 
 
-def video_tracks(path: Path, info: VideoInfo, config: SyncConfig) -> VideoTracks:
-    """Keypoint trajectories of one video (step 1 of the module doc).
-
-    Args:
-        path: Video file.
-        info: Its probe.
-        config: ``epipolar_max_size``, ``epipolar_ref_frames``, ``epipolar_features``, ``epipolar_fb_px``.
-
-    Returns:
-        VideoTracks; ``points`` is (0, F, 2) when no keypoint was found.
-    """
+def _grey_frames(path: Path, config: SyncConfig) -> tuple[list[NDArray[np.uint8]], list[float]]:
+    """Every frame of a video, grey, at most ``epipolar_max_size``, and its PTS (s)."""
     frames: list[NDArray[np.uint8]] = []
     times: list[float] = []
     for fr in iter_frames(path, max_size=config.epipolar_max_size, grey=True):
         frames.append(fr.image)
         times.append(fr.time_s)
+    return frames, times
+
+
+def video_keypoints(path: Path, info: VideoInfo, config: SyncConfig) -> VideoTracks:
+    """The keypoints of one video's reference frames, not yet followed (step 1 of the module doc, first half).
+
+    Returns:
+        VideoTracks whose ``points`` hold each keypoint at its reference frame only (NaN elsewhere), except the static
+        room's (``static``), which keep their place in every frame; ``points`` is (0, F, 2) when no keypoint was found.
+    """
+    frames, times = _grey_frames(path, config)
     nf = len(frames)
     scale = frames[0].shape[1] / max(info.width if info.rotation in (0, 180) else info.height, 1) if nf else 1.0
     refs = np.asarray(sample_indices(nf, config.epipolar_ref_frames), dtype=np.int64) if nf else np.zeros(0, np.int64)
@@ -124,7 +131,37 @@ def video_tracks(path: Path, info: VideoInfo, config: SyncConfig) -> VideoTracks
         points[sl, int(refs[r])] = pts
         ij = np.clip(np.round(pts).astype(np.int64), 0, [moving_px.shape[1] - 1, moving_px.shape[0] - 1])
         static[sl] = ~moving_px[ij[:, 1], ij[:, 0]]
+    # A static keypoint keeps its place in every frame. Note: this reads frame ``ref_of`` (0, 1, 2), not the reference
+    # frame ``refs[ref_of]``, so only the first reference frame's static keypoints keep a place; the others' are NaN and
+    # count for nothing (the fits hold fewer room points than the 1/3 of step 3). Every measurement of
+    # docs/capture_sync.md was made so; reading ``refs[ref_of]`` (the room's keypoints of every reference frame) was
+    # measured worse: head seed 1, 3 phones, phone2-phone3 confidence 25.5 -> 0 (more of the room's wrong matches).
     points[static] = points[static, ref_of[static]][:, None, :] if static.any() else points[static]
+    ids = [np.arange(int(starts[r]), int(starts[r + 1]), dtype=np.int64) for r in range(len(refs))]
+    return VideoTracks(frame_times=np.asarray(times, np.float64), points=points, ref_of=ref_of, ref_frames=refs,
+                       descriptors=descs, track_ids=ids, scale=scale, static=static)
+
+
+def follow_keypoints(path: Path, keypoints: VideoTracks, wanted: NDArray[np.bool_], config: SyncConfig) -> VideoTracks:
+    """The ``wanted`` (T,) keypoints of :func:`video_keypoints` followed over the whole clip (step 1, second half): pyramidal
+    Lucas-Kanade forward and backward from each one's reference frame, a step kept while its forward-backward error is
+    below ``epipolar_fb_px``. Each keypoint is followed on its own, so a trajectory does not depend on which others are
+    followed; keypoints matched to no other phone are not followed (measured on the synthetic sweep: 1270-2000 of the
+    3430-3780 moving keypoints of a 960x540 phone are matched), and a phone with none wanted is not decoded again.
+
+    Returns:
+        VideoTracks; the trajectories not wanted stay at their reference frame only (the static room everywhere).
+    """
+    move = wanted & ~keypoints.static if keypoints.static is not None else wanted.copy()
+    if not move.any():
+        return keypoints
+    frames, _ = _grey_frames(path, config)
+    nf = len(frames)
+    if nf != len(keypoints.frame_times):
+        raise InputError(f"{path}: decoded {nf} frames, {len(keypoints.frame_times)} the first time: the file changed while it was "
+                         "read; copy the videos off the phone before syncing")
+    points = keypoints.points.copy()
+    refs, ref_of = keypoints.ref_frames, keypoints.ref_of
     lk = {"winSize": (21, 21), "maxLevel": 3, "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)}
     # One sweep each way: a track starts at its reference frame and is followed until it fails the forward-backward test.
     for direction in (1, -1):
@@ -135,7 +172,7 @@ def video_tracks(path: Path, info: VideoInfo, config: SyncConfig) -> VideoTracks
                 continue
             # Forward from the reference frame on, backward from it down.
             side = refs[ref_of] <= i if direction == 1 else refs[ref_of] >= i
-            act = np.flatnonzero(np.isfinite(points[:, i, 0]) & side & np.isnan(points[:, j, 0]) & ~static)
+            act = np.flatnonzero(np.isfinite(points[:, i, 0]) & side & np.isnan(points[:, j, 0]) & move)
             if act.size == 0:
                 continue
             p0 = points[act, i].reshape(-1, 1, 2)
@@ -144,9 +181,22 @@ def video_tracks(path: Path, info: VideoInfo, config: SyncConfig) -> VideoTracks
             fb = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
             ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < config.epipolar_fb_px)
             points[act[ok], j] = p1.reshape(-1, 2)[ok]
-    ids = [np.arange(int(starts[r]), int(starts[r + 1]), dtype=np.int64) for r in range(len(refs))]
-    return VideoTracks(frame_times=np.asarray(times, np.float64), points=points, ref_of=ref_of, ref_frames=refs,
-                       descriptors=descs, track_ids=ids, scale=scale)
+    return replace(keypoints, points=points)
+
+
+def video_tracks(path: Path, info: VideoInfo, config: SyncConfig) -> VideoTracks:
+    """Keypoint trajectories of one video, every keypoint followed (step 1 of the module doc).
+
+    Args:
+        path: Video file.
+        info: Its probe.
+        config: ``epipolar_max_size``, ``epipolar_ref_frames``, ``epipolar_features``, ``epipolar_fb_px``.
+
+    Returns:
+        VideoTracks; ``points`` is (0, F, 2) when no keypoint was found.
+    """
+    kp = video_keypoints(path, info, config)
+    return follow_keypoints(path, kp, np.ones(len(kp.points), bool), config)
 
 
 def match_tracks(ta: VideoTracks, tb: VideoTracks, config: SyncConfig) -> NDArray[np.int64]:
@@ -276,10 +326,12 @@ class PairCurve:
         return np.where((delays_s < self.delays_s[0] - 1e-9) | (delays_s > self.delays_s[-1] + 1e-9), worst, out)
 
 
-def pair_curve(a: int, b: int, ta: VideoTracks, tb: VideoTracks, lo_s: float, hi_s: float, config: SyncConfig) -> PairCurve | str:
+def pair_curve(a: int, b: int, ta: VideoTracks, tb: VideoTracks, lo_s: float, hi_s: float, config: SyncConfig,
+               matches: NDArray[np.int64] | None = None) -> PairCurve | str:
     """The epipolar cost of phones a and b at every delay in [lo_s, hi_s], one frame apart (steps 2-3 of the module
-    doc), or why there is none (too few shared or moving trajectories)."""
-    m = match_tracks(ta, tb, config)
+    doc), or why there is none (too few shared or moving trajectories). ``matches``: their :func:`match_tracks`, when
+    already made."""
+    m = match_tracks(ta, tb, config) if matches is None else matches
     if hi_s <= lo_s:
         return "the clips are too short to share half their length at any delay"
     if len(m) < config.epipolar_min_matches:
@@ -297,7 +349,7 @@ def pair_curve(a: int, b: int, ta: VideoTracks, tb: VideoTracks, lo_s: float, hi
     frames_a = np.arange(0, len(ta.frame_times), max(1, config.epipolar_frame_step))
     dt = float(np.median(np.diff(tb.frame_times))) if len(tb.frame_times) > 1 else 1.0 / 30.0
     # Every delay on a frame, with a quarter of the point pairs (the fine search uses all).
-    sub = slice(None, None, 4)
+    sub = slice(None, None, max(1, config.epipolar_coarse_step))
     coarse = np.arange(lo_s, hi_s + 1e-12, dt)
     cost = np.array([_lag_cost(ta, tb, pa[sub], pb[sub], frames_a, d, config, MIN_POINTS) for d in coarse])
     if not np.isfinite(cost).any():
@@ -387,6 +439,21 @@ def joint_offsets(n: int, curves: list[PairCurve], grid_s: float, windows: list[
     return off, margin, alts
 
 
+def _sharpness(curve: PairCurve, ta: VideoTracks, tb: VideoTracks, delay_s: float, config: SyncConfig) -> float:
+    """Relative excess cost ``min(cost(d - L), cost(d + L)) / cost(d) - 1`` of a pair at ``epipolar_lobe_frames`` (L)
+    either side of its delay d, with all its trajectory pairs (a side outside the window does not count; 0 when no
+    side or no cost can be scored)."""
+    frames_a = np.arange(0, len(ta.frame_times), max(1, config.epipolar_frame_step))
+    lobe = config.epipolar_lobe_frames * curve.frame_s
+    cost = np.array([_lag_cost(ta, tb, curve.points_a, curve.points_b, frames_a, d, config, MIN_POINTS)
+                     if curve.delays_s[0] - 1e-9 <= d <= curve.delays_s[-1] + 1e-9 else np.nan
+                     for d in (delay_s - lobe, delay_s, delay_s + lobe)])
+    side = cost[[0, 2]][np.isfinite(cost[[0, 2]])]
+    if not (np.isfinite(cost[1]) and cost[1] > 0 and len(side)):
+        return 0.0
+    return float(side.min() / cost[1] - 1.0)
+
+
 def _inliers(ta: VideoTracks, tb: VideoTracks, pa: NDArray[np.float32], pb: NDArray[np.float32], frames_a: NDArray[np.int64],
              delay_s: float, config: SyncConfig) -> NDArray[np.bool_]:
     """(M,) trajectory pairs whose median Sampson error under the F fitted at ``delay_s`` is below ``epipolar_scale_px``."""
@@ -444,28 +511,66 @@ def measure_offsets(videos: list[Path], infos: list[VideoInfo], phones: list[int
         See :func:`offsets_from_tracks` (pairs indexed by video).
     """
     progress = progress or Progress()
+    with progress.task("sync: keypoints", total=len(phones)) as task:
+        keypoints = []
+        for k in phones:
+            keypoints.append(video_keypoints(videos[k], infos[k], config))
+            task.advance()
+    # Match first, then follow only the keypoints that a pair can use: a pair whose matches off the still room are too
+    # few is given up before any tracking (small or far-apart views, phones in different rooms, a still subject).
+    matches, early, wanted = shared_keypoints(keypoints, config)
     tracks: list[VideoTracks] = []
     with progress.task("sync: trajectories", total=len(phones)) as task:
-        for k in phones:
-            tracks.append(video_tracks(videos[k], infos[k], config))
+        for i, k in enumerate(phones):
+            tracks.append(follow_keypoints(videos[k], keypoints[i], wanted[i], config))
             task.advance()
     spans = [(i.start_s, i.end_s) for i in (infos[k] for k in phones)]
     with progress.task("sync: epipolar costs", total=1) as task:
-        pairs, reasons = offsets_from_tracks(tracks, spans, config)
+        pairs, reasons = offsets_from_tracks(tracks, spans, config, matches=matches, skip=early)
         task.advance()
     out = [EpipolarPair(a=phones[p.a], b=phones[p.b], delay_s=p.delay_s, confidence=p.confidence, cost=p.cost,
                         num_matches=p.num_matches, ratio=p.ratio) for p in pairs]
     return out, {(phones[a], phones[b]): r for (a, b), r in reasons.items()}
 
 
-def offsets_from_tracks(tracks: list[VideoTracks], spans: list[tuple[float, float]],
-                        config: SyncConfig) -> tuple[list[EpipolarPair], dict[tuple[int, int], str]]:
+def shared_keypoints(keypoints: list[VideoTracks], config: SyncConfig) -> tuple[
+        dict[tuple[int, int], NDArray[np.int64]], dict[tuple[int, int], str], list[NDArray[np.bool_]]]:
+    """Every pair's keypoint matches (:func:`match_tracks`), before any tracking; the pairs that cannot reach
+    ``epipolar_min_matches`` moving matches, with why; per phone the (T,) keypoints that the other pairs need followed
+    (matched in a pair that can be timed)."""
+    n = len(keypoints)
+    matches: dict[tuple[int, int], NDArray[np.int64]] = {}
+    early: dict[tuple[int, int], str] = {}
+    wanted = [np.zeros(len(t.points), bool) for t in keypoints]
+    lim = config.epipolar_min_matches
+    for a in range(n):
+        for b in range(a + 1, n):
+            m = match_tracks(keypoints[a], keypoints[b], config)
+            matches[(a, b)] = m
+            sa, sb = (np.zeros(len(t.points), bool) if t.static is None else t.static for t in (keypoints[a], keypoints[b]))
+            off_room = ~sa[m[:, 0]] & ~sb[m[:, 1]]
+            if len(m) < lim:
+                early[(a, b)] = f"{len(m)} trajectories matched between the two views (< {lim}): they share too little"
+            elif int(off_room.sum()) < lim:
+                early[(a, b)] = (f"at most {int(off_room.sum())} of the {len(m)} matched trajectories move (< {lim}): the subject "
+                                 "does not move enough to time")
+            else:  # every match: one with the still room on one side holds F as a still pair, so it is followed too
+                wanted[a][m[:, 0]] = True
+                wanted[b][m[:, 1]] = True
+    return matches, early, wanted
+
+
+def offsets_from_tracks(tracks: list[VideoTracks], spans: list[tuple[float, float]], config: SyncConfig, *,
+                        matches: dict[tuple[int, int], NDArray[np.int64]] | None = None,
+                        skip: dict[tuple[int, int], str] | None = None) -> tuple[list[EpipolarPair], dict[tuple[int, int], str]]:
     """Epipolar delays of every pair of phones from their trajectories, chosen jointly (steps 2-4 of the module doc).
 
     Args:
         tracks: Per phone its trajectories (phone 0 the reference).
         spans: Per phone its clip's (start, end), local seconds.
         config: ``epipolar_*`` options.
+        matches: Per pair (a < b) its :func:`match_tracks`, when already made.
+        skip: Pairs already given up (:func:`shared_keypoints`), with why.
 
     Returns:
         The pairs' sub-frame delays (confidence: the lower of its two phones' joint confidence and its own sharpness
@@ -477,7 +582,7 @@ def offsets_from_tracks(tracks: list[VideoTracks], spans: list[tuple[float, floa
     for a in range(n):
         for b in range(a + 1, n):
             lo, hi = lag_window(spans[a], spans[b], config)
-            r = pair_curve(a, b, tracks[a], tracks[b], lo, hi, config)
+            r = (skip or {}).get((a, b)) or pair_curve(a, b, tracks[a], tracks[b], lo, hi, config, (matches or {}).get((a, b)))
             if isinstance(r, str):
                 logger.info("epipolar %d-%d: %s", a, b, r)
                 reasons[(a, b)] = r
@@ -511,9 +616,10 @@ def offsets_from_tracks(tracks: list[VideoTracks], spans: list[tuple[float, floa
             continue
         delay, cost = refine_delay(c, tracks[c.a], tracks[c.b], float(off[c.b] - off[c.a]), config)
         # The pair's own sharpness: how much worse its cost is a few frames either side (wide baselines share few
-        # moving trajectories and have flat costs; they must not pull the sharp pairs).
-        side = c.excess(np.array([delay - config.epipolar_lobe_frames * c.frame_s, delay + config.epipolar_lobe_frames * c.frame_s]))
-        sharp = float(side.min() - c.excess(np.array([delay]))[0])
+        # moving trajectories and have flat costs; they must not pull the sharp pairs). Scored with all its point pairs:
+        # on the coarse curve's quarter of them it moved by 0.2-0.9 (1.6-10 in confidence) on the synthetic sweep, which
+        # made pairs marginal or a wrong one confident (docs/capture_sync.md).
+        sharp = _sharpness(c, tracks[c.a], tracks[c.b], delay, config)
         pc = float(min(sharp / config.epipolar_contrast, joint[c.a], joint[c.b]))
         logger.info("epipolar %d-%d: %d moving matches, delay %.5f s, cost %.4f, sharpness %.3f, joint margins %.3f %.3f: "
                     "confidence %.2f", c.a, c.b, c.num_matches, delay, cost, sharp, margin[c.a], margin[c.b], pc)

@@ -14,8 +14,8 @@ video's own timestamps onto a fine common grid; every cell of one video is corre
 every cell of the other and the best-agreeing cell pairs pick the lag (Fisher z over the
 overlap, so short overlaps do not win).
 All pairs enter one weighted least-squares solve with Cauchy reweighting
-(:func:`sfm_face.capture.signals.solve_offsets`). Without a calibration, opt-in (``epipolar``), the motion pairs are
-timed again by the epipolar geometry of keypoint trajectories (:mod:`sfm_face.capture.epipolar_sync`). Motion offsets
+(:func:`sfm_face.capture.signals.solve_offsets`). Without a calibration, by default (``epipolar``), the motion pairs
+are timed again by the epipolar geometry of keypoint trajectories (:mod:`sfm_face.capture.epipolar_sync`). Motion offsets
 are then refined by silhouette coherence, with the calibration given (``cameras``) or, opt-in (``bootstrap``), one
 bootstrapped from the videos (:mod:`sfm_face.capture.bootstrap`).
 """
@@ -361,6 +361,7 @@ def measure_offsets(
         offsets, conf, per_method = _solve(n, pairs, infos, config, videos, warnings)
         if epipolar is not None:
             _epipolar_warnings(videos, per_method, epipolar, warnings)
+            _epipolar_path(names, per_method, conf, epipolar)
         if rig is not None and any(m == "visual" for m in per_method[1:]):
             silhouette = _silhouette_refine(videos, infos, rig, offsets, per_method, config, progress)
             for k in range(1, n):
@@ -473,9 +474,21 @@ def _epipolar_pairs(videos: list[Path], infos: list[VideoInfo], pairs: list[Pair
     return out, {"pairs": record}
 
 
+def _epipolar_path(names: list[str], per_method: list[str], conf: NDArray[np.float64], epipolar: dict[str, Any]) -> None:
+    """``sync.json``'s ``epipolar`` block gets the path taken (``epipolar``: every phone timed by it, ``partial``, or
+    ``motion``: none, the motion offsets stand), each phone's confidence and, for a fallback, why (the phones' reasons)."""
+    timed = [k for k in range(1, len(names)) if per_method[k] == "epipolar"]
+    epipolar["path"] = "epipolar" if len(timed) == len(names) - 1 else ("partial" if timed else "motion")
+    epipolar["confidence"] = {names[k]: None if not np.isfinite(conf[k]) else round(float(conf[k]), 3) for k in range(1, len(names))}
+    why = epipolar.pop("why", {})
+    epipolar["reason"] = "; ".join(f"{names[k]}: {why[names[k]]}" for k in range(1, len(names)) if names[k] in why)
+
+
 def _epipolar_warnings(videos: list[Path], per_method: list[str], epipolar: dict[str, Any], warnings: list[str]) -> None:
-    """One line per phone left on the motion estimate although the epipolar sync ran: why (its pairs' reasons)."""
+    """One line per phone left on the motion estimate although the epipolar sync ran: why (its pairs' reasons, also
+    kept in the block's ``why`` for :func:`_epipolar_path`)."""
     names = phone_names(len(videos))
+    epipolar["why"] = {}
     for k in range(1, len(videos)):
         if per_method[k] != "visual":
             continue
@@ -484,7 +497,8 @@ def _epipolar_warnings(videos: list[Path], per_method: list[str], epipolar: dict
         why = sorted({e["reason"].split(": the motion delay stands")[0] for e in mine if "confidence" not in e})
         if weak:
             why.append(f"its cost is not sharp, or another set of offsets fits almost as well: confidence {', '.join(weak)} < 1")
-        msg = (f"{videos[k]}: no confident epipolar delay with another phone ({'; '.join(why) or 'no pair measured'}): the motion "
+        epipolar["why"][names[k]] = "; ".join(why) or "no pair measured"
+        msg = (f"{videos[k]}: no confident epipolar delay with another phone ({epipolar['why'][names[k]]}): the motion "
                "estimate stands, not sub-frame; give --offsets, --cameras or audio")
         warnings.append(msg)
         logger.warning(msg)
