@@ -7,15 +7,19 @@ import shutil
 from collections.abc import Callable
 from pathlib import Path
 
-import cv2
-import numpy as np
-import pytest
-
 # Idle OpenMP threads sleep instead of spinning (GNU OpenMP, bundled by pycolmap and pymeshlab, spins at every barrier by
 # default). The suite keeps both cores busy with its two processes, so a spinning thread burns the other process's core:
 # test_surface.py took 13.3 s of CPU against 17-21 s (pymeshlab's 2-thread Poisson: 0.8-1.0 s against 3-12 s). The results
 # do not change (only how idle threads wait); set before any library loads libgomp, here and in every subprocess.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# NumPy's OpenBLAS (its own pthreads, not OpenMP: the policy above does not reach them) on one thread, for the same
+# reason: its idle threads spin too. The faults capture's `sfm-face run` (every stage, 480x270): 21.2-22.4 s of CPU
+# against 19.0-19.3 s (alternated, load 5-7), its cloud, mesh and texture byte-identical. Set before numpy loads it.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
@@ -114,6 +118,27 @@ def demo_sparse_build(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def demo_sparse(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The folder of :func:`demo_sparse_build` (``ws/``, ``cli.json``)."""
     return demo_sparse_build(tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
+def head_stills_480(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The demo's capture at 480x270 (the procedural head, 4 phones on a 90 degree arc), rendered once per test session:
+    the small capture of tests/test_faults.py and tests/test_batch.py (``images/``, ``gt/``; read only: copy to write).
+    2,000 ground-truth surface samples (``gt/visibility.npz``): the images do not depend on them, and no test scores
+    against them."""
+    import dataclasses
+
+    from sfm_face.demo import DemoConfig
+    from sfm_face.synthetic.sample import make_sample_head
+    from sfm_face.synthetic.stills import render_stills
+
+    def build(root: Path) -> None:
+        cfg = DemoConfig().stills
+        cfg = dataclasses.replace(cfg, rig=dataclasses.replace(cfg.rig, width=480, height=270), num_surface_samples=2000)
+        render_stills(make_sample_head(root / "head"), root / "capture", cfg)
+        (root / "done").write_text("")
+
+    return shared_build(tmp_path_factory, "head_stills_480", build, "done") / "capture"
 
 
 def textured_image(seed: int, size: tuple[int, int] = (320, 240)) -> np.ndarray:

@@ -58,18 +58,10 @@ def _tiny_video(path: Path, frames: int = 8) -> None:
 
 
 @pytest.fixture(scope="module")
-def herd(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """CAPTURES (a CSV and its folders) and the batch's --config."""
-    import dataclasses
-
-    from sfm_face.demo import DemoConfig
-    from sfm_face.synthetic.sample import make_sample_head
-    from sfm_face.synthetic.stills import render_stills
-
+def herd(tmp_path_factory: pytest.TempPathFactory, head_stills_480: Path) -> dict[str, Path]:
+    """CAPTURES (a CSV and its folders; the photos are the session's capture, tests/conftest.py) and the batch's --config."""
     root = tmp_path_factory.mktemp("batch")
-    cfg = DemoConfig().stills
-    cfg = dataclasses.replace(cfg, rig=dataclasses.replace(cfg.rig, width=480, height=270), num_surface_samples=2000)
-    images = render_stills(make_sample_head(root / "head"), root / "render", cfg) / "images"
+    images = head_stills_480 / "images"
     caps = root / "captures"
     for name in ("cowA", "cowB"):
         (caps / name).mkdir(parents=True)

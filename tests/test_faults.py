@@ -2,13 +2,14 @@
 line, exits non-zero, and loses nothing; a run killed at any point resumes to the outputs of an uninterrupted one.
 
 Every case runs the installed ``sfm-face`` command in a subprocess on a small capture (the demo's sample head at
-480x270, 4 phones; octree depth 6, dense at half size: ``CHEAP``), as a user would. ``scripts/fault_campaign.py`` runs the larger kill -9 campaign
-(5 seeded points per stage) whose figures are in docs/workspace.md.
+480x270, 4 phones, rendered once per session: tests/conftest.py ``head_stills_480``; octree depth 6, dense at half size:
+``CHEAP``), as a user would; the refused options go through the command's entry point in one process for all of them
+(``sfm_each``), checked against the installed command on one of each list. ``scripts/fault_campaign.py`` runs the larger
+kill -9 campaign (5 seeded points per stage) whose figures are in docs/workspace.md.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import errno
 import json
 import os
@@ -61,16 +62,11 @@ def same(a: dict[str, str | None], b: dict[str, str | None]) -> bool:
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
-    """The capture, one uninterrupted run of it (its workspace is read, never written, by the tests) and its stage times."""
-    from sfm_face.demo import DemoConfig
-    from sfm_face.synthetic.sample import make_sample_head
-    from sfm_face.synthetic.stills import render_stills
-
+def tiny(tmp_path_factory: pytest.TempPathFactory, head_stills_480: Path) -> dict[str, object]:
+    """The capture (the session's, tests/conftest.py), one uninterrupted run of it (its workspace is read, never written,
+    by the tests) and its stage times."""
     root = tmp_path_factory.mktemp("faults")
-    cfg = DemoConfig().stills
-    cfg = dataclasses.replace(cfg, rig=dataclasses.replace(cfg.rig, width=480, height=270))
-    cap = render_stills(make_sample_head(root / "head"), root / "capture", cfg)
+    cap = head_stills_480
     ws = root / "ref"
     (root / "cheap.json").write_text(json.dumps(CHEAP))
     t0 = time.perf_counter()
@@ -294,17 +290,53 @@ BAD_STAGE_OPTIONS = [
 ]
 
 
+#: ``sfm_face.cli:main`` (what the installed ``sfm-face`` runs) called once per command line of stdin's JSON list, in one
+#: process: each call's exit code and output as a JSON line. One interpreter start (1-2 s of CPU, most of a refused
+#: command's cost) for a list of commands; a native crash ends the process and leaves the list short.
+MAIN_EACH = """
+import contextlib, io, json, sys, traceback
+from sfm_face.cli import main
+for argv in json.loads(sys.stdin.read()):
+    out, err, code = io.StringIO(), io.StringIO(), 0
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        sys.argv = ["sfm-face", *argv]
+        try:
+            main()
+        except SystemExit as exc:
+            code = exc.code if isinstance(exc.code, int) else int(exc.code is not None)
+        except BaseException:
+            traceback.print_exc()
+            code = 1
+    print(json.dumps({"returncode": code, "stdout": out.getvalue(), "stderr": err.getvalue()}), flush=True)
+"""
+
+
+def sfm_each(commands: list[list[str]]) -> list[subprocess.CompletedProcess[str]]:
+    """``sfm-face ARGS`` for each ARGS of ``commands``, in one process (``MAIN_EACH``), as ``sfm``'s results."""
+    r = subprocess.run([sys.executable, "-c", MAIN_EACH], input=json.dumps(commands), capture_output=True, text=True, timeout=600)
+    results = [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
+    assert r.returncode == 0 and len(results) == len(commands), f"exit {r.returncode} after {len(results)} of {len(commands)}: {r.stderr[-3000:]}"
+    return [subprocess.CompletedProcess(["sfm-face", *args], d["returncode"], d["stdout"], d["stderr"])
+            for args, d in zip(commands, results, strict=True)]
+
+
 def test_every_bad_option_fails_first_with_exit_3_and_writes_nothing(tiny: dict[str, object], tmp_path: Path) -> None:
-    """Defect 6: each option is checked before any stage runs; the exit code is 3 for every option error."""
-    for args, fragment in BAD_OPTIONS:
-        ws = tmp_path / "never"
-        r = sfm(*[a.format(images=tiny["images"], ws=ws) for a in args])
-        one_line_error(r, 3, fragment)
-        assert not ws.exists(), f"{args}: wrote {sorted(ws.rglob('*'))[:5]}"
+    """Defect 6: each option is checked before any stage runs; the exit code is 3 for every option error. The first
+    command of each list runs as the installed ``sfm-face`` and must say what its call of ``main`` in ``sfm_each`` says."""
+    runs = [[a.format(images=tiny["images"], ws=tmp_path / f"never{k}") for a in args] for k, (args, _) in enumerate(BAD_OPTIONS)]
     ws = copy_ws(tiny, "badopt")
     before = {str(p): p.stat().st_mtime_ns for p in ws.rglob("*") if "logs" not in p.parts}
-    for args, fragment in BAD_STAGE_OPTIONS:
-        one_line_error(sfm(*[a.format(ws=ws) for a in args]), 3, fragment)
+    stages = [[a.format(ws=ws) for a in args] for args, _ in BAD_STAGE_OPTIONS]
+    results = sfm_each(runs + stages)
+    for args, r in ((runs[0], results[0]), (stages[0], results[len(runs)])):
+        installed = sfm(*args)
+        said = [[line for line in (c.stdout + c.stderr).splitlines() if "error:" in line] for c in (installed, r)]
+        assert installed.returncode == r.returncode and said[0] == said[1], (args, installed, r)
+    for k, ((args, fragment), r) in enumerate(zip(BAD_OPTIONS, results, strict=False)):
+        one_line_error(r, 3, fragment)
+        assert not (tmp_path / f"never{k}").exists(), f"{args}: wrote {sorted((tmp_path / f'never{k}').rglob('*'))[:5]}"
+    for (_, fragment), r in zip(BAD_STAGE_OPTIONS, results[len(runs):], strict=True):
+        one_line_error(r, 3, fragment)
     assert {str(p): p.stat().st_mtime_ns for p in ws.rglob("*") if "logs" not in p.parts} == before
 
 
