@@ -39,8 +39,11 @@ median distance on the jaw to the truth at that instant and at rest, and on the 
 ``still%``), and with ``--flow-weight W`` (the tracking's image correspondences, ``FramesConfig.flow.weight``; 0: off)
 the instant's flow targets and their seconds (``flow#``, ``flow s``); ``--track-before`` tracks as before 2026-12-24 night
 (``frames.TRACK_BEFORE``: one refinement an instant, no rotations, no sliding term); ``--photo KEY=VALUE ...`` sets the
-tracking's photometric term (``sfm_face.fit.photo.PhotoConfig``; ``--photo weight=0``: the tracking by geometry alone), and
-each seed's line gives the tracking stage's seconds. The bench writes into WS (the fit, the clouds,
+tracking's photometric term (``sfm_face.fit.photo.PhotoConfig``; ``--photo weight=0``: the tracking by geometry alone),
+``--track-set KEY=VALUE ...`` the tracking's (``sfm_face.fit.track.TrackConfig``: ``order=forward rest_moving=0`` for the
+tracking before 2026-12-25's outward order; ``coarse.spring=3`` sets a field of a refinement), and each seed's line gives the
+tracking stage's seconds. Per instant it also prints p90 over the seen template vertices of the jaw, of the ears and of the
+still parts (``jaw90%``, ``ears90%``, ``still90%``), and per seed the worst and mean p90 and the instants within 1.5%. The bench writes into WS (the fit, the clouds,
 the frames): give it a copy of a workspace you want to keep as it is.
 """
 
@@ -259,7 +262,7 @@ def still_surface_alignment(points: NDArray[np.float64], truth: NDArray[np.float
 
 def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, level: int | None,
                        align: str = "surface", flow_weight: float | None = None, before: bool = False,
-                       photo: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+                       photo: dict[str, Any] | None = None, track: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """`sfm-face fit WS --frames` on a rig reconstruction of the deforming head, per instant against the truth (module
     docstring). Returns one row per instant: its true time, p90 / mean vertex error over the vertices 2+ phones see at
     that instant (:func:`seen_vertices`) and p90 over all (% of the diagonal), p90 of the first fit held still (not
@@ -324,6 +327,9 @@ def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, lev
     (tmp / "template.obj").write_text("\n".join(lines) + "\n")
     (tmp / "template.landmarks.json").write_text(json.dumps(lms))
     at_first = deform_sample_head(tv, times[0], motion)
+    tv_moving = np.linalg.norm(tv - deform_sample_head(tv, motion.period_s / 2, motion), axis=1) > 1e-3 * diag  # the template's parts
+    tv_jaw = np.linalg.norm(tv - deform_sample_head(tv, motion.period_s / 2, jaw_only), axis=1) > 1e-3 * diag
+    parts = {"jaw": tv_jaw, "ears": tv_moving & ~tv_jaw, "still": ~tv_moving}
     first = in_model(at_first)
     # the landmarks the motion leaves where they are: the workspace's mesh is made from every instant, so where the jaw
     # and the ears move it holds none of them (given there, the chin and the ears bend the morph: 4.8% p90 on seed 0)
@@ -337,6 +343,12 @@ def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, lev
         cfg = dataclasses.replace(cfg, flow=dataclasses.replace(cfg.flow, weight=flow_weight))
     if photo:
         cfg = dataclasses.replace(cfg, photo=dataclasses.replace(cfg.photo, **photo))
+    if track:  # TrackConfig fields; "coarse.spring=3" or "refine.slide=3" set a field of its refinements
+        tcfg = cfg.track
+        for key, value in track.items():
+            outer, _, inner = key.partition(".")
+            tcfg = dataclasses.replace(tcfg, **{outer: dataclasses.replace(getattr(tcfg, outer), **{inner: value}) if inner else value})
+        cfg = dataclasses.replace(cfg, track=tcfg)
     with ws.lock():
         fit_run(ws, fcfg)
         clouds, tracked = frames_stage.run(ws, cfg)
@@ -362,7 +374,8 @@ def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, lev
         _, nearest = cKDTree(moved).query(in_truth)
         on_jaw, on_still = jaw_part[nearest], ~moving[nearest]
         held = np.linalg.norm(fitted - in_model(at_t), axis=1)[on] / (diag * scale)  # the first fit, not tracked
-        rows.append({"seed": seed, "instant": name, "t": t_true, "p90_seen": 100 * np.percentile(e[on], 90),
+        part_p90 = {f"p90_{k}": 100 * float(np.percentile(e[on & m], 90)) if (on & m).any() else float("nan") for k, m in parts.items()}
+        rows.append({"seed": seed, "instant": name, "t": t_true, "p90_seen": 100 * np.percentile(e[on], 90), **part_p90,
                      "p90_held": 100 * np.percentile(held, 90),
                      "mean_seen": 100 * e[on].mean(), "p90_all": 100 * np.percentile(e, 90), "seen": 100 * on.mean(),
                      "matched": 100 * np.mean(doc["frames"][name]["matched_vertices"]), "points": cf["points"], "seconds": cf["seconds"],
@@ -377,7 +390,7 @@ def bench_track_videos(workspace: Path, gt_dir: Path, seed: int, faces: int, lev
 
 
 def _photo_settings(items: list[str] | None) -> dict[str, Any] | None:
-    """``KEY=VALUE`` strings -> PhotoConfig fields (numbers as numbers, ``none`` as None)."""
+    """``KEY=VALUE`` strings -> PhotoConfig (or TrackConfig) fields (numbers as numbers, ``none`` as None, true / false as bools)."""
     if not items:
         return None
     out: dict[str, Any] = {}
@@ -385,6 +398,8 @@ def _photo_settings(items: list[str] | None) -> dict[str, Any] | None:
         key, _, value = item.partition("=")
         if value.lower() == "none":
             out[key] = None
+        elif value.lower() in ("true", "false"):
+            out[key] = value.lower() == "true"
         else:
             try:
                 out[key] = int(value)
@@ -419,6 +434,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--photo", nargs="+", default=None, metavar="KEY=VALUE",
                     help="with --track-videos: the photometric term's settings (sfm_face.fit.photo.PhotoConfig fields, e.g. weight=0 "
                          "for the tracking without it; default: FramesConfig's)")
+    ap.add_argument("--track-set", nargs="+", default=None, metavar="KEY=VALUE",
+                    help="with --track-videos: the tracking's settings (sfm_face.fit.track.TrackConfig fields, e.g. order=forward for the "
+                         "tracking from the first instant, passes=2, rest_moving=0; coarse.spring=3 for a field of a refinement; "
+                         "default: FramesConfig's)")
     ap.add_argument("--track-before", action="store_true",
                     help="with --track-videos: the tracking before 2026-12-24 night (sfm_face.fit.frames.TRACK_BEFORE), for a paired comparison")
     ap.add_argument("--track-align", choices=["surface", "cameras"], default="surface",
@@ -430,11 +449,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.track_videos:
         gts = args.track_gt or [w.parent / w.name.replace("ws", "cap") / "gt" for w in args.track_videos]
         print(f"{'seed':>4} {'instant':15} {'t s':>5} {'p90%':>6} {'mean%':>6} {'p90all%':>7} {'held%':>6} {'seen%':>5} {'match%':>6} "
-              f"{'points':>6} {'cloud s':>7} {'jaw@t%':>6} {'jaw@0%':>6} {'still%':>6} {'flow#':>5} {'flow s':>6}")
+              f"{'points':>6} {'cloud s':>7} {'jaw@t%':>6} {'jaw@0%':>6} {'still%':>6} {'flow#':>5} {'flow s':>6} {'jaw90%':>6} {'ears90%':>7} "
+              f"{'still90%':>8}")
         worst = 0.0
         for seed, ws, gt in zip(args.seeds, args.track_videos, gts, strict=False):
             rows = bench_track_videos(ws, gt, seed, args.faces, args.frames_level, args.track_align, args.flow_weight, args.track_before,
-                                      _photo_settings(args.photo))
+                                      _photo_settings(args.photo), _photo_settings(args.track_set))
             if rows:
                 print(f"   {seed} gauge ({args.track_align}): the truth moved from the camera centres' place by scale {rows[0]['gauge_scale']:.4f}, "
                       f"{rows[0]['gauge_deg']:.2f} deg, {rows[0]['gauge_shift_pct']:.2f}% of the diagonal; tracking {rows[0]['tracking_s']:.1f} s "
@@ -443,7 +463,12 @@ def main(argv: list[str] | None = None) -> int:
                 worst = max(worst, r["p90_seen"])
                 print(f"{r['seed']:>4} {r['instant']:15} {r['t']:5.2f} {r['p90_seen']:6.3f} {r['mean_seen']:6.3f} {r['p90_all']:7.3f} "
                       f"{r['p90_held']:6.3f} {r['seen']:5.1f} {r['matched']:6.1f} {r['points']:>6} {r['seconds']:7.1f} "
-                      f"{r['cloud_jaw_t']:6.2f} {r['cloud_jaw_rest']:6.2f} {r['cloud_still']:6.2f} {r['flow_targets']:>5} {r['flow_s']:6.2f}", flush=True)
+                      f"{r['cloud_jaw_t']:6.2f} {r['cloud_jaw_rest']:6.2f} {r['cloud_still']:6.2f} {r['flow_targets']:>5} {r['flow_s']:6.2f} "
+                      f"{r['p90_jaw']:6.2f} {r['p90_ears']:7.2f} {r['p90_still']:8.2f}", flush=True)
+            if rows:
+                p90 = [r["p90_seen"] for r in rows]
+                print(f"   {seed} worst {max(p90):.3f}%, mean {np.mean(p90):.3f}%, {sum(p <= 1.5 for p in p90)} of {len(p90)} instants <= 1.5%",
+                      flush=True)
         print(f"bound: p90 <= 1.5% at every instant (over the vertices 2+ phones see at that instant); worst {worst:.3f}%")
         return 0
 

@@ -182,6 +182,42 @@ def test_hold_weights_free_only_what_moved() -> None:
         refine(tv, tf, tv, vertex_normals(tv, tf), np.zeros(0, np.int64), np.zeros((0, 3)), NonrigidConfig(), slide_weights=-w)
 
 
+def test_outward_tracking_starts_each_instant_from_its_neighbour_nearer_the_first() -> None:
+    """``TrackConfig.order`` "outward": the instant the start lies on best is tracked first, then forward to the last and
+    backward to the first instant, each refined from the fit of its neighbour nearer that one (the ``photo`` callback is
+    handed that fit); a second sweep (``passes``) refines each again in the same order; "forward" is the order before."""
+    import open3d as o3d
+
+    from sfm_face.fit.track import TrackConfig, nearest_instant, track_clouds, tracking_order
+
+    assert tracking_order(5, "outward", 3) == [(3, None), (4, 3), (2, 3), (1, 2), (0, 1)]
+    assert tracking_order(3, "forward", 2) == [(0, None), (1, 0), (2, 1)]
+    with pytest.raises(ConfigError, match="order"):
+        TrackConfig(order="sideways")
+    with pytest.raises(InputError, match="to track first"):
+        tracking_order(3, "outward", 3)
+    tpl = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=8)
+    tv, tf = np.asarray(tpl.vertices) * [1.6, 1.0, 0.6], np.asarray(tpl.triangles, np.int64)
+    diag = float(np.linalg.norm(tv.max(axis=0) - tv.min(axis=0)))
+    clouds = [(tv + [0.0, 0.0, s * diag], vertex_normals(tv, tf)) for s in (0.02, 0.01, 0.005, 0.0, 0.005)]
+    assert nearest_instant(tv, clouds) == 3
+    for order, passes, sequence in (("outward", 1, [3, 4, 2, 1, 0]), ("outward", 2, [3, 4, 2, 1, 0] * 2), ("forward", 1, [0, 1, 2, 3, 4])):
+        calls: list[tuple[int, np.ndarray]] = []
+
+        def spy(k: int, which: str, prev: np.ndarray, calls: list[tuple[int, np.ndarray]] = calls) -> None:
+            calls.append((k, prev.copy()))
+
+        out = track_clouds(tv, tf, clouds, TrackConfig(order=order, passes=passes), diagonal=diag, photo=spy)
+        assert [k for k, _ in calls] == sequence, (order, [k for k, _ in calls])
+        assert [k for k, _ in calls[:1]] == [nearest_instant(tv, clouds) if order == "outward" else 0]
+        came_from = dict(tracking_order(5, order, 3))
+        for k, prev in calls[-5:]:  # the last sweep: each from its neighbour's final fit (the first one from the start)
+            assert np.array_equal(prev, tv if came_from[k] is None else out[came_from[k]].vertices), (order, k)
+    with pytest.raises(InputError, match="forward"):  # image targets run from each previous instant: forward only
+        track_clouds(tv, tf, clouds, TrackConfig(order="outward"), diagonal=diag, target_weight=1.0,
+                     targets=lambda k, x: (np.zeros(0, np.int64), np.zeros((0, 3))))
+
+
 def test_vertex_error_bound_on_synthetic_case(head: tuple[np.ndarray, np.ndarray, dict[str, int]]) -> None:
     """Template = the head decimated to 1700 faces and moved by a known smooth field; the truth is the decimated mesh."""
     import open3d as o3d
@@ -386,6 +422,11 @@ def test_tracking_does_not_drift_and_follows_the_jaw(head: tuple[np.ndarray, np.
     held = [np.percentile(np.linalg.norm(r.vertices - tv, axis=1), 90) / diag
             for r in track_clouds(first, tf, [(still, vertex_normals(still, gf))] * 4, TRACK)]
     assert held[-1] <= 1.1 * held[0] and held[-1] < 0.01, held  # measured 0.377% at every instant
+    # tracked outward from the middle instant (forward to the last, backward to the first), in two sweeps: no drift either way
+    out = [np.percentile(np.linalg.norm(r.vertices - tv, axis=1), 90) / diag
+           for r in track_clouds(first, tf, [(still, vertex_normals(still, gf))] * 5, dataclasses.replace(TRACK, order="outward", passes=2),
+                                 first=2)]
+    assert max(out[0], out[-1]) <= 1.1 * out[2] and max(out) < 0.01, out  # measured 0.377% at every instant
     motion = DeformConfig(parts=(DeformPart.JAW, DeformPart.EARS))
     times = [0.0, 0.25, 0.5, 0.75, 1.0]  # rest to fully open
     scans = [(deform_sample_head(gv, t, motion) + rng.normal(0, 0.001 * diag, gv.shape), gf) for t in times]
@@ -401,6 +442,38 @@ def test_tracking_does_not_drift_and_follows_the_jaw(head: tuple[np.ndarray, np.
     blob = g.binary_blob()
     last = np.frombuffer(blob[view.byteOffset:view.byteOffset + view.byteLength], np.float32).reshape(-1, 3)
     assert acc.count == len(tv) and np.allclose(last, moving[-1] - moving[0], atol=1e-5)  # the last frame's displacement
+
+
+def test_moving_parts_bend_from_their_last_pose(head: tuple[np.ndarray, np.ndarray, dict[str, int]]) -> None:
+    """``TrackConfig.rest_moving``: the springs rest on the first fit where the sliding term holds a vertex (the still parts:
+    the noise does not add up) and on the fit of the instant it is tracked from where the cloud moved away (the jaw and the
+    ears bend from their last pose, not back towards the rest fit's). The deforming head from rest to fully open in 4 steps,
+    each instant's cloud the moved ground truth with 0.1% noise: the moving vertices end nearer the truth, the others as near."""
+    from sfm_face.fit.frames import TRACK
+    from sfm_face.fit.track import track_clouds
+
+    gv, gf, tv, tf = _decimated(head, 1700)
+    diag = float(np.linalg.norm(gv.max(axis=0) - gv.min(axis=0)))
+    names = {k: int(np.argmin(np.linalg.norm(tv - head[0][i], axis=1))) for k, i in head[2].items()}
+    rng = np.random.default_rng(2)
+    still = gv + rng.normal(0, 0.001 * diag, gv.shape)
+    template = Template(vertices=smooth_field(tv, amplitude=0.02, seed=0), triangles=tf, landmarks=names, source="t", landmarks_source="t")
+    first = fit_mesh(template, still, gf, {k: tv[i] for k, i in names.items()}).vertices
+    motion = DeformConfig(parts=(DeformPart.JAW, DeformPart.EARS))
+    times = [0.0, 0.25, 0.5, 0.75, 1.0]  # rest to fully open
+    clouds = []
+    for t in times:
+        scan = deform_sample_head(gv, t, motion) + rng.normal(0, 0.001 * diag, gv.shape)
+        clouds.append((scan, vertex_normals(scan, gf)))
+    open_truth = deform_sample_head(tv, times[-1], motion)
+    moving = np.linalg.norm(open_truth - tv, axis=1) > 0.01 * diag
+    p90 = {}
+    for on in (False, True):
+        cfg = dataclasses.replace(TRACK, rest_moving=0.02 if on else 0.0)
+        e = np.linalg.norm(track_clouds(first, tf, clouds, cfg, diagonal=diag)[-1].vertices - open_truth, axis=1) / diag
+        p90[on] = (np.percentile(e[moving], 90), np.percentile(e[~moving], 90))
+    # measured, fully open (p90 on the moving / the other vertices): 3.27% / 0.39% with it, 4.17% / 0.39% without
+    assert p90[True][0] < 0.9 * p90[False][0] and p90[True][1] < p90[False][1] + 0.0005, p90
 
 
 def _textured_sphere_views(body_from_world: np.ndarray, width: int = 200, height: int = 150) -> list:

@@ -134,9 +134,9 @@ def test_frames_track_the_jaw_one_topology_and_the_glb_loads(rig_ws: tuple[Path,
         truth = deform_sample_head(tv, t, MOTION)
         errors.append(np.percentile(np.linalg.norm(v - truth, axis=1), 90) / diag)
         held.append(np.percentile(np.linalg.norm(fitted - truth, axis=1), 90) / diag)  # the fit not tracked
-    # measured (all vertices, the unseen back included): p90 0.55% at rest, 0.83% fully open (the jaw and the ears
+    # measured (all vertices, the unseen back included): p90 0.56% at rest, 0.84% fully open (the jaw and the ears
     # move the truth by up to 7.5%), where the fit not tracked is 0.38% and 1.99% (frames.TRACK without the photometric
-    # term: 0.58% and 1.26%; the tracking before frames.TRACK: 0.42% and 1.57%; docs/fit.md)
+    # term: 0.58% and 1.38%; the tracking before frames.TRACK: 0.51% and 1.68%; docs/fit.md)
     assert errors[0] < 0.01 and errors[1] < 0.012, errors
     assert errors[1] < 0.6 * held[1], (errors, held)  # the motion followed (measured 0.42 of the fit held still)
     g = pygltflib.GLTF2().load(str(root / "fit" / "animation.glb"))
@@ -188,8 +188,8 @@ def test_tracking_follows_the_turning_parts_better_than_before(rig_ws: tuple[Pat
     now, before, geo = (np.linalg.norm(vertices(p) - truth, axis=1) / diag for p in
                         (root / "fit" / "frames" / "frame_0002.obj", ws.fit_frames_dir / "frame_0002.obj", geometry.fit_frames_dir / "frame_0002.obj"))
     p90 = {k: (np.percentile(e[moving], 90), np.percentile(e[~moving], 90)) for k, e in (("now", now), ("before", before), ("geometry", geo))}
-    # measured (rest -> fully open in one step, p90 on the moving / the other vertices): now 2.27% / 0.60%, frames.TRACK without
-    # the photometric term 3.82% / 0.67%, before 7.08% / 0.92%
+    # measured (rest -> fully open in one step, p90 on the moving / the other vertices): now 2.28% / 0.63%, frames.TRACK without
+    # the photometric term 3.74% / 0.83%, before 7.07% / 0.88%
     assert p90["now"][0] < 0.5 * p90["before"][0] and p90["now"][1] < p90["before"][1] + 0.002, p90
     assert p90["geometry"][0] < 0.85 * p90["before"][0], p90  # the springs, the coarse pass and the held sliding
     assert p90["now"][0] < 0.8 * p90["geometry"][0] and p90["now"][1] < p90["geometry"][1] + 0.002, p90  # the pictures: the jaw along the surface

@@ -14,9 +14,10 @@ frame: the images ``phoneK/frame_NNNN.png`` of one file name are one instant. `s
    figures and the key it was made with): an interrupted run keeps the instants it finished, and the next one makes
    only the others.
 2. **Tracking** (stage ``frames``, :func:`run_frames`): the fit of the workspace's mesh (``fit/fitted.obj``, the `fit`
-   stage) is refined onto the first instant's cloud, then each instant from the previous one
-   (:func:`sfm_face.fit.track.track_clouds`: :data:`TRACK`, two as-rigid-as-possible refinements an instant, the sliding
-   term only where the fit already lies on the cloud), the clouds brought into the model frame (``orientation.json``) and
+   stage) is refined onto the cloud of the instant it lies on best (the one nearest rest), then each instant from its
+   neighbour nearer that one, forward to the last and backward to the first (:func:`sfm_face.fit.track.track_clouds`:
+   :data:`TRACK`, two as-rigid-as-possible refinements an instant, the sliding term only where the fit already lies on the
+   cloud, the springs of the parts that moved resting on the neighbour's fit), the clouds brought into the model frame (``orientation.json``) and
    every weight's length a share of the mesh's diagonal (fixed over the instants), both refinements with the photometric term
    (``FramesConfig.photo``, :mod:`sfm_face.fit.photo`: the faces' grey levels in every phone kept at the rest instant's,
    :func:`_photo_terms`); with ``FramesConfig.flow.weight`` > 0 the
@@ -48,7 +49,13 @@ from sfm_face.dense.config import DenseConfig
 from sfm_face.errors import InputError
 from sfm_face.fit.flow import FlowConfig, flow_targets
 from sfm_face.fit.photo import PhotoConfig
-from sfm_face.fit.track import TrackConfig, track_clouds, write_animation_glb
+from sfm_face.fit.track import (
+    TrackConfig,
+    nearest_instant,
+    track_clouds,
+    tracking_order,
+    write_animation_glb,
+)
 from sfm_face.images import natural_key
 from sfm_face.progress import Progress
 from sfm_face.workspace import StageResult, Workspace, atomic_dir, atomic_path
@@ -69,7 +76,8 @@ TRACK_BEFORE = TrackConfig(refine=dataclasses.replace(_FINE, spring=1.0, slide=0
 # and at 5% they pulled the still parts), springs 1
 TRACK = TrackConfig(
     coarse=dataclasses.replace(_FINE, rotations=True, spring=10.0, reject=0.06, coverage=2.0, slide=10.0),
-    refine=dataclasses.replace(_FINE, rotations=True, spring=3.0, coverage=2.0, slide=10.0), rest_first=True, hold=0.01)
+    refine=dataclasses.replace(_FINE, rotations=True, spring=3.0, coverage=2.0, slide=10.0), rest_first=True, hold=0.01,
+    order="outward", rest_moving=0.02)
 # (now) each instant in two refinements, both with as-rigid-as-possible springs (`rotations`: a turning ear or jaw bends
 # nothing), the scan -> template term (`coverage` 2: the cloud's points on a part that moved further than the matching
 # distance pull the template there), and the sliding term only where the first fit already lies on the instant's cloud
@@ -78,7 +86,14 @@ TRACK = TrackConfig(
 # scripts/bench_fit.py --track-videos (--track-before for TRACK_BEFORE), seed 0 tuned on, the surface gauge, nothing given:
 # worst instant 2.69 -> 2.13%, mean over the 8 instants 1.65 -> 1.33%; seeds 1, 2: worst 3.13 -> 2.20%, 2.52 -> 2.19%, mean
 # 1.89 -> 1.61%, 1.76 -> 1.48%; +0.8-1.3 s of tracking per instant (docs/fit.md); the bound, 1.5%, is not met by this
-# geometry alone (with FramesConfig.photo, the pictures: met on seeds 0 and 2, 1.60% on seed 1)
+# geometry alone (with FramesConfig.photo, the pictures: met on seeds 0 and 2, 1.60% on seed 1).
+# Since 2026-12-25 (issue 20 part 2): tracked outward from the instant the rest fit lies on best (`order`: forward to the last,
+# backward to the first, each from its neighbour nearer it; before, from the first instant, whose jaw may be the widest
+# open), and the springs of the parts that moved and were followed resting on the neighbour's fit (`rest_moving` 2% of the
+# diagonal: not pulled back towards the rest fit's jaw; the still parts' and the unseen ones' on the first fit). With the
+# photometric term, the clouds of 2026-12-25, seeds 0-3 (seed 1 tuned on, 3 never seen before): worst instant 1.19 -> 1.13,
+# 1.52 -> 1.37, 1.27 -> 1.25, 1.24 -> 1.20%, mean 0.94 -> 0.93, 1.20 -> 1.15, 1.00 -> 0.99, 1.04 -> 1.03%; over all vertices
+# (the unseen back too) 0.0-0.2 points worse at most instants (docs/fit.md)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -318,12 +333,18 @@ def run_frames(workspace: Workspace, config: FramesConfig, *, overwrite: bool = 
             flow_figures[used[k]] = {**fig, "targets": len(idx), "seconds": round(time.perf_counter() - t_flow, 3)}
             return idx, goal
 
-    photo = _photo_terms(workspace, config, used, clouds, vertices, tris, model_from_colmap, diag) if config.photo.weight > 0 else None
-    with progress.task("fit --frames: tracking", total=1) as task:
-        results = track_clouds(vertices, tris, clouds, config.track, diagonal=diag, targets=targets, target_weight=config.flow.weight,
-                               photo=photo)
-        task.advance()
+    track_cfg = config.track
+    if targets is not None and (track_cfg.order != "forward" or track_cfg.passes != 1):  # the flow runs from each previous instant
+        logger.info("fit --frames: the image correspondences track forward in one pass (TrackConfig.order 'forward', passes 1)")
+        track_cfg = dataclasses.replace(track_cfg, order="forward", passes=1)
+    first = nearest_instant(vertices, clouds)  # the instant the rest fit lies on best: tracked first, the photometric reference
     times = instant_times(workspace, used)
+    photo = _photo_terms(workspace, config, used, clouds, vertices, tris, model_from_colmap, diag, first, track_cfg) \
+        if config.photo.weight > 0 else None
+    with progress.task("fit --frames: tracking", total=1) as task:
+        results = track_clouds(vertices, tris, clouds, track_cfg, diagonal=diag, targets=targets, target_weight=config.flow.weight,
+                               photo=photo, first=first)
+        task.advance()
     from sfm_face.fit.stage import _write_plain_obj, distance_to_surface
 
     per: dict[str, Any] = {}
@@ -356,11 +377,12 @@ def run_frames(workspace: Workspace, config: FramesConfig, *, overwrite: bool = 
 
 
 def _photo_terms(workspace: Workspace, config: FramesConfig, used: list[str], clouds: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
-                 vertices: NDArray[np.float64], triangles: NDArray[np.int64], model_from_colmap: Any, diagonal: float) -> Any:
+                 vertices: NDArray[np.float64], triangles: NDArray[np.int64], model_from_colmap: Any, diagonal: float, ref_k: int,
+                 track_cfg: TrackConfig) -> Any:
     """The tracking's photometric terms (``track_clouds``' ``photo``): each instant's phones as :class:`sfm_face.fit.photo.View`
-    in the model frame, the reference colours of the rest fit ``vertices`` at the instant whose cloud it lies on best."""
-    from scipy.spatial import cKDTree
-
+    in the model frame, the reference colours of the rest fit ``vertices`` at the instant ``ref_k`` whose cloud it lies on
+    best (:func:`sfm_face.fit.track.nearest_instant`); with the reference "previous", each instant's from the instant it is
+    tracked from (``track_cfg``'s order)."""
     from sfm_face.fit.photo import PhotoTerm, make_view, reference_colours
     from sfm_face.images import read_image
 
@@ -380,17 +402,19 @@ def _photo_terms(workspace: Workspace, config: FramesConfig, used: list[str], cl
             vs.append(make_view(read_image(workspace.images_dir / im.name, grayscale=True), K, cam_from_model, levels=levels,
                                 normalise_px=pc.normalise_px))
         views.append(vs)
-    ref_k = int(np.argmin([np.median(cKDTree(pts).query(vertices)[0]) for pts, _ in clouds]))  # the rest fit lies on this cloud best
     on_ref = vertices
-    if pc.settle:  # the rest fit refined onto the reference instant's cloud by the tracking alone
-        on_ref = track_clouds(vertices, triangles, [clouds[ref_k]], config.track, diagonal=diagonal)[0].vertices
+    if pc.settle:  # the rest fit refined onto the reference instant's cloud by the tracking alone (one refinement, one pass)
+        settle = dataclasses.replace(config.track, order="forward", passes=1)
+        on_ref = track_clouds(vertices, triangles, [clouds[ref_k]], settle, diagonal=diagonal)[0].vertices
+    came_from = dict(tracking_order(len(used), track_cfg.order, ref_k))
     rest_ref = {lv: reference_colours(views[ref_k], on_ref, triangles, pc, lv) for lv in {pc.coarse_level, pc.fine_level}}
     logger.info("fit --frames: photometric reference at %s", used[ref_k])
 
     def photo(k: int, which: str, prev: NDArray[np.float64]) -> PhotoTerm:
         level = pc.coarse_level if which == "coarse" else pc.fine_level
         weight = pc.coarse_weight if which == "coarse" and pc.coarse_weight is not None else pc.weight
-        ref = rest_ref[level] if pc.reference == "rest" or k == 0 else reference_colours(views[k - 1], prev, triangles, pc, level)
+        src = came_from[k]
+        ref = rest_ref[level] if pc.reference == "rest" or src is None else reference_colours(views[src], prev, triangles, pc, level)
         return PhotoTerm(views[k], triangles, ref[0], ref[1], pc, level, weight)
 
     return photo

@@ -1,6 +1,7 @@
 """Tracking a fitted template from instant to instant (issue 20, part 2), and its glTF animation (pure maths + I/O).
 
-Each instant's scan is fitted starting from the previous instant's fit: :func:`sfm_face.fit.nonrigid.refine` with
+Each instant's scan is fitted starting from the previous instant's fit (``TrackConfig.order`` "outward": from its
+neighbour nearer the instant the start lies on best, :func:`tracking_order`): :func:`sfm_face.fit.nonrigid.refine` with
 the previous vertices as the start and as the springs' rest shape (so a still subject stays where it is, and a
 moving one is followed by the smallest bend that meets its scan), and no landmarks. One topology throughout.
 
@@ -47,6 +48,11 @@ class TrackConfig:
     # 0 lets a still subject drift (+10% in 6 instants in tests/test_fit.py, 0.27% -> 0.30%; slide 1: +0.6%)
     rest_first: bool = False  # the springs' rest shape is the first fit (``start``), not the previous instant's: each
     # instant is started from the previous one but bends only from the fit, so noise does not add up over the instants
+    rest_moving: float = 0.0  # with ``rest_first`` and ``hold``: the springs of the parts that moved and were followed rest
+    # on the fit of the instant it is tracked from, not on the first fit: a vertex's share is (1 - its ``hold`` weight: the
+    # first fit off the cloud) x (the same weight of the neighbour's fit with this width, a share of the diagonal: that fit on
+    # the cloud), the blend of both shapes between; the still parts and those no phone sees rest on the first fit, the jaw
+    # and the ears bend from their last pose, not back towards the first fit's (0: off)
     coarse: NonrigidConfig | None = None  # a first refinement of each instant before ``refine`` (None: none): e.g. stiff
     # as-rigid-as-possible springs, a wide matching distance and the scan -> template term, so that a part that turned
     # further than ``refine``'s matching distance (an ear) is caught before the fine refinement
@@ -55,8 +61,21 @@ class TrackConfig:
     # neighbours 3 times), falling to 0 at 2 ``hold``: the parts that did not move keep their place along the surface,
     # the moving ones are free (0: the same weight everywhere)
 
+    order: str = "forward"  # the order the instants are tracked in: "forward" from the first instant to the last, each
+    # from the one before; "outward" from the instant whose cloud ``start`` lies on best (:func:`nearest_instant`: the one
+    # nearest the start's pose) forward to the last, then from it backward to the first, each instant from its neighbour
+    # nearer that one (no instant is reached from the start in one jump across the widest motion)
+    passes: int = 1  # sweeps over the instants in the same order: after the first, each instant is refined again (its
+    # coarse and fine refinements) from its own fit of the sweep before, its photometric term taken anew there
+
     def __post_init__(self) -> None:
         check_value(self, "hold", lo=0.0, hi=1.0, why="share of the diagonal (0: off)")
+        check_value(self, "passes", lo=1, hi=10, integer=True, why="sweeps over the instants")
+        check_value(self, "rest_moving", lo=0.0, hi=1.0, why="share of the diagonal (0: off)")
+        if self.order not in ("forward", "outward"):
+            from sfm_face.errors import ConfigError
+
+            raise ConfigError(f"TrackConfig.order {self.order!r} is not one of ('forward', 'outward'); give one of them")
 
 
 def track(start: NDArray[np.float64], triangles: NDArray[np.int64], scans: Sequence[tuple[NDArray[np.float64], NDArray[np.int64]]],
@@ -75,58 +94,105 @@ def track(start: NDArray[np.float64], triangles: NDArray[np.int64], scans: Seque
     return [r.vertices for r in track_clouds(start, triangles, clouds, config)]
 
 
+def nearest_instant(start: NDArray[np.float64], clouds: Sequence[tuple[NDArray[np.float64], NDArray[np.float64]]]) -> int:
+    """The instant whose cloud ``start`` lies on best: the least median distance of its vertices to the cloud's nearest
+    point (ties: the first). ``TrackConfig.order`` "outward" tracks from it; `fit --frames` takes its photometric reference there.
+
+    Args:
+        start: (V, 3) the fit (of the mesh of every instant).
+        clouds: per instant, (S, 3) points and their normals.
+    """
+    from scipy.spatial import cKDTree
+
+    x = np.asarray(start, np.float64)
+    return int(np.argmin([np.median(cKDTree(np.asarray(pts, np.float64)).query(x)[0]) for pts, _ in clouds]))
+
+
+def tracking_order(n: int, order: str, first: int) -> list[tuple[int, int | None]]:
+    """(instant, the instant it starts from or None for the first one tracked) in the order :func:`track_clouds` fits them.
+
+    Args:
+        n: the number of instants.
+        order: ``TrackConfig.order``: "forward" (0, 1, ..., n - 1) or "outward" (``first``, ``first + 1``, ..., n - 1,
+            then ``first - 1``, ..., 0).
+        first: the instant tracked first with "outward" (0 <= first < n).
+    """
+    if order == "forward" or n == 0:
+        return [(k, k - 1 if k > 0 else None) for k in range(n)]
+    if not 0 <= first < n:
+        raise InputError(f"track: instant {first} to track first is not one of the {n} instants; give 0 to {n - 1}")
+    return [(first, None), *((k, k - 1) for k in range(first + 1, n)), *((k, k + 1) for k in range(first - 1, -1, -1))]
+
+
 def track_clouds(start: NDArray[np.float64], triangles: NDArray[np.int64], clouds: Sequence[tuple[NDArray[np.float64], NDArray[np.float64]]],
                  config: TrackConfig | None = None, *, diagonal: float | None = None,
                  targets: Callable[[int, NDArray[np.float64]], tuple[NDArray[np.int64], NDArray[np.float64]]] | None = None,
                  target_weight: float = 0.0,
-                 photo: Callable[[int, str, NDArray[np.float64]], Callable[[NDArray[np.float64]], Any] | None] | None = None) -> list[Refined]:
-    """:func:`track` on oriented point clouds: each instant's refinement, fitted from the previous one.
+                 photo: Callable[[int, str, NDArray[np.float64]], Callable[[NDArray[np.float64]], Any] | None] | None = None,
+                 first: int | None = None) -> list[Refined]:
+    """:func:`track` on oriented point clouds: each instant's refinement, fitted from its neighbour's (``TrackConfig.order``).
 
     Args:
         start: (V, 3) the template fitted to the first instant (or to the mesh of all instants).
         triangles: (F, 3) its triangles (outward normals by their winding).
         clouds: per instant, (S, 3) points and (S, 3) unit outward normals (a dense cloud: oriented patches).
-        config: the per-instant refinement.
+        config: the per-instant refinement and the order.
         diagonal: the length every weight's distance is a share of; None: each cloud's own bounding-box diagonal
             (a partial cloud's box changes from instant to instant: give the mesh's to keep the weights fixed).
         targets: ``targets(k, x)`` -> (M,) vertex indices and (M, 3) their targets at instant k (k >= 1), given the
             (V, 3) fit ``x`` of instant k - 1 (the image correspondences, :func:`sfm_face.fit.flow.flow_targets`);
-            they enter the refinement as its landmark term with the weight ``target_weight``. None: none.
+            they enter the refinement as its landmark term with the weight ``target_weight``. None: none. Needs the
+            order "forward" and one pass.
         photo: ``photo(k, "coarse" | "fine", x)`` -> the photometric term of instant k for that refinement (or None), given
-            the (V, 3) fit ``x`` of instant k - 1 (the start at k = 0; :class:`sfm_face.fit.photo.PhotoTerm`). None: none.
+            the (V, 3) fit ``x`` of the instant it is tracked from (``start`` for the first one tracked;
+            :class:`sfm_face.fit.photo.PhotoTerm`). None: none.
+        first: with the order "outward", the instant tracked first; None: :func:`nearest_instant` of ``start``.
     Returns:
-        One refinement per cloud (``vertices`` (V, 3), ``matched`` (V,), the energies).
+        One refinement per cloud, in the clouds' order (``vertices`` (V, 3), ``matched`` (V,), the energies).
     Raises:
-        InputError: a cloud without points, or points and normals of different shapes.
+        InputError: a cloud without points, or points and normals of different shapes; image targets with the order
+            "outward" or more than one pass.
     """
     cfg = config or TrackConfig()
-    x = first = np.asarray(start, np.float64)
+    first_fit = np.asarray(start, np.float64)
     tri = np.asarray(triangles, np.int64)
-    out: list[Refined] = []
+    n = len(clouds)
+    k0 = (first if first is not None else nearest_instant(first_fit, clouds)) if cfg.order == "outward" and n else 0
+    if targets is not None and target_weight > 0 and (cfg.order != "forward" or cfg.passes != 1):
+        raise InputError(f"track: instant {k0} is tracked first ({cfg.order}, {cfg.passes} pass(es)), but image "
+                         "targets run from each previous instant; give TrackConfig.order 'forward' and passes 1")
+    order = tracking_order(n, cfg.order, k0)
+    done: dict[int, Refined] = {}
     no_index = np.zeros(0, np.int64)
     no_points = np.zeros((0, 3))
-    for k, (pts, nrm) in enumerate(clouds):  # one refinement per instant (each a vectorised sparse solve)
-        pts = np.asarray(pts, np.float64)
-        if len(pts) == 0:
-            raise InputError(f"track: instant {k} has no scan points; give every instant a cloud (or leave the instant out)")
-        nrm = np.asarray(nrm, np.float64)
-        idx, goal, rcfg, ccfg = no_index, no_points, cfg.refine, cfg.coarse
-        if targets is not None and k > 0 and target_weight > 0:
-            idx, goal = targets(k, x)
-            rcfg = replace(cfg.refine, landmark=target_weight)
-            ccfg = replace(ccfg, landmark=target_weight) if ccfg is not None else None
-        rest = first if cfg.rest_first else x
-        diag = float(diagonal) if diagonal is not None else float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
-        weights = hold_weights(rest, tri, pts, cfg.hold * diag) if cfg.hold > 0 else None
-        prev = x
-        if ccfg is not None:
-            x = refine(x, tri, pts, nrm, idx, goal, ccfg, diagonal=diagonal, rest=rest, slide_weights=weights,
-                       photo=photo(k, "coarse", prev) if photo is not None else None).vertices
-        r = refine(x, tri, pts, nrm, idx, goal, rcfg, diagonal=diagonal, rest=rest, slide_weights=weights,
-                   photo=photo(k, "fine", prev) if photo is not None else None)
-        x = r.vertices
-        out.append(r)
-    return out
+    for sweep in range(cfg.passes):
+        for k, came_from in order:  # one refinement per instant (each a vectorised sparse solve)
+            pts, nrm = clouds[k]
+            pts = np.asarray(pts, np.float64)
+            if len(pts) == 0:
+                raise InputError(f"track: instant {k} has no scan points; give every instant a cloud (or leave the instant out)")
+            nrm = np.asarray(nrm, np.float64)
+            prev = first_fit if came_from is None else done[came_from].vertices  # the fit of the instant it is tracked from
+            x = done[k].vertices if sweep > 0 else prev  # a later sweep: from the instant's own fit of the sweep before
+            idx, goal, rcfg, ccfg = no_index, no_points, cfg.refine, cfg.coarse
+            if targets is not None and came_from is not None and target_weight > 0:
+                idx, goal = targets(k, prev)
+                rcfg = replace(cfg.refine, landmark=target_weight)
+                ccfg = replace(ccfg, landmark=target_weight) if ccfg is not None else None
+            rest = first_fit if cfg.rest_first else prev
+            diag = float(diagonal) if diagonal is not None else float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
+            weights = hold_weights(rest, tri, pts, cfg.hold * diag) if cfg.hold > 0 else None
+            if cfg.rest_first and cfg.rest_moving > 0 and weights is not None and came_from is not None:
+                # the parts that moved (the first fit off the cloud) and were followed (the neighbour's fit on it) bend from
+                # the neighbour's fit; the others, the parts no phone sees included, from the first fit
+                followed = (1.0 - weights) * hold_weights(prev, tri, pts, cfg.rest_moving * diag)
+                rest = (1.0 - followed[:, None]) * first_fit + followed[:, None] * prev
+            if ccfg is not None:
+                x = refine(x, tri, pts, nrm, idx, goal, ccfg, diagonal=diagonal, rest=rest, slide_weights=weights,
+                           photo=photo(k, "coarse", prev) if photo is not None else None).vertices
+            done[k] = refine(x, tri, pts, nrm, idx, goal, rcfg, diagonal=diagonal, rest=rest, slide_weights=weights,
+                             photo=photo(k, "fine", prev) if photo is not None else None)
+    return [done[k] for k in range(n)]
 
 
 def hold_weights(rest: NDArray[np.float64], triangles: NDArray[np.int64], points: NDArray[np.float64], hold: float) -> NDArray[np.float64]:
