@@ -19,7 +19,7 @@ import numpy as np
 import pycolmap
 
 from sfm_face import sparse
-from sfm_face.capture.decode import iter_frames
+from sfm_face.capture.decode import frame_times, iter_frames
 from sfm_face.config import FeatureConfig, MapperConfig, SparseConfig
 from sfm_face.evaluate.poses import (
     poses_from_reconstruction,
@@ -40,7 +40,9 @@ def test_front_pair_registers_with_the_qualisys_geometry(tmp_path: Path) -> None
     images.mkdir()
     sizes = {}
     for cam in CAMS:
-        frames = np.stack([f.image for k, f in enumerate(iter_frames(data / "videos" / f"{cam}.mp4")) if k % 4 == 0])
+        video = data / "videos" / f"{cam}.mp4"
+        every_4th = set(range(0, len(frame_times(video)), 4))  # the others are decoded but not converted to arrays
+        frames = np.stack([f.image for f in iter_frames(video, indices=every_4th)])
         cv2.imwrite(str(images / f"{cam}.png"), np.median(frames, axis=0).astype(np.uint8))  # the static room
         sizes[cam] = (frames.shape[2], frames.shape[1])
     photos = sorted((data / "calibration" / "intrinsics").glob("int_cam0?_img/*.jpg"))

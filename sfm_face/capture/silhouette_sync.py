@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
+import numba as nb
 import numpy as np
 from numpy.typing import NDArray
 
@@ -43,6 +44,12 @@ from sfm_face.progress import Progress
 from sfm_face.workspace import Workspace
 
 logger = logging.getLogger(__name__)
+
+#: Bytes of closed hull images :meth:`_Hull.uncovered` keeps (bit-packed; pose2sim: ~9 kB each, a pair's lag search ~3.5 MB).
+_HULL_CACHE_BYTES = 64 << 20
+#: Set bits of each byte value (``np.bitwise_count`` needs numpy 2; the project supports 1.26).
+_POPCOUNT = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(axis=1).astype(np.int64)
+
 
 def project_scaled(camera: Camera, X: NDArray[np.float64], scale: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Pixels (B, 2) of world points X (B, 3) in the camera's image scaled by ``scale`` (OpenCV convention: pixel
@@ -262,6 +269,8 @@ class _Hull:
             self.box.append((y0, y1, x0, x1))
             self.box_idx.append((v - y0) * (x1 - x0) + (u - x0))
         self._occupied: dict[tuple[int, int], NDArray[np.uint8]] = {}
+        self._hull_bits: dict[tuple[int, tuple[tuple[int, int], ...]], NDArray[np.uint8]] = {}
+        self._sil_bits: dict[tuple[int, int], NDArray[np.uint8]] = {}
 
     def occupied(self, view: int, frame: int) -> NDArray[np.uint8]:
         """(ceil(voxels / 8),) bits: whether each voxel projects into view's silhouette at that frame.
@@ -275,25 +284,59 @@ class _Hull:
         return occ
 
     def uncovered(self, frames: list[int], views: tuple[int, ...], carvers: tuple[int, ...]) -> NDArray[np.float64]:
-        """(V, 2) [silhouette pixels of view k the hull of the other carvers leaves uncovered, silhouette pixels] at one instant."""
-        occ = {j: self.occupied(j, frames[j]) for j in carvers}  # only the views that carve
+        """(V, 2) [silhouette pixels of view k the hull of the other carvers leaves uncovered, silhouette pixels] at one instant.
+
+        View k's closed hull image depends only on the other carvers' frames: it is kept (bit-packed, in k's box, until the
+        shifts change) and counted against k's silhouette by a popcount. The lag searches meet the same images many
+        times: a pair's 241 lags see each frame of the other view in most of them, and a joint search's candidates that
+        differ in view k's lag alone share k's image. The counts are those of the image drawn anew, bit for bit.
+        """
         out = np.zeros((len(self.masks), 2))
-        n = len(self.idx[0])
         for k in views:
-            packed = np.full(-(-n // 8), 255, np.uint8)
-            for j in carvers:
-                if j != k:
-                    packed &= occ[j]
-            hull = np.unpackbits(packed, count=n).view(bool)
-            h, w = self.hw[k]
-            y0, y1, x0, x1 = self.box[k]
-            img = np.zeros((y1 - y0) * (x1 - x0), np.uint8)
-            img[self.box_idx[k][hull]] = 255
-            img = cv2.morphologyEx(img.reshape(y1 - y0, x1 - x0), cv2.MORPH_CLOSE, self.kernel)
-            sil = self.masks[k][frames[k]].reshape(h, w)[y0:y1, x0:x1]
-            total = self.counts[k][frames[k]]
-            out[k] = (total - np.count_nonzero(sil & (img != 0)), total)
+            others = tuple((j, frames[j]) for j in carvers if j != k)
+            img = self._hull_bits.get((k, others))
+            if img is None:
+                img = self._hull_image(k, others)
+            f = frames[k]
+            sil = self._sil_bits.get((k, f))
+            if sil is None:
+                y0, y1, x0, x1 = self.box[k]
+                sil = self._sil_bits[(k, f)] = np.packbits(self.masks[k][f].reshape(self.hw[k])[y0:y1, x0:x1])
+            total = self.counts[k][f]
+            out[k] = (total - int(_POPCOUNT[sil & img].sum()), total)
         return out
+
+    def _hull_image(self, k: int, others: tuple[tuple[int, int], ...]) -> NDArray[np.uint8]:
+        """View k's box, bit-packed: the pixels of the voxels every (view, frame) of ``others`` sees, closed (3x3)."""
+        n = len(self.idx[0])
+        occ = np.stack([self.occupied(j, f) for j, f in others]) if others else np.full((1, -(-n // 8)), 255, np.uint8)
+        y0, y1, x0, x1 = self.box[k]
+        img = np.zeros((y1 - y0) * (x1 - x0), np.uint8)
+        _draw_hull(occ, self.box_idx[k], img)
+        bits = np.packbits(cv2.morphologyEx(img.reshape(y1 - y0, x1 - x0), cv2.MORPH_CLOSE, self.kernel))
+        if len(self._hull_bits) * bits.nbytes >= _HULL_CACHE_BYTES:
+            self._hull_bits.clear()  # what is kept changes the time only, never a count
+        self._hull_bits[(k, others)] = bits
+        return bits
+
+
+@nb.njit(cache=True)
+def _draw_hull(occ: NDArray[np.uint8], pixel: NDArray[np.int64], img: NDArray[np.uint8]) -> None:
+    """``img[pixel[i]] = 255`` for the voxels i whose bit (``np.packbits`` order) is set in every row of ``occ`` (m, ceil(n / 8)).
+
+    One pass over the bytes, a byte at a time: the numpy version (unpack, boolean index, scatter) was most of the sync's time.
+    """
+    n = len(pixel)
+    for b in range(occ.shape[1]):
+        v = occ[0, b]
+        for r in range(1, occ.shape[0]):
+            v &= occ[r, b]
+        if v == 0:
+            continue
+        for bit in range(8):
+            i = 8 * b + bit
+            if i < n and (v >> (7 - bit)) & 1:
+                img[pixel[i]] = 255
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -164,11 +164,13 @@ def warp_kernel(
                 # zh = z_j / s with s the depth along the reference ray: z_j > 0 where zh has the sign of s
                 if not np.float32(zh * sgn) > 0:
                     inside = False
+                    break
                 zs = zh if abs(zh) >= np.float32(1e-9) else np.float32(1e-9)
                 u[m] = np.float32(xh / zs)
                 v[m] = np.float32(yh / zs)
                 if not (u[m] >= 0.5 and u[m] <= w - 0.5 and v[m] >= 0.5 and v[m] <= h - 0.5):
                     inside = False
+                    break
             if not inside:
                 continue
             # the pyramid level whose pixel matches one grid step there: geometric mean of the two axes' steps

@@ -456,7 +456,9 @@ def _residuals(views: list[View], cams: Cameras, g: RefGrid, ref: NDArray[np.int
     Their squared sum over a view is 2 (1 - NCC).
     """
     bn, _ = warp_samples(views, cams, g, ref, centre, normal, S, mu=mu)
-    return (bn - g.ref_samples()) / np.float32(mu)
+    bn -= g.ref_samples()  # in place (bn is new): the same float32 operations without two more (B, K, mu^2) arrays
+    bn /= np.float32(mu)
+    return bn
 
 
 def _levenberg(
@@ -469,13 +471,12 @@ def _levenberg(
     The residuals are the differences of the normalised samples, so the cost is sum over S of 2 (1 - NCC):
     the same optimum as PMVS's mean (1 - NCC). ``unit`` is the depth of one pixel of displacement (B,).
     A view that leaves the image during a step makes that step fail for the patch. Per iteration: one
-    evaluation of the three perturbed patches and one of the trial step.
+    evaluation of the three perturbed patches and one of the trial step. The perturbed patches of a patch
+    whose last step failed are where they were, so its Jacobian is kept rather than evaluated again
+    (the same values: every patch's samples are computed on their own).
     """
     B = len(ref)
     M = mu * mu
-    rep3 = np.repeat(np.arange(B), 3)
-    g3 = g.take(rep3)
-    S3, ref3 = S[rep3], ref[rep3]
     h = np.array([0.1, np.radians(2.0), np.radians(2.0)])  # forward-difference steps: 0.1 px of depth, 2 degrees
     lam = np.full(B, 1e-2)
     r0 = _residuals(views, cams, g, ref, C + t[:, None] * d0, normal, S, mu=mu)
@@ -484,15 +485,26 @@ def _levenberg(
     cost = (r0 * r0).sum((1, 2), dtype=np.float64)
     active = np.ones(B, bool)
     eye = np.eye(3)
+    J = np.zeros((B, 3, r0.shape[1] * M), np.float32)
+    moved = np.ones(B, bool)  # patches whose Jacobian is out of date
     for _ in range(iterations):
         e1, e2 = tangent_axes(normal)
-        tt = t[:, None] + eye[None, 0] * (h[0] * unit)[:, None]
-        nn = normal[:, None, :] + np.tan(h[1]) * eye[None, :, 1, None] * e1[:, None, :] + np.tan(h[2]) * eye[None, :, 2, None] * e2[:, None, :]
-        nn /= np.linalg.norm(nn, axis=2, keepdims=True)
-        cent = C[:, None, :] + tt[..., None] * d0[:, None, :]
-        rk = _residuals(views, cams, g3, ref3, cent.reshape(-1, 3), nn.reshape(-1, 3), S3, mu=mu).reshape(B, 3, -1, M)
-        J = (rk - r0[:, None]) * np.where(valid, np.float32(1), np.float32(0))[:, None, :, None]
-        J = np.nan_to_num(J, nan=0.0, posinf=0.0, neginf=0.0).reshape(B, 3, -1) / h.astype(np.float32)[None, :, None]
+        rows = np.nonzero(moved)[0]
+        if len(rows):
+            rep3 = np.repeat(rows, 3)
+            tt = t[rows, None] + eye[None, 0] * (h[0] * unit[rows])[:, None]
+            nn = (normal[rows, None, :] + np.tan(h[1]) * eye[None, :, 1, None] * e1[rows, None, :]
+                  + np.tan(h[2]) * eye[None, :, 2, None] * e2[rows, None, :])
+            nn /= np.linalg.norm(nn, axis=2, keepdims=True)
+            cent = C[rows, None, :] + tt[..., None] * d0[rows, None, :]
+            rk = _residuals(views, cams, g.take(rep3), ref[rep3], cent.reshape(-1, 3), nn.reshape(-1, 3), S[rep3],
+                            mu=mu).reshape(len(rows), 3, -1, M)
+            rk -= r0[rows, None]  # in place, as the other large arrays here: the same operations, less memory to fill
+            rk *= np.where(valid[rows], np.float32(1), np.float32(0))[:, None, :, None]
+            np.nan_to_num(rk, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+            Jr = rk.reshape(len(rows), 3, -1)
+            Jr /= h.astype(np.float32)[None, :, None]
+            J[rows] = Jr
         H = np.einsum("bkm,blm->bkl", J, J).astype(np.float64)
         grad = np.einsum("bkm,bm->bk", J, r0.reshape(B, -1)).astype(np.float64)
         Hd = H + (lam[:, None, None] * eye[None]) * (np.einsum("bkk->bk", H)[:, :, None] + 1e-9)
@@ -504,13 +516,15 @@ def _levenberg(
         n1 /= np.linalg.norm(n1, axis=1, keepdims=True)
         r1 = _residuals(views, cams, g, ref, C + t1[:, None] * d0, n1, S, mu=mu)
         lost = (valid & np.isnan(r1).any(2)).any(1)
-        r1 = np.where(valid[..., None], np.nan_to_num(r1), np.float32(0))
+        np.nan_to_num(r1, copy=False)
+        r1[~valid] = 0
         c1 = (r1 * r1).sum((1, 2), dtype=np.float64)
         facing = np.einsum("bi,bi->b", n1, -t1[:, None] * d0) > 0
         acc = active & ~lost & facing & (c1 < cost)
+        moved = acc
         t = np.where(acc, t1, t)
         normal = np.where(acc[:, None], n1, normal)
-        r0 = np.where(acc[:, None, None], r1, r0)
+        r0[acc] = r1[acc]
         cost = np.where(acc, c1, cost)
         lam = np.where(acc, lam * 0.3, lam * 4.0)
         active &= lam < 1e3
