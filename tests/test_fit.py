@@ -400,18 +400,26 @@ def _decimated(head: tuple[np.ndarray, np.ndarray, dict[str, int]], faces: int) 
     return np.asarray(m.vertices), np.asarray(m.triangles, np.int64), np.asarray(dec.vertices), np.asarray(dec.triangles, np.int64)
 
 
-def test_tracking_does_not_drift_and_follows_the_jaw(head: tuple[np.ndarray, np.ndarray, dict[str, int]], tmp_path: Path) -> None:
-    import pygltflib
-
-    from sfm_face.fit.track import track, write_animation_glb
-
+def _tracking_start(head: tuple[np.ndarray, np.ndarray, dict[str, int]]
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, np.random.Generator, np.ndarray, np.ndarray]:
+    """The tracking tests' start: the head and its 1700-face decimation (a template moved by a smooth field), the
+    diagonal, the noise generator, the still head with 0.1% noise and the template fitted to it (the first instant)."""
     gv, gf, tv, tf = _decimated(head, 1700)
     diag = float(np.linalg.norm(gv.max(axis=0) - gv.min(axis=0)))
     names = {k: int(np.argmin(np.linalg.norm(tv - head[0][i], axis=1))) for k, i in head[2].items()}
     rng = np.random.default_rng(2)
     still = gv + rng.normal(0, 0.001 * diag, gv.shape)
     template = Template(vertices=smooth_field(tv, amplitude=0.02, seed=0), triangles=tf, landmarks=names, source="t", landmarks_source="t")
-    first = fit_mesh(template, still, gf, {k: tv[i] for k, i in names.items()}).vertices  # the fit of the first instant
+    first = fit_mesh(template, still, gf, {k: tv[i] for k, i in names.items()}).vertices
+    return gv, gf, tv, tf, diag, rng, still, first
+
+
+def test_tracking_does_not_drift_and_follows_the_jaw(head: tuple[np.ndarray, np.ndarray, dict[str, int]], tmp_path: Path) -> None:
+    import pygltflib
+
+    from sfm_face.fit.track import track, write_animation_glb
+
+    gv, gf, tv, tf, diag, rng, still, first = _tracking_start(head)  # the fit of the first instant
     frames = track(first, tf, [(still, gf)] * 6)
     p90 = [np.percentile(np.linalg.norm(x - tv, axis=1), 90) / diag for x in frames]
     assert p90[-1] <= 1.1 * p90[0] and p90[-1] < 0.01, p90  # a still subject: measured 0.37% -> 0.37% in 6 instants (slide 0: +10%)
@@ -452,13 +460,7 @@ def test_moving_parts_bend_from_their_last_pose(head: tuple[np.ndarray, np.ndarr
     from sfm_face.fit.frames import TRACK
     from sfm_face.fit.track import track_clouds
 
-    gv, gf, tv, tf = _decimated(head, 1700)
-    diag = float(np.linalg.norm(gv.max(axis=0) - gv.min(axis=0)))
-    names = {k: int(np.argmin(np.linalg.norm(tv - head[0][i], axis=1))) for k, i in head[2].items()}
-    rng = np.random.default_rng(2)
-    still = gv + rng.normal(0, 0.001 * diag, gv.shape)
-    template = Template(vertices=smooth_field(tv, amplitude=0.02, seed=0), triangles=tf, landmarks=names, source="t", landmarks_source="t")
-    first = fit_mesh(template, still, gf, {k: tv[i] for k, i in names.items()}).vertices
+    gv, gf, tv, tf, diag, rng, still, first = _tracking_start(head)  # the fit of the first instant
     motion = DeformConfig(parts=(DeformPart.JAW, DeformPart.EARS))
     times = [0.0, 0.25, 0.5, 0.75, 1.0]  # rest to fully open
     clouds = []

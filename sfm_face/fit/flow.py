@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from sfm_face.geometry.mesh import raycasting_scene, rays_to
 from sfm_face.images import natural_key, read_image
 
 logger = logging.getLogger(__name__)
@@ -130,15 +131,7 @@ def triangulate(centres: NDArray[np.float64], directions: NDArray[np.float64], v
 def _visible(vertices: NDArray[np.float64], triangles: NDArray[np.int64], normals: NDArray[np.float64],
              centre: NDArray[np.float64], min_cos: float = 0.05) -> NDArray[np.bool_]:
     """(V,) the vertices a camera at ``centre`` sees: facing it and the first thing its ray meets (the mesh itself)."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(triangles.astype(np.uint32)))
-    ray = vertices - centre
-    dist = np.linalg.norm(ray, axis=1)
-    dirs = ray / dist[:, None]
-    hit = scene.cast_rays(o3d.core.Tensor(np.concatenate([np.repeat(centre[None], len(vertices), 0), dirs], 1).astype(np.float32)))
-    t = hit["t_hit"].numpy().astype(np.float64)
+    dist, dirs, t = rays_to(raycasting_scene(vertices, triangles), centre, vertices)
     facing = np.einsum("ij,ij->i", normals, -dirs) > min_cos
     return facing & (t >= dist * (1 - 1e-3) - 1e-6 * dist.max())
 

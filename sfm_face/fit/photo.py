@@ -32,6 +32,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -39,6 +40,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from sfm_face.config import check_value
+from sfm_face.geometry.mesh import raycasting_scene, rays_to
 
 logger = logging.getLogger(__name__)
 
@@ -137,18 +139,11 @@ def _sample(stack: NDArray[np.float32], uv: NDArray[np.float64], level: int) -> 
     return out[:, 0], out[:, 1:] / s, inside
 
 
-def _visible(points: NDArray[np.float64], normals: NDArray[np.float64], vertices: NDArray[np.float64], triangles: NDArray[np.int64],
-             centre: NDArray[np.float64], min_cos: float) -> NDArray[np.bool_]:
-    """(N,) points a camera at ``centre`` sees: facing it and not hidden by the mesh (a ray cast onto its triangles)."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(triangles.astype(np.uint32)))
-    ray = points - centre
-    dist = np.linalg.norm(ray, axis=1)
-    dirs = ray / np.maximum(dist, 1e-300)[:, None]
-    hit = scene.cast_rays(o3d.core.Tensor(np.concatenate([np.repeat(centre[None], len(points), 0), dirs], 1).astype(np.float32)))
-    t = hit["t_hit"].numpy().astype(np.float64)
+def _visible(points: NDArray[np.float64], normals: NDArray[np.float64], scene: Any, centre: NDArray[np.float64],
+             min_cos: float) -> NDArray[np.bool_]:
+    """(N,) points a camera at ``centre`` sees: facing it and not hidden by the mesh (``scene``: its
+    :func:`sfm_face.geometry.mesh.raycasting_scene`)."""
+    dist, dirs, t = rays_to(scene, centre, points)
     facing = np.einsum("ij,ij->i", normals, -dirs) >= min_cos
     return facing & (t >= dist * (1 - 2e-3))
 
@@ -186,9 +181,10 @@ def reference_colours(views: Sequence[View], vertices: NDArray[np.float64], tria
     pts = np.einsum("sj,fjk->fsk", bary, vertices[tri]).reshape(-1, 3)
     nrm = np.repeat(_face_normals(vertices, tri), len(bary), axis=0)
     total, count = np.zeros(len(pts)), np.zeros(len(pts))
+    scene = raycasting_scene(vertices, tri)  # one scene, every view's rays
     for view in views:
         uv, _, front = _project(view, pts)
-        vis = _visible(pts, nrm, vertices, tri, view.centre, config.min_cos) & front
+        vis = _visible(pts, nrm, scene, view.centre, config.min_cos) & front
         val, _, inside = _sample(view.pyramid[level], uv, level)
         ok = vis & inside
         total[ok] += val[ok]
@@ -229,7 +225,8 @@ class PhotoTerm:
         energy = 0.0
         used = 0
         if self.seen is None:  # the phones that see each sample, fixed for this term (the refinement's start)
-            self.seen = [_visible(pts, nrm, x, tri, view.centre, self.cfg.min_cos) & self.ref_ok for view in self.views]
+            scene = raycasting_scene(x, tri)
+            self.seen = [_visible(pts, nrm, scene, view.centre, self.cfg.min_cos) & self.ref_ok for view in self.views]
         for view, seen in zip(self.views, self.seen, strict=True):
             uv, J, front = _project(view, pts)
             vis = seen & front

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -23,4 +25,32 @@ def vertex_normals(vertices: NDArray[np.float64], triangles: NDArray[np.int64]) 
     return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
 
 
-__all__ = ["vertex_normals"]
+def raycasting_scene(vertices: NDArray[np.float64], triangles: NDArray[np.int64]) -> Any:
+    """Open3D's ray-casting scene of a triangle mesh ((V, 3) vertices, (F, 3) triangles; float32 inside): build it once
+    per mesh and cast the rays of every camera into it (:func:`rays_to`)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices).astype(np.float32)), o3d.core.Tensor(np.asarray(triangles).astype(np.uint32)))
+    return scene
+
+
+def rays_to(scene: Any, centre: NDArray[np.float64], points: NDArray[np.float64]
+            ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The rays from a camera at ``centre`` (3,) towards (N, 3) points, cast into a :func:`raycasting_scene`.
+
+    Returns:
+        (N,) the points' distances, (N, 3) the unit directions, and (N,) the distance at which each ray first meets the
+        mesh (inf: never): a point the camera sees (not hidden by the mesh) has the second at least the first, up to a
+        tolerance the caller chooses.
+    """
+    import open3d as o3d
+
+    ray = points - centre
+    dist = np.linalg.norm(ray, axis=1)
+    dirs = ray / np.maximum(dist, 1e-300)[:, None]
+    hit = scene.cast_rays(o3d.core.Tensor(np.concatenate([np.repeat(centre[None], len(points), 0), dirs], 1).astype(np.float32)))
+    return dist, dirs, hit["t_hit"].numpy().astype(np.float64)
+
+
+__all__ = ["raycasting_scene", "rays_to", "vertex_normals"]
