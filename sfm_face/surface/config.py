@@ -90,6 +90,8 @@ class MeshConfig:
     threads: int = 1  # Poisson threads (-1: all cores). One: Open3D's threaded Poisson sums in the order threads finish, so two runs
     # differ in the last bits and now and then by a triangle (the 480x270 sample: 43243 vs 43244); one thread gives the same mesh every
     # run for ~10% more time (demo depth 10: 6.3-7.1 s against 5.3-6.2 s on 2 cores; 1M head: 30 s against 23-25 s)
+    # More threads also risk a crash: Open3D's threaded Poisson segfaults now and then (Open3D issue 6828; about one call in
+    # 2000 small ones here), which kills the run with no message (the stage's outputs are atomic, so a rerun resumes)
 
     def __post_init__(self) -> None:
         check_value(self, "octree_depth", lo=1, hi=16, integer=True, flag="--octree-depth",

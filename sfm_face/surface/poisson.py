@@ -80,7 +80,7 @@ def poisson(
     point_weight: float = 4.0,
     scale: float = 1.1,
     linear_fit: bool = False,
-    threads: int = -1,
+    threads: int = 1,
     min_points: int = 50,
 ) -> Mesh:
     """Screened Poisson surface of an oriented cloud (Kazhdan & Hoppe 2013).
@@ -94,7 +94,9 @@ def poisson(
         point_weight: screening weight alpha (pymeshlab only; Open3D uses PoissonRecon's 4).
         scale: bounding cube / cloud bounds.
         linear_fit: linear iso-vertex placement.
-        threads: worker threads (-1 all).
+        threads: worker threads (-1 all). One by default: Open3D's threaded Poisson crashes the process now and then
+            (a segmentation fault, Open3D issue 6828; here about one call in 2000 small ones, and one CI run lost a
+            test worker to it), and its sums depend on the order the threads finish.
         min_points: smallest accepted cloud.
     Returns:
         The closed (untrimmed) mesh with per-vertex densities (Open3D) or None (pymeshlab), in
