@@ -104,6 +104,13 @@ def warp_kernel(
     M = mu * mu
     c0 = (mu // 2) * mu + mu // 2
     half = (mu - 1) / 2.0
+    # the grid offsets of sample m (column m % mu, row m // mu), once per call instead of two integer divisions per
+    # sample of every pair (the same float32 values)
+    offx = np.empty(M, np.float32)
+    offy = np.empty(M, np.float32)
+    for m in range(M):
+        offx[m] = np.float32(m % mu - half)
+        offy[m] = np.float32(m // mu - half)
     for b in nb.prange(B):
         r = ref[b]
         n0, n1, n2 = normal[b, 0], normal[b, 1], normal[b, 2]
@@ -156,8 +163,8 @@ def warp_kernel(
             w, h = size[j, 0], size[j, 1]
             inside = True
             for m in range(M):
-                ix = np.float32(m % mu - half)
-                iy = np.float32(m // mu - half)
+                ix = offx[m]
+                iy = offy[m]
                 xh = np.float32(np.float32(ax0 + np.float32(gx1 * ix)) + np.float32(gx2 * iy))
                 yh = np.float32(np.float32(ay0 + np.float32(gy1 * ix)) + np.float32(gy2 * iy))
                 zh = np.float32(np.float32(az0 + np.float32(gz1 * ix)) + np.float32(gz2 * iy))

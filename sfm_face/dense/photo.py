@@ -420,11 +420,19 @@ def optimise(
         facing = np.einsum("bci,bci->bc", nor, (C[:, None, :] - cent)) > 0
         return np.where(facing, sc, -np.inf)
 
+    here: NDArray[np.float64] | None = None  # score of the patch where it is (depth t, normal), once evaluated
     for it in range(iterations):
         ts = t[:, None] + hd[:, None] * offs_d[None]
         cent = C[:, None, :] + ts[..., None] * d0[:, None, :]
-        sc = evaluate(cent, np.repeat(normal[:, None, :], len(offs_d), axis=1))
+        if here is None:
+            sc = evaluate(cent, np.repeat(normal[:, None, :], len(offs_d), axis=1))
+        else:
+            # offset 0 is where the patch is (t + 0 h = t, the same centre bit for bit): its score is known
+            sc = np.empty((B, len(offs_d)))
+            sc[:, 0] = here
+            sc[:, 1:] = evaluate(cent[:, 1:], np.repeat(normal[:, None, :], len(offs_d) - 1, axis=1))
         best = np.argmax(sc, axis=1)
+        here = sc[np.arange(B), best]
         t = ts[np.arange(B), best]
         if it == iterations - 1:
             # Parabola through (t - h, t, t + h) when the best is the centre of the three.
@@ -440,7 +448,9 @@ def optimise(
             nc = normal[:, None, :] + ta[None, :, 0, None] * e1[:, None, :] + ta[None, :, 1, None] * e2[:, None, :]
             nc /= np.linalg.norm(nc, axis=2, keepdims=True)
             sc = evaluate(np.repeat(centre[:, None, :], len(grid_n), axis=1), nc)
-            normal = nc[np.arange(B), np.argmax(sc, axis=1)]
+            pick = np.argmax(sc, axis=1)
+            normal = nc[np.arange(B), pick]
+            here = sc[np.arange(B), pick]
             hn = hn * 0.5
         hd = hd * 0.5
     if lm_iterations > 0:
@@ -501,7 +511,7 @@ def _levenberg(
                             mu=mu).reshape(len(rows), 3, -1, M)
             rk -= r0[rows, None]  # in place, as the other large arrays here: the same operations, less memory to fill
             rk *= np.where(valid[rows], np.float32(1), np.float32(0))[:, None, :, None]
-            np.nan_to_num(rk, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+            np.copyto(rk, np.float32(0), where=~np.isfinite(rk))  # nan_to_num(nan=posinf=neginf=0) in one pass less
             Jr = rk.reshape(len(rows), 3, -1)
             Jr /= h.astype(np.float32)[None, :, None]
             J[rows] = Jr
