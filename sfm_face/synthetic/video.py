@@ -252,47 +252,102 @@ def _write_mp4(
     audio: NDArray[np.float32] | None,
     config: VideoConfig,
 ) -> None:
+    """Render the frames (this thread) and encode them (H.264, audio) on a thread of their own.
+
+    The encoders run where nothing else does: on the rendering thread, libx264's output for the same frames depended
+    on the numpy linear algebra run between its calls (2 of 4 phones of a Spot render decoded up to 35 grey levels
+    apart from one run to the next, one encoder thread or not; docs/rig.md "Limits"). On a thread of its own it is the
+    same every run, and rendering and encoding overlap.
+    """
+    import queue
+    import threading
+
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.mp4")
     w, h = config.rig.width, config.rig.height
-    with av.open(str(tmp), mode="w") as container:
-        vs = container.add_stream("libx264", rate=Fraction(config.fps).limit_denominator(1001))
-        vs.width = w
-        vs.height = h
-        vs.pix_fmt = "yuv420p"
-        vs.time_base = TIME_BASE
-        vs.codec_context.time_base = TIME_BASE
-        vs.options = {"crf": str(config.crf), "preset": config.preset}
-        astream = None
-        if audio is not None:
-            astream = container.add_stream(config.audio_codec, rate=config.audio_rate)
-            astream.layout = "mono"
-            astream.time_base = Fraction(1, config.audio_rate)
-        for j, p in enumerate(pts):
-            img = render_frame(j)
-            frame = av.VideoFrame.from_ndarray(img, format="rgb24")
-            frame.pts = int(p)
-            frame.time_base = TIME_BASE
-            for packet in vs.encode(frame):
-                container.mux(packet)
-        for packet in vs.encode():
-            container.mux(packet)
-        if astream is not None and audio is not None:
-            chunk = 1024  # the AAC frame size
-            for i0 in range(0, len(audio), chunk):
-                a = audio[i0 : i0 + chunk].reshape(1, -1)
-                if config.audio_codec == "aac":
-                    af = av.AudioFrame.from_ndarray(np.ascontiguousarray(a), format="fltp", layout="mono")
-                else:
-                    a16 = np.ascontiguousarray(np.round(a * 32767.0).astype(np.int16))
-                    af = av.AudioFrame.from_ndarray(a16, format="s16", layout="mono")
-                af.sample_rate = config.audio_rate
-                af.pts = i0
-                af.time_base = Fraction(1, config.audio_rate)
-                for packet in astream.encode(af):
+    frames: queue.Queue[NDArray[np.uint8] | None] = queue.Queue(maxsize=4)
+    failed: list[BaseException] = []
+
+    def encode() -> None:
+        with av.open(str(tmp), mode="w") as container:
+            vs = container.add_stream("libx264", rate=Fraction(config.fps).limit_denominator(1001))
+            vs.width = w
+            vs.height = h
+            vs.pix_fmt = "yuv420p"
+            vs.time_base = TIME_BASE
+            vs.codec_context.time_base = TIME_BASE
+            vs.options = {"crf": str(config.crf), "preset": config.preset}
+            astream = None
+            if audio is not None:
+                astream = container.add_stream(config.audio_codec, rate=config.audio_rate)
+                astream.layout = "mono"
+                astream.time_base = Fraction(1, config.audio_rate)
+            for p in pts:
+                img = frames.get()
+                if img is None:  # the renderer failed: it raises in the calling thread
+                    return
+                frame = av.VideoFrame.from_ndarray(img, format="rgb24")
+                frame.pts = int(p)
+                frame.time_base = TIME_BASE
+                for packet in vs.encode(frame):
                     container.mux(packet)
-            for packet in astream.encode():
+            for packet in vs.encode():
                 container.mux(packet)
+            if astream is not None and audio is not None:
+                chunk = 1024  # the AAC frame size
+                for i0 in range(0, len(audio), chunk):
+                    a = audio[i0 : i0 + chunk].reshape(1, -1)
+                    if config.audio_codec == "aac":
+                        af = av.AudioFrame.from_ndarray(np.ascontiguousarray(a), format="fltp", layout="mono")
+                    else:
+                        a16 = np.ascontiguousarray(np.round(a * 32767.0).astype(np.int16))
+                        af = av.AudioFrame.from_ndarray(a16, format="s16", layout="mono")
+                    af.sample_rate = config.audio_rate
+                    af.pts = i0
+                    af.time_base = Fraction(1, config.audio_rate)
+                    for packet in astream.encode(af):
+                        container.mux(packet)
+                for packet in astream.encode():
+                    container.mux(packet)
+
+    def run() -> None:
+        try:
+            encode()
+        except BaseException as e:  # handed to the rendering thread, which raises it
+            failed.append(e)
+            while True:  # unblock the renderer
+                try:
+                    frames.get_nowait()
+                except queue.Empty:
+                    break
+
+    encoder = threading.Thread(target=run, name=f"encode-{path.stem}", daemon=True)
+    encoder.start()
+    try:
+        for j in range(len(pts)):
+            img = render_frame(j)
+            while not failed:
+                try:
+                    frames.put(img, timeout=0.5)
+                    break
+                except queue.Full:
+                    continue
+            if failed:
+                break
+    except BaseException:
+        while encoder.is_alive():  # tell the encoder to stop (it may be waiting for a frame)
+            try:
+                frames.put(None, timeout=0.5)
+                break
+            except queue.Full:
+                continue
+        encoder.join()
+        tmp.unlink(missing_ok=True)
+        raise
+    encoder.join()
+    if failed:
+        tmp.unlink(missing_ok=True)
+        raise failed[0]
     tmp.replace(path)
 
 
