@@ -257,7 +257,8 @@ def _write_mp4(
     The encoders run where nothing else does: on the rendering thread, libx264's output for the same frames depended
     on the numpy linear algebra run between its calls (2 of 4 phones of a Spot render decoded up to 35 grey levels
     apart from one run to the next, one encoder thread or not; docs/rig.md "Limits"). On a thread of its own it is the
-    same every run, and rendering and encoding overlap.
+    same in most runs, not all (3 of 4 Spot renders gave the same files; the fourth differed in one phone), and
+    rendering and encoding overlap.
     """
     import queue
     import threading
@@ -315,32 +316,25 @@ def _write_mp4(
             encode()
         except BaseException as e:  # handed to the rendering thread, which raises it
             failed.append(e)
-            while True:  # unblock the renderer
-                try:
-                    frames.get_nowait()
-                except queue.Empty:
-                    break
+
+    def hand_over(item: NDArray[np.uint8] | None) -> bool:
+        """Queue ``item`` for the encoder; False when the encoder has stopped (it failed)."""
+        while encoder.is_alive():
+            try:
+                frames.put(item, timeout=0.5)
+                return True
+            except queue.Full:
+                continue
+        return False
 
     encoder = threading.Thread(target=run, name=f"encode-{path.stem}", daemon=True)
     encoder.start()
     try:
         for j in range(len(pts)):
-            img = render_frame(j)
-            while not failed:
-                try:
-                    frames.put(img, timeout=0.5)
-                    break
-                except queue.Full:
-                    continue
-            if failed:
+            if not hand_over(render_frame(j)):
                 break
     except BaseException:
-        while encoder.is_alive():  # tell the encoder to stop (it may be waiting for a frame)
-            try:
-                frames.put(None, timeout=0.5)
-                break
-            except queue.Full:
-                continue
+        hand_over(None)  # tell the encoder to stop
         encoder.join()
         tmp.unlink(missing_ok=True)
         raise
