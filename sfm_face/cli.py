@@ -915,7 +915,7 @@ def dense_cmd(
     workspace: Annotated[Path, typer.Argument(help="Workspace with a sparse model (sparse/0) from `sfm-face sparse`.")],
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo the stage even if dense/points.ply is current.")] = False,
     config_file: Annotated[Path | None, typer.Option("--config", help="JSON object of DenseConfig options (see docs/dense.md); CLI options override it.")] = None,
-    level: Annotated[int | None, typer.Option(help="Pyramid level of the patches: 0 full size, 1 half (PMVS2's default, faster); default: 0 up to 4 MP of registered pixels, else 1.")] = None,
+    level: Annotated[int | None, typer.Option(help="Pyramid level of the patches: 0 full size, 1 half (PMVS2's default, faster); default: 0 up to 4 MP of registered pixels (inside the masks where there are masks), else 1.")] = None,
     min_images: Annotated[int | None, typer.Option(help="Images a patch needs, reference included (default 3, PMVS2).")] = None,
     two_view: Annotated[bool | None, typer.Option("--two-view/--no-two-view", help="Accept 2-image patches with a stricter NCC (default: when <= 4 images).")] = None,
     rounds: Annotated[int | None, typer.Option(help="Expand + filter rounds (default 3).")] = None,

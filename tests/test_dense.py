@@ -850,3 +850,35 @@ def test_protrusion_options_out_of_range_are_config_errors() -> None:
                 {"zone_floor_tilt_deg": 90.0}, {"zone_floor_min_patches": 2}, {"zone_floor_hypotheses": 0}):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             DenseConfig(**bad)
+
+
+def test_auto_level_counts_the_pixels_inside_the_masks(tmp_path: Path) -> None:
+    """The automatic level goes by the reference pixels, an image with a mask counting those inside its mask only:
+    15 views of 960x540 (7.8 MP) are at level 1 without masks, at level 0 with masks of a tenth of the frame (the
+    Spot ring: 0.8 MP inside its masks); a mask missing for one image counts its whole frame."""
+    import pycolmap
+
+    from sfm_face.dense.stage import resolve_level
+
+    W, H, N = 960, 540, 15
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=W, height=H, params=[800.0, 800.0, W / 2, H / 2], camera_id=1))
+    for k in range(N):
+        rec.add_image_with_trivial_frame(pycolmap.Image(image_id=k + 1, name=f"p{k}.png", camera_id=1),
+                                         pycolmap.Rigid3d(pycolmap.Rotation3d(np.eye(3)), np.array([0.1 * k, 0.0, 0.0])))
+    assert all(im.has_pose for im in rec.images.values())
+    ws = Workspace(tmp_path / "ws").create()
+    assert resolve_level(DenseConfig(), rec, ws).level == 1  # no masks: 7.8 MP
+    ws.masks_dir.mkdir(parents=True, exist_ok=True)
+    mask = np.zeros((H, W), np.uint8)
+    mask[100:280, 300:588] = 255  # 180 x 288 = 51840 px, a tenth of the frame
+    for k in range(N):
+        cv2.imwrite(str(ws.mask_path(f"p{k}.png")), mask)
+    assert resolve_level(DenseConfig(), rec, ws).level == 0  # 0.78 MP inside the masks
+    assert resolve_level(DenseConfig(), rec).level == 1  # without the workspace: every pixel (fit --frames' rule)
+    assert resolve_level(DenseConfig(auto_level_pixels=0.7e6), rec, ws).level == 1
+    for k in range(8):
+        ws.mask_path(f"p{k}.png").unlink()  # 8 whole frames (4.1 MP) + 7 masks
+    assert resolve_level(DenseConfig(), rec, ws).level == 1
+    assert resolve_level(DenseConfig(level=1), rec, ws).level == 1  # a level given is kept
+    assert resolve_level(DenseConfig(level=0), rec).level == 0

@@ -18,7 +18,9 @@ class DenseConfig:
     mask_margin_px: int = 3  # masks (WS/masks: the subject's outline) are grown by this many pixels: the contour patches
     # search the silhouette inside the grown mask (every dense figure in docs/dense.md was measured with outlines grown by 3 px)
     level: int | None = None  # pyramid level of the reference samples; None: 0 up to `auto_level_pixels`, else 1 (PMVS2 uses 1)
-    auto_level_pixels: float = 4.0e6  # registered pixels in all (measured: Spot 4 x 960x540 = 2.1 MP at level 0 in ~8 s; temple 16 x 640x480 = 4.9 MP at level 1 in ~48 s)
+    auto_level_pixels: float = 4.0e6  # registered pixels in all, inside the masks where an image has one (stage.resolve_level; measured:
+    # Spot 4 x 960x540 = 2.1 MP, 0.2 MP in the masks, at level 0 in ~8 s; the Spot ring 15 x 960x540 = 7.8 MP, 0.8 MP in the masks, at
+    # level 0 in ~30 s, docs/dense.md "Level on the Spot ring"; temple 16 x 640x480 = 4.9 MP, no masks, at level 1 in ~35-48 s)
     patch_size: int = 7  # mu: the patch is a mu x mu grid of samples (PMVS2 `wsize` 7)
     cell_size: int = 2  # beta1: cell side in pixels at `level` (PMVS2 `csize` 2)
     min_images: int = 3  # images (reference included) a patch needs (PMVS2 `minImageNum` 3)

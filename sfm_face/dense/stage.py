@@ -31,21 +31,36 @@ def points_path(workspace: Workspace) -> Path:
     return workspace.dense_points_path
 
 
-def resolve_level(config: DenseConfig, rec: object) -> DenseConfig:
+def resolve_level(config: DenseConfig, rec: object, workspace: Workspace | None = None) -> DenseConfig:
     """``config`` with ``level`` set: when None, 0 up to ``auto_level_pixels`` reference pixels in all, else 1.
 
     The reference pixels are those of the registered images, or of ``max_references`` of them (their mean size) when
-    that is fewer: the patches are laid out in the reference images only.
+    that is fewer: the patches are laid out in the reference images only. With ``workspace``, an image that has a mask
+    there counts the pixels inside its mask only: patches lie inside the masks, so the work (and the time) grows with
+    the subject's area, not the frame's (the Spot ring, 15 x 960x540 = 7.8 MP, has 0.8 MP inside its masks).
     """
     if config.level is not None:
         return config
-    sizes = [im.camera.width * im.camera.height for im in rec.images.values() if im.has_pose]  # type: ignore[attr-defined]
+    images = [im for im in rec.images.values() if im.has_pose]  # type: ignore[attr-defined]
+    sizes = []
+    for im in images:
+        inside = mask_pixels(workspace, im.name) if workspace is not None else None
+        sizes.append(float(im.camera.width * im.camera.height if inside is None else inside))
     pixels = float(sum(sizes))
     if 0 < config.max_references < len(sizes):
         pixels *= config.max_references / len(sizes)
     level = 0 if pixels <= config.auto_level_pixels else 1
-    logger.info("dense: %.1f MP of reference images, level %d", pixels / 1e6, level)
+    logger.info("dense: %.1f MP of reference images (inside the masks where there are masks), level %d", pixels / 1e6, level)
     return dataclasses.replace(config, level=level)
+
+
+def mask_pixels(workspace: Workspace, image_name: str) -> int | None:
+    """Pixels inside the image's mask (``WS/masks``), or None when it has no mask (or an unreadable one: the views say so)."""
+    path = workspace.mask_path(image_name)
+    if not path.exists():
+        return None
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    return None if m is None else int(np.count_nonzero(m))
 
 
 def resolve_protrusion(config: DenseConfig, workspace: Workspace) -> DenseConfig:
@@ -152,7 +167,7 @@ def run(workspace: Workspace, config: DenseConfig, *, overwrite: bool = False, p
     if st.current:
         return st.skipped(out)
     t0 = time.perf_counter()
-    config = resolve_protrusion(resolve_level(config, rec), workspace)
+    config = resolve_protrusion(resolve_level(config, rec, workspace), workspace)
     views, index = load_views(workspace, rec, levels=config.level + 3, mask_margin_px=config.mask_margin_px)  # type: ignore[operator]
     t1 = time.perf_counter()
     points, tracks = seed_points(rec, index)
