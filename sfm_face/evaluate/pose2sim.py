@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from sfm_face.capture.decode import iter_frames, probe
+from sfm_face.synthetic.video import x264_options
 
 CAMS = ("cam01", "cam02", "cam03", "cam04")  # the four video cameras, phone1..phone4 in that order
 
@@ -27,7 +28,7 @@ def trim_copy(src: Path, dst: Path, skip: int) -> None:
         vo = co.add_stream("libx264", rate=60)
         vo.width, vo.height = vi.codec_context.width, vi.codec_context.height
         vo.pix_fmt = "yuv420p"
-        vo.options = {"crf": "23", "preset": "ultrafast"}
+        vo.options = x264_options(crf=23, preset="ultrafast")
         vo.time_base = tb
         vo.codec_context.time_base = tb
         for j, f in enumerate(ci.decode(vi)):

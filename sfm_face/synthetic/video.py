@@ -244,6 +244,28 @@ def make_audio(
     return np.clip(sig, -1.0, 1.0).astype(np.float32)
 
 
+def x264_options(*, crf: int | str, preset: str) -> dict[str, str]:
+    """libx264 options (PyAV's ``stream.options``) under which the same frames give the same file on every run.
+
+    libx264's AVX-512 routines made the output depend on where the buffers lie in memory: the same 12 frames gave 2-3
+    different files in 5 runs, and the same 5 runs with address randomisation off (``setarch -R``) one file. With
+    x264's assembly up to AVX2 (or none) they gave one file in 6 of 6 runs (docs/rig.md "Limits"). So on a CPU with
+    AVX-512 (as numpy detects it) x264 is held to AVX2, which every AVX-512 CPU has; elsewhere it detects the CPU as
+    usual. The file still depends on the CPU's instruction sets (x264's assembly and C differ in rounding).
+    """
+    options = {"crf": str(crf), "preset": preset}
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as cpu
+    except ImportError:  # numpy < 2
+        try:
+            from numpy.core._multiarray_umath import __cpu_features__ as cpu  # type: ignore[no-redef]
+        except ImportError:
+            cpu = {}
+    if cpu.get("AVX512F") and cpu.get("AVX2"):
+        options["x264-params"] = "asm=AVX2"
+    return options
+
+
 def _write_mp4(
     path: Path,
     *,
@@ -252,14 +274,8 @@ def _write_mp4(
     audio: NDArray[np.float32] | None,
     config: VideoConfig,
 ) -> None:
-    """Render the frames (this thread) and encode them (H.264, audio) on a thread of their own.
-
-    The encoders run where nothing else does: on the rendering thread, libx264's output for the same frames depended
-    on the numpy linear algebra run between its calls (2 of 4 phones of a Spot render decoded up to 35 grey levels
-    apart from one run to the next, one encoder thread or not; docs/rig.md "Limits"). On a thread of its own it is the
-    same in most runs, not all (3 of 4 Spot renders gave the same files; the fourth differed in one phone), and
-    rendering and encoding overlap.
-    """
+    """Render the frames (this thread) and encode them (H.264 with :func:`x264_options`, audio) on a thread of their own,
+    so that rendering and encoding overlap."""
     import queue
     import threading
 
@@ -277,7 +293,7 @@ def _write_mp4(
             vs.pix_fmt = "yuv420p"
             vs.time_base = TIME_BASE
             vs.codec_context.time_base = TIME_BASE
-            vs.options = {"crf": str(config.crf), "preset": config.preset}
+            vs.options = x264_options(crf=config.crf, preset=config.preset)
             astream = None
             if audio is not None:
                 astream = container.add_stream(config.audio_codec, rate=config.audio_rate)
