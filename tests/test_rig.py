@@ -110,10 +110,11 @@ def test_rig_mode_beats_the_single_instant(rig_run: tuple[Workspace, dict], spot
     # 10 points, below the spread of both figures over runs; what rig mode adds is also bounded absolutely below.
     assert c_rig >= c_one + 0.10, (c_rig, c_one)
     # Measured at 960x540 (scripts/bench_rig.py --size 960x540, three runs): 0.208-0.260% at 93-94%
-    # completeness, against the issue's 0.3%; the single best instant 68-71% (0.27-0.37%). The
-    # incremental mapping is not repeatable from run to run (shared focal length 0.8% long in one
-    # run), so the test allows 0.33%. At 640x360: 0.32-0.38% (the pixel is 0.25% of the diagonal
-    # there, 0.17% here); docs/rig.md.
+    # completeness, against the issue's 0.3%; the single best instant 68-71% (0.27-0.37%). Those
+    # runs moved because the synthetic videos did (libx264's AVX-512 assembly, fixed: docs/rig.md
+    # "Limits"); a render still depends on the CPU's instruction sets (shared focal length 0.8% long
+    # in one run), so the test allows 0.33%. At 640x360: 0.32-0.38% (the pixel is 0.25% of the
+    # diagonal there, 0.17% here); docs/rig.md.
     assert rig["surface"]["accuracy_rel"] < 0.0033, rig["surface"]
     assert c_rig > 0.85, rig["surface"]
 
