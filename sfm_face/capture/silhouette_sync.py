@@ -27,6 +27,7 @@ from __future__ import annotations
 import itertools
 import json
 import logging
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,8 +48,6 @@ logger = logging.getLogger(__name__)
 
 #: Bytes of closed hull images :meth:`_Hull.uncovered` keeps (bit-packed; pose2sim: ~9 kB each, a pair's lag search ~3.5 MB).
 _HULL_CACHE_BYTES = 64 << 20
-#: Set bits of each byte value (``np.bitwise_count`` needs numpy 2; the project supports 1.26).
-_POPCOUNT = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(axis=1).astype(np.int64)
 
 
 def project_scaled(camera: Camera, X: NDArray[np.float64], scale: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -242,45 +241,60 @@ class _Hull:
         self.uv = [p[inside] for p in proj]
         self.num_voxels = int(inside.sum())
         self.kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+        # per view: its last shift, and its voxels' pixel indices and whether they are in its image and union mask there;
+        # its occupancy bits per frame at that shift
+        self._pixels: dict[int, tuple[tuple[float, float], NDArray[np.int64], NDArray[np.bool_]]] = {}
+        self._occupied: dict[int, dict[int, NDArray[np.uint64]]] = {}
         self.set_shifts([(0.0, 0.0)] * len(cams))
 
     def set_shifts(self, shifts: list[tuple[float, float]]) -> None:
         """Shift each view's projections by (du, dv) analysis pixels; voxels leaving a view's image or its union mask drop out."""
         idx, ok_all = [], np.ones(len(self.uv[0]), bool)
         for k, uv in enumerate(self.uv):
-            h, w = self.hw[k]
-            u = np.round(uv[:, 0] + shifts[k][0]).astype(np.int64)
-            v = np.round(uv[:, 1] + shifts[k][1]).astype(np.int64)
-            ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-            i = np.where(ok, v * w + u, 0)
-            ok &= self.union[k][i]
+            last = self._pixels.get(k)
+            if last is not None and last[0] == tuple(shifts[k]):  # the shift searches move one view at a time
+                _, i, ok = last
+            else:
+                h, w = self.hw[k]
+                u = np.round(uv[:, 0] + shifts[k][0]).astype(np.int64)
+                v = np.round(uv[:, 1] + shifts[k][1]).astype(np.int64)
+                ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+                i = np.where(ok, v * w + u, 0)
+                ok &= self.union[k][i]
+                self._pixels[k] = (tuple(shifts[k]), i, ok)
+                self._occupied[k] = {}  # the view's occupancy bits follow its own shift only
             ok_all &= ok
             idx.append(i)
-        self.idx = [i[ok_all] for i in idx]
+        # The voxels every view keeps, as a row of bits ANDed into every hull image: the views' occupancy bits cover all
+        # the grid's voxels, so that a view's stay valid while only the other views' shifts move.
+        self.valid = _words(np.packbits(ok_all, bitorder="little"))
         self.shifts = [tuple(s) for s in shifts]
-        # Each view's hull image is drawn only in the box of its voxels' pixels, grown by 2 px: the 3x3 closing
+        # Each view's hull image is drawn only in the box of its kept voxels' pixels, grown by 2 px: the 3x3 closing
         # reaches 1 px, so inside the box it is the full image's closing, and outside the box both are empty.
         self.box, self.box_idx = [], []
-        for k, i in enumerate(self.idx):
+        for k, i in enumerate(idx):
             h, w = self.hw[k]
             v, u = np.divmod(i, w)
-            y0, y1 = (max(int(v.min()) - 2, 0), min(int(v.max()) + 3, h)) if len(i) else (0, 0)
-            x0, x1 = (max(int(u.min()) - 2, 0), min(int(u.max()) + 3, w)) if len(i) else (0, 0)
+            vk, uk = v[ok_all], u[ok_all]
+            y0, y1 = (max(int(vk.min()) - 2, 0), min(int(vk.max()) + 3, h)) if len(vk) else (0, 0)
+            x0, x1 = (max(int(uk.min()) - 2, 0), min(int(uk.max()) + 3, w)) if len(uk) else (0, 0)
             self.box.append((y0, y1, x0, x1))
-            self.box_idx.append((v - y0) * (x1 - x0) + (u - x0))
-        self._occupied: dict[tuple[int, int], NDArray[np.uint8]] = {}
+            self.box_idx.append((v - y0) * (x1 - x0) + (u - x0))  # in the box wherever ``valid`` is set
         self._hull_bits: dict[tuple[int, tuple[tuple[int, int], ...]], NDArray[np.uint8]] = {}
         self._sil_bits: dict[tuple[int, int], NDArray[np.uint8]] = {}
 
-    def occupied(self, view: int, frame: int) -> NDArray[np.uint8]:
-        """(ceil(voxels / 8),) bits: whether each voxel projects into view's silhouette at that frame.
+    def occupied(self, view: int, frame: int) -> NDArray[np.uint64]:
+        """(ceil(grid voxels / 64),) words: bit b of word w says whether voxel 64 w + b projects into view's silhouette at
+        that frame (:func:`_words`; the bits past the last voxel are 0; a voxel outside the view's image has any bit:
+        :attr:`valid` masks it).
 
-        Kept, bit-packed, until the shifts change: the lattice searches score the same frames many times.
+        Kept, bit-packed, until the view's shift changes: the lattice searches score the same frames many times, and the
+        shift search moves one view's shift at a time.
         """
-        key = (view, frame)
-        occ = self._occupied.get(key)
+        cache = self._occupied[view]
+        occ = cache.get(frame)
         if occ is None:
-            occ = self._occupied[key] = np.packbits(self.masks[view][frame][self.idx[view]])
+            occ = cache[frame] = _words(np.packbits(self.masks[view][frame][self._pixels[view][1]], bitorder="little"))
         return occ
 
     def uncovered(self, frames: list[int], views: tuple[int, ...], carvers: tuple[int, ...]) -> NDArray[np.float64]:
@@ -303,13 +317,12 @@ class _Hull:
                 y0, y1, x0, x1 = self.box[k]
                 sil = self._sil_bits[(k, f)] = np.packbits(self.masks[k][f].reshape(self.hw[k])[y0:y1, x0:x1])
             total = self.counts[k][f]
-            out[k] = (total - int(_POPCOUNT[sil & img].sum()), total)
+            out[k] = (total - _and_count(sil, img), total)
         return out
 
     def _hull_image(self, k: int, others: tuple[tuple[int, int], ...]) -> NDArray[np.uint8]:
-        """View k's box, bit-packed: the pixels of the voxels every (view, frame) of ``others`` sees, closed (3x3)."""
-        n = len(self.idx[0])
-        occ = np.stack([self.occupied(j, f) for j, f in others]) if others else np.full((1, -(-n // 8)), 255, np.uint8)
+        """View k's box, bit-packed: the pixels of the kept voxels every (view, frame) of ``others`` sees, closed (3x3)."""
+        occ = np.stack([self.valid, *(self.occupied(j, f) for j, f in others)])
         y0, y1, x0, x1 = self.box[k]
         img = np.zeros((y1 - y0) * (x1 - x0), np.uint8)
         _draw_hull(occ, self.box_idx[k], img)
@@ -320,23 +333,54 @@ class _Hull:
         return bits
 
 
-@nb.njit(cache=True)
-def _draw_hull(occ: NDArray[np.uint8], pixel: NDArray[np.int64], img: NDArray[np.uint8]) -> None:
-    """``img[pixel[i]] = 255`` for the voxels i whose bit (``np.packbits`` order) is set in every row of ``occ`` (m, ceil(n / 8)).
+def _words(packed: NDArray[np.uint8]) -> NDArray[np.uint64]:
+    """Bytes of ``np.packbits(..., bitorder="little")`` as (ceil(len / 8),) words, zero-padded: bit b of word w is bit
+    8 w + b of the packing, whatever the machine's byte order."""
+    out = np.zeros(-(-len(packed) // 8) * 8, np.uint8)
+    out[: len(packed)] = packed
+    w = out.view(np.uint64)
+    return w if sys.byteorder == "little" else w.byteswap()
 
-    One pass over the bytes, a byte at a time: the numpy version (unpack, boolean index, scatter) was most of the sync's time.
+
+#: Index of the lowest set bit of each byte value (0 for 0).
+_LOWEST_BIT = np.array([0] + [(x & -x).bit_length() - 1 for x in range(1, 256)], np.int64)
+#: Set bits of each byte value (``np.bitwise_count`` needs numpy 2; the project supports 1.26).
+_POPCOUNT = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(axis=1).astype(np.int64)
+
+
+@nb.njit(cache=True)
+def _draw_hull(occ: NDArray[np.uint64], pixel: NDArray[np.int64], img: NDArray[np.uint8]) -> None:
+    """``img[pixel[i]] = 255`` for the voxels i whose bit (:func:`_words`' order) is set in every row of ``occ``
+    (m, ceil(n / 64)).
+
+    One pass over the words, a byte at a time, each set bit found by :data:`_LOWEST_BIT` (a hull holds ~15% of the
+    grid's voxels: a loop over every bit mostly tests zeros). The numpy version (unpack, boolean index, scatter) was
+    most of the sync's time.
     """
     n = len(pixel)
-    for b in range(occ.shape[1]):
-        v = occ[0, b]
+    for w in range(occ.shape[1]):
+        v = occ[0, w]
         for r in range(1, occ.shape[0]):
-            v &= occ[r, b]
-        if v == 0:
-            continue
-        for bit in range(8):
-            i = 8 * b + bit
-            if i < n and (v >> (7 - bit)) & 1:
-                img[pixel[i]] = 255
+            v &= occ[r, w]
+        base = 64 * w
+        while v != 0:
+            byte = np.int64(v & np.uint64(255))
+            while byte != 0:
+                i = base + _LOWEST_BIT[byte]
+                if i < n:
+                    img[pixel[i]] = 255
+                byte &= byte - 1
+            v >>= np.uint64(8)
+            base += 8
+
+
+@nb.njit(cache=True)
+def _and_count(a: NDArray[np.uint8], b: NDArray[np.uint8]) -> int:
+    """Set bits of ``a & b`` (two bit-packed images of one size)."""
+    total = 0
+    for i in range(len(a)):
+        total += _POPCOUNT[a[i] & b[i]]
+    return total
 
 
 @dataclass(frozen=True, kw_only=True)
