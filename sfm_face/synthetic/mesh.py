@@ -18,6 +18,7 @@ A mesh has either (`corner_uvs`, `texture`) or `vertex_colors`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -95,13 +96,27 @@ def _parse_mtl_map_kd(mtl_path: Path) -> Path | None:
     return None
 
 
-def _load_obj(path: Path) -> TexturedMesh:
+@dataclass(frozen=True, kw_only=True)
+class _ObjGeometry:
+    """What :func:`_parse_obj` reads of an OBJ's text (read-only arrays)."""
+
+    vertices: NDArray[np.float64]  # (V, 3)
+    triangles: NDArray[np.int64]  # (F, 3) vertex indices (polygons fan-triangulated)
+    tex_idx: NDArray[np.int64]  # (F, 3) index into ``uvs`` of each corner, -1 where none
+    uvs: NDArray[np.float64]  # (T, 2) the vt rows
+    mtllib: str | None  # the first mtllib
+
+
+@functools.lru_cache(maxsize=4)
+def _parse_obj(text: str) -> _ObjGeometry:
+    """Parse an OBJ's text, kept for the last 4 texts: a Python loop over the lines (~0.35 s of CPU for the sample head's
+    3 MB), and the test suite renders the same head ~15 times from files in different folders."""
     verts: list[list[float]] = []
     uvs: list[list[float]] = []
     faces_v: list[list[int]] = []
     faces_t: list[list[int]] = []
     mtllib: str | None = None
-    for line in path.read_text(errors="replace").splitlines():
+    for line in text.splitlines():
         parts = line.split()
         if not parts:
             continue
@@ -127,17 +142,29 @@ def _load_obj(path: Path) -> TexturedMesh:
                 faces_t.append([ti[0], ti[k], ti[k + 1]])
         elif key == "mtllib" and mtllib is None:
             mtllib = line.split(None, 1)[1].strip()
-    if not verts or not faces_v:
+    out = _ObjGeometry(vertices=np.asarray(verts, np.float64).reshape(-1, 3), triangles=np.asarray(faces_v, np.int64).reshape(-1, 3),
+                       tex_idx=np.asarray(faces_t, np.int64).reshape(-1, 3), uvs=np.asarray(uvs, np.float64).reshape(-1, 2),
+                       mtllib=mtllib)
+    for a in (out.vertices, out.triangles, out.tex_idx, out.uvs):
+        a.flags.writeable = False
+    return out
+
+
+def _load_obj(path: Path) -> TexturedMesh:
+    geo = _parse_obj(path.read_text(errors="replace"))
+    if not len(geo.vertices) or not len(geo.triangles):
         raise InputError(f"{path}: OBJ has no vertices or no faces; export the mesh with faces")
-    vertices = np.asarray(verts, np.float64)
-    triangles = np.asarray(faces_v, np.int64)
-    tex_idx = np.asarray(faces_t, np.int64)
+    vertices = geo.vertices.copy()
+    triangles = geo.triangles.copy()
+    tex_idx = geo.tex_idx
+    mtllib = geo.mtllib
+    uvs = geo.uvs
     texture = None
     corner_uvs = None
     map_kd = _parse_mtl_map_kd(path.parent / mtllib) if mtllib else None
-    if map_kd is not None and uvs and (tex_idx >= 0).all():
+    if map_kd is not None and len(uvs) and (tex_idx >= 0).all():
         texture = _read_image_rgb(map_kd)
-        corner_uvs = np.asarray(uvs, np.float64)[tex_idx]
+        corner_uvs = uvs[tex_idx]
     else:
         logger.warning("%s: no usable map_Kd texture or UVs; rendering it uniform grey", path)
     colors = None if texture is not None else np.full((len(vertices), 3), 0.7, np.float32)

@@ -15,6 +15,7 @@ inward-facing box (barn walls, straw floor) shaded with |n . l|. Gaussian sensor
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 from dataclasses import dataclass
 
@@ -138,9 +139,21 @@ def make_backdrop(
         corner_uvs=np.asarray(uvs, np.float64),
         face_normals=np.asarray(normals, np.float64),
         is_floor=np.asarray(floor, bool),
-        wall_texture=barn_texture(texture_px, seed=seed),
-        floor_texture=straw_texture(texture_px, seed=seed + 7),
+        wall_texture=_backdrop_textures(texture_px, seed)[0],
+        floor_texture=_backdrop_textures(texture_px, seed)[1],
     )
+
+
+@functools.lru_cache(maxsize=1)
+def _backdrop_textures(texture_px: int, seed: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """The backdrop's wall (:func:`barn_texture`, ``seed``) and floor (:func:`straw_texture`, ``seed + 7``) textures, read
+    only: made once per process for the last size and seed (2 x 48 MB kept at 2048 px). They cost ~1.9 s of CPU at 2048
+    px, and every capture rendered with the same render options has the same two (the test suite renders ~20)."""
+    wall = barn_texture(texture_px, seed=seed)
+    floor = straw_texture(texture_px, seed=seed + 7)
+    wall.flags.writeable = False
+    floor.flags.writeable = False
+    return wall, floor
 
 
 _STATIC_VIEWS_KEPT = 4  # cameras whose static part `RenderScene.render` keeps (a video renders one phone at a time)

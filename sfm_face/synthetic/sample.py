@@ -780,13 +780,43 @@ def make_sample_head(out_dir: Path | str, config: SampleHeadConfig | None = None
     cfg = config or SampleHeadConfig()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    head = _build(cfg)
+    files = _head_files(cfg)
     png = out_dir / "head_texture.png"
-    if not cv2.imwrite(str(png), np.round(head.texture[:, :, ::-1] * 255).astype(np.uint8)):
-        raise InputError(f"{png}: cannot write texture; check that the folder is writable")
-    (out_dir / "head.mtl").write_text(
-        "newmtl coat\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd head_texture.png\n"
-    )
+    try:
+        png.write_bytes(files.png)
+    except OSError as exc:
+        raise InputError(f"{png}: cannot write texture; check that the folder is writable") from exc
+    (out_dir / "head.mtl").write_text(files.mtl)
+    obj = out_dir / "head.obj"
+    tmp = obj.with_name("head.tmp.obj")
+    tmp.write_text(files.obj)
+    tmp.replace(obj)
+    (out_dir / "landmarks.json").write_text(files.landmarks)
+    logger.info("sample head: %d vertices, %d triangles -> %s in %.2f s", files.num_vertices, files.num_triangles, obj,
+                time.perf_counter() - t0)
+    return obj
+
+
+@dataclass(frozen=True, kw_only=True)
+class _HeadFiles:
+    """What `make_sample_head` writes for one config."""
+
+    png: bytes  # head_texture.png
+    mtl: str  # head.mtl
+    obj: str  # head.obj
+    landmarks: str  # landmarks.json
+    num_vertices: int  # vertices of the mesh
+    num_triangles: int  # triangles of the mesh
+
+
+@functools.lru_cache(maxsize=4)
+def _head_files(config: SampleHeadConfig) -> _HeadFiles:
+    """The files of the head of ``config``, made once per process for each of the last 4 configs (~6 MB each at the
+    defaults): building and encoding them costs ~0.8 s of CPU, and the test suite writes the default head ~10 times."""
+    head = _build(config)
+    ok, png = cv2.imencode(".png", np.round(head.texture[:, :, ::-1] * 255).astype(np.uint8))  # cv2.imwrite's bytes
+    if not ok:
+        raise RuntimeError("OpenCV could not encode the sample head's texture as PNG")
     faces = np.stack([head.triangles + 1, head.uv_index + 1], axis=2).reshape(-1, 6)
     text = "".join([
         "# procedural cow's head (sfm_face.synthetic.sample), +y up, +z face, metres\n",
@@ -796,11 +826,6 @@ def make_sample_head(out_dir: Path | str, config: SampleHeadConfig | None = None
         ("vt {:.6f} {:.6f}\n" * len(head.uvs)).format(*head.uvs.ravel().tolist()),
         ("f {}/{} {}/{} {}/{}\n" * len(faces)).format(*faces.ravel().tolist()),
     ])
-    obj = out_dir / "head.obj"
-    tmp = obj.with_name("head.tmp.obj")
-    tmp.write_text(text)
-    tmp.replace(obj)
-    (out_dir / "landmarks.json").write_text(json.dumps(head.landmarks, indent=1) + "\n")
-    logger.info("sample head: %d vertices, %d triangles -> %s in %.2f s",
-                len(head.vertices), len(head.triangles), obj, time.perf_counter() - t0)
-    return obj
+    return _HeadFiles(png=png.tobytes(), mtl="newmtl coat\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd head_texture.png\n", obj=text,
+                      landmarks=json.dumps(head.landmarks, indent=1) + "\n", num_vertices=len(head.vertices),
+                      num_triangles=len(head.triangles))
