@@ -351,11 +351,16 @@ def test_modes_leftovers_and_up_to_date(tiny: dict[str, object]) -> None:
     assert not (ws / ".sparse.zz9.tmp").exists() and not (ws / "dense" / ".points.ply.q1.tmp.ply").exists()
     assert oct((ws / "mesh" / "poisson_d6.ply").stat().st_mode & 0o777) == oct(0o644)
     assert oct((ws / "manifests" / "mesh.json").stat().st_mode & 0o777) == oct(0o644)
-    t0 = time.perf_counter()
+    outputs = [p for d in ("sparse", "dense", "mesh", "texture") for p in sorted((ws / d).rglob("*"))]
+    before = {str(p): p.stat().st_mtime_ns for p in outputs}
     r = sfm("run", str(tiny["images"]), "-o", str(ws), *run_args(tiny))
     assert r.returncode == 0, r.stdout + r.stderr
     assert "nothing to redo" in r.stderr.replace("\n", " "), r.stderr
-    assert time.perf_counter() - t0 < 0.6 * float(tiny["seconds"])  # type: ignore[arg-type]
+    # Nothing was redone: no stage output was written again, and every stage says it is up to date (this asserted a
+    # time, under 0.6 of a full run, before: it failed on a loaded machine, where a process's start-up alone took that).
+    assert {str(p): p.stat().st_mtime_ns for p in outputs} == before
+    stages = Workspace(ws).read_report()["stages"]
+    assert all(stages[s]["up_to_date"] for s in ("features", "matching", "mapping", "dense", "mesh", "texture")), stages
     with open(ws / "dense" / "points.ply", "r+b") as f:
         f.truncate(1000)
     r = sfm("mesh", str(ws), *MESH, "--overwrite")

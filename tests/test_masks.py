@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import cv2
@@ -174,9 +173,9 @@ def test_stage_writes_resumes_copies_and_removes(synthetic_videos: Path, tmp_pat
     assert m.shape == (180, 320) and set(np.unique(m)) <= {0, 255}
     fig = ws.read_report()["stages"]["masks"]
     assert 0.05 < fig["phones"]["phone1"]["mean_coverage"] < 0.4 and fig["seconds"] > 0
-    t0 = time.perf_counter()
-    masks.run(ws, MOTION)  # current: skipped
-    assert time.perf_counter() - t0 < 0.5
+    written = {str(p): p.stat().st_mtime_ns for p in ws.masks_dir.rglob("*")}
+    assert not masks.run(ws, MOTION).ran  # current: skipped, nothing written again (this asserted < 0.5 s before)
+    assert {str(p): p.stat().st_mtime_ns for p in ws.masks_dir.rglob("*")} == written
     # FILE mode from a copy of these masks; NONE removes the folder.
     src = tmp_path / "user_masks"
     import shutil
