@@ -129,6 +129,7 @@ def render_long_videos(out: Path, duration_s: float, *, renders_per_s: float, se
         frame_pts,
         make_audio,
         subject_pose,
+        x264_options,
     )
 
     videos = out / "videos"
@@ -155,7 +156,7 @@ def render_long_videos(out: Path, duration_s: float, *, renders_per_s: float, se
             vs = container.add_stream("libx264", rate=Fraction(30))
             vs.width, vs.height, vs.pix_fmt = 960, 540, "yuv420p"
             vs.time_base = vs.codec_context.time_base = TIME_BASE
-            vs.options = {"crf": "18", "preset": "veryfast"}
+            vs.options = x264_options(crf=18, preset="veryfast")  # one seed, one file (docs/rig.md "Limits")
             ast = container.add_stream("aac", rate=cfg.audio_rate)
             ast.layout = "mono"
             ast.time_base = Fraction(1, cfg.audio_rate)

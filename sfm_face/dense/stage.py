@@ -16,7 +16,7 @@ from sfm_face.dense.config import DenseConfig
 from sfm_face.dense.patches import Patches
 from sfm_face.dense.ply import write_points_ply
 from sfm_face.dense.pmvs import densify
-from sfm_face.dense.views import View, load_views
+from sfm_face.dense.views import View, load_views, read_mask
 from sfm_face.progress import Progress
 from sfm_face.workspace import StageResult, Workspace
 
@@ -41,26 +41,17 @@ def resolve_level(config: DenseConfig, rec: object, workspace: Workspace | None 
     """
     if config.level is not None:
         return config
-    images = [im for im in rec.images.values() if im.has_pose]  # type: ignore[attr-defined]
     sizes = []
-    for im in images:
-        inside = mask_pixels(workspace, im.name) if workspace is not None else None
-        sizes.append(float(im.camera.width * im.camera.height if inside is None else inside))
+    for im in (im for im in rec.images.values() if im.has_pose):  # type: ignore[attr-defined]
+        w, h = im.camera.width, im.camera.height
+        mask = read_mask(workspace.mask_path(im.name), (h, w)) if workspace is not None else None
+        sizes.append(float(w * h if mask is None else np.count_nonzero(mask)))
     pixels = float(sum(sizes))
     if 0 < config.max_references < len(sizes):
         pixels *= config.max_references / len(sizes)
     level = 0 if pixels <= config.auto_level_pixels else 1
     logger.info("dense: %.1f MP of reference images (inside the masks where there are masks), level %d", pixels / 1e6, level)
     return dataclasses.replace(config, level=level)
-
-
-def mask_pixels(workspace: Workspace, image_name: str) -> int | None:
-    """Pixels inside the image's mask (``WS/masks``), or None when it has no mask (or an unreadable one: the views say so)."""
-    path = workspace.mask_path(image_name)
-    if not path.exists():
-        return None
-    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    return None if m is None else int(np.count_nonzero(m))
 
 
 def resolve_protrusion(config: DenseConfig, workspace: Workspace) -> DenseConfig:

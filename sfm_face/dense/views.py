@@ -103,7 +103,7 @@ def load_views(workspace: Workspace, rec: object, *, levels: int, mask_margin_px
         if im.camera_id not in maps_cache:
             maps_cache[im.camera_id] = pinhole_maps(cam)
         maps = maps_cache[im.camera_id]
-        mask = _read_mask(workspace.mask_path(im.name), bgr.shape[:2])
+        mask = read_mask(workspace.mask_path(im.name), bgr.shape[:2])
         if mask is not None and mask_margin_px > 0:
             k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * mask_margin_px + 1, 2 * mask_margin_px + 1))
             mask = cv2.dilate(mask.astype(np.uint8), k) > 0
@@ -121,7 +121,8 @@ def load_views(workspace: Workspace, rec: object, *, levels: int, mask_margin_px
     return views, index
 
 
-def _read_mask(path: Path, shape: tuple[int, ...]) -> NDArray[np.bool_] | None:
+def read_mask(path: Path, shape: tuple[int, ...]) -> NDArray[np.bool_] | None:
+    """The mask at ``path`` (True inside), or None when there is none; an unreadable one, or one not of ``shape`` (h, w), is an InputError."""
     if not path.exists():
         return None
     m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)

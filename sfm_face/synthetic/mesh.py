@@ -156,15 +156,12 @@ def _load_obj(path: Path) -> TexturedMesh:
         raise InputError(f"{path}: OBJ has no vertices or no faces; export the mesh with faces")
     vertices = geo.vertices.copy()
     triangles = geo.triangles.copy()
-    tex_idx = geo.tex_idx
-    mtllib = geo.mtllib
-    uvs = geo.uvs
     texture = None
     corner_uvs = None
-    map_kd = _parse_mtl_map_kd(path.parent / mtllib) if mtllib else None
-    if map_kd is not None and len(uvs) and (tex_idx >= 0).all():
+    map_kd = _parse_mtl_map_kd(path.parent / geo.mtllib) if geo.mtllib else None
+    if map_kd is not None and len(geo.uvs) and (geo.tex_idx >= 0).all():
         texture = _read_image_rgb(map_kd)
-        corner_uvs = uvs[tex_idx]
+        corner_uvs = geo.uvs[geo.tex_idx]
     else:
         logger.warning("%s: no usable map_Kd texture or UVs; rendering it uniform grey", path)
     colors = None if texture is not None else np.full((len(vertices), 3), 0.7, np.float32)

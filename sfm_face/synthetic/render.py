@@ -133,14 +133,15 @@ def make_backdrop(
             uvs.append([quad_uv[a], quad_uv[b], quad_uv[c]])
             normals.append(normal)
             floor.append(qi >= 4)
+    wall_texture, floor_texture = _backdrop_textures(texture_px, seed)
     return Backdrop(
         vertices=np.asarray(verts, np.float64),
         triangles=np.asarray(tris, np.int64),
         corner_uvs=np.asarray(uvs, np.float64),
         face_normals=np.asarray(normals, np.float64),
         is_floor=np.asarray(floor, bool),
-        wall_texture=_backdrop_textures(texture_px, seed)[0],
-        floor_texture=_backdrop_textures(texture_px, seed)[1],
+        wall_texture=wall_texture,
+        floor_texture=floor_texture,
     )
 
 

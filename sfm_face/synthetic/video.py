@@ -45,6 +45,7 @@ flash), "exposure_s", "phones": {"phoneK": {"offset_s", "has_audio",
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -254,16 +255,22 @@ def x264_options(*, crf: int | str, preset: str) -> dict[str, str]:
     usual. The file still depends on the CPU's instruction sets (x264's assembly and C differ in rounding).
     """
     options = {"crf": str(crf), "preset": preset}
+    if _has_avx512():
+        options["x264-params"] = "asm=AVX2"
+    return options
+
+
+@functools.cache
+def _has_avx512() -> bool:
+    """Whether numpy's run-time CPU detection found AVX-512 (F) and AVX2 (False where numpy does not say)."""
     try:
         from numpy._core._multiarray_umath import __cpu_features__ as cpu
     except ImportError:  # numpy < 2
         try:
             from numpy.core._multiarray_umath import __cpu_features__ as cpu  # type: ignore[no-redef]
         except ImportError:
-            cpu = {}
-    if cpu.get("AVX512F") and cpu.get("AVX2"):
-        options["x264-params"] = "asm=AVX2"
-    return options
+            return False
+    return bool(cpu.get("AVX512F") and cpu.get("AVX2"))
 
 
 def _write_mp4(
