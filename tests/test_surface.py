@@ -417,3 +417,29 @@ def test_seen_faces_and_the_unseen_trim() -> None:
     assert counts["trimmed_unseen_triangles"] > 0 and len(out.triangles) < len(full.triangles)
     assert np.sum(front(out)) == np.sum(front(full))  # the seen surface untouched
     assert np.all(out.vertices[out.triangles].mean(1)[:, 2] > -0.6)  # the closing of the unfilmed back (z down to -1) went
+
+
+def test_footprint_adds_a_part_the_mask_missed_but_not_the_band_of_points_along_its_outline() -> None:
+    """A dense cloud whose points stand a little proud of the subject all round (a shell 3% outside a unit sphere: a band
+    ~1.6 px wide along the mask's outline) and that holds a horn the mask missed: the silhouette takes the horn, not the band."""
+    from sfm_face.geometry.camera import Camera
+    from sfm_face.surface.hull import silhouette
+    from sfm_face.synthetic.camera import look_at
+
+    w, h, f, dist = 320, 240, 300.0, 6.0
+    m = look_at(np.array([0.0, 0.0, dist]), np.zeros(3))
+    cam = Camera(K=np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]]), R=m[:3, :3], t=m[:3, 3], width=w, height=h, name="v0")
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    r_px = np.hypot(u - w / 2, v - h / 2)
+    mask = r_px <= f / np.sqrt(dist**2 - 1.0)  # the unit sphere's exact outline (50.7 px)
+    rng = np.random.default_rng(0)
+    shell, _ = sphere_cloud(40000, seed=2, radius=1.03)  # its outline at 52.3 px
+    horn = rng.uniform([1.0, -0.1, -0.1], [1.5, 0.1, 0.1], (6000, 3))  # 25 px beyond the outline along one image axis, 10 px across
+    sil = silhouette(cam, mask, np.vstack([shell, horn]), margin_px=0.0)
+    uh, _ = cam.project(horn)
+    beyond = sil.inside & ~mask
+    in_horn = (np.abs(v - h / 2) <= 3.0) & (u > w / 2 + 54) & (u < uh[:, 0].max() - 3)  # the horn's core, past the band
+    assert in_horn.sum() > 80 and sil.inside[in_horn].all()  # the part the mask missed stays
+    band = (r_px > 50.9) & (r_px < 52.5) & (np.abs(v - h / 2) > 12)  # the outline's band away from the horn
+    assert band.sum() > 300 and beyond[band].mean() < 0.02, beyond[band].mean()  # the points' own protrusion does not
+    assert np.all(sil.inside[mask])

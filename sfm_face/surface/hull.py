@@ -10,7 +10,8 @@ the topology is kept (no holes are cut, so no view looks through one).
 
 A view's silhouette is its subject mask (``WS/masks``) grown by ``hull_margin_px``, together with the footprint of
 the dense points (each point's pixel grown by the same margin): where the subject stage's own masks miss a part the
-dense stage found beyond them (the horns; docs/dense.md), the points' footprint keeps it.
+dense stage found beyond them (the horns; docs/dense.md), the points' footprint keeps it; a band narrower than 5 px
+along the mask's outline is no such part (the dense points' own protrusion) and is left out.
 """
 
 from __future__ import annotations
@@ -54,8 +55,9 @@ def silhouette(camera: Camera, mask: NDArray[np.bool_], points_in_world: NDArray
     """The view's silhouette: ``mask`` (H, W) grown by ``margin_px``, or'ed with the footprint of the (N, 3) points.
 
     The footprint is every pixel a point projects into, closed (a 5 px disc: the points of a dense cloud are a few pixels
-    apart in the image) and then opened by the same disc (a stray point outside the subject is no footprint), and grown
-    by the margin.
+    apart in the image) and then opened by the same disc (a stray point outside the subject is no footprint); its part
+    beyond the mask is opened by the disc once more, so only what is wider than it there joins the mask (a horn the mask
+    missed, not the thin band of points that stand a pixel or two beyond the mask's outline); then grown by the margin.
     """
     foot = np.zeros(mask.shape, np.uint8)
     if len(points_in_world):
@@ -63,6 +65,9 @@ def silhouette(camera: Camera, mask: NDArray[np.bool_], points_in_world: NDArray
         foot[row[ok], col[ok]] = 1
         disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
         foot = cv2.morphologyEx(cv2.morphologyEx(foot, cv2.MORPH_CLOSE, disc), cv2.MORPH_OPEN, disc)
+        # only the wide parts beyond the mask: one the mask missed (a horn) stays, the band a pixel or two wide that the
+        # dense points' own protrusion draws along the whole outline goes (the demo's mesh stood 1.9-2.4 px outside its masks)
+        foot = cv2.morphologyEx(foot & (~mask).astype(np.uint8), cv2.MORPH_OPEN, disc)
     both = (mask.astype(np.uint8) | foot)
     r = int(np.ceil(margin_px))
     if r > 0:
