@@ -5,6 +5,7 @@
     python scripts/bench_texture.py WS [WS ...]          # workspaces that hold capture/gt, a mesh and sparse/0
     python scripts/bench_texture.py WS --pair docs/img/texture_pair.png   # photo 2 | textured model | atlas
     python scripts/bench_texture.py WS [WS ...] --mesh-set hull=false   # mesh the workspaces again with a MeshConfig setting first
+    python scripts/bench_texture.py WS [WS ...] --held-out   # also each view textured from the other views only
 
 ``demo`` is the demo capture (`sfm-face demo`: the sample head, 4 phones 960x540, every stage to the mesh);
 ``spot`` is ../shared/data/spot_cow in the same rig (sparse, GT silhouettes as masks, dense, mesh: what
@@ -20,7 +21,10 @@ registered images (the library form of ``sfm-face texture``) and the script prin
 * atlas fill (share of texels the surface reads, ``texture.quality.atlas_fill``), number of charts;
 * seam visibility: mean RGB jump (8-bit levels) across the chart borders in the atlas, before and after the
   colour levelling (``texture.quality.seam_jump``);
-* the seconds of ``texture_mesh`` (per run; ``--runs`` repeats it: results are identical, times vary with load).
+* the seconds of ``texture_mesh`` (per run; ``--runs`` repeats it: results are identical, times vary with load);
+* with ``--held-out``: each view's PSNR (same mask) when the mesh is textured from the *other* views only: the
+  re-rendered views above are the texture's own inputs, so a texture that favours each view's own pixels at its own
+  pixel centres scores there without being any better from a new viewpoint; this figure is what a new one sees.
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ from sfm_face.surface.stage import latest_mesh
 from sfm_face.texture import TextureConfig, load_views, psnr, render_textured, texture_mesh
 from sfm_face.texture.bake import face_normals, raycasting_scene
 from sfm_face.texture.quality import atlas_fill, seam_jump
+from sfm_face.texture.stage import workspace_views
 from sfm_face.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]
@@ -101,6 +106,23 @@ def front_facing(scene: object, normals: np.ndarray, view: Any) -> np.ndarray:
     return out.reshape(view.height, view.width)
 
 
+def held_out(root: Path, cfg: TextureConfig) -> dict[str, float]:
+    """{view: PSNR (dB) of the mesh textured from every other view, rendered from this one} (mask as in :func:`figures`)."""
+    import pycolmap
+
+    ws = Workspace(root)
+    mesh = read_mesh_ply(latest_mesh(ws))  # type: ignore[arg-type]
+    vertices = frame.in_colmap(ws, mesh.vertices)
+    views = workspace_views(ws, pycolmap.Reconstruction(str(ws.sparse_model_dir(0))), vertices, cfg)
+    sil = gt_silhouettes(root / "capture" / "gt")
+    out = {}
+    for k, v in enumerate(views):
+        model = texture_mesh(vertices, mesh.triangles, [u for j, u in enumerate(views) if j != k], cfg)
+        img, hit = render_textured(model.vertices, model.triangles, model.corner_uvs, model.texture, v)
+        out[v.name] = psnr(img, v.rgb, hit & sil[v.name])
+    return out
+
+
 def figures(root: Path, cfg: TextureConfig) -> dict[str, Any]:
     """Texture the workspace's mesh once and measure it (see module docstring)."""
     import pycolmap
@@ -109,7 +131,7 @@ def figures(root: Path, cfg: TextureConfig) -> dict[str, Any]:
     mesh = read_mesh_ply(latest_mesh(ws))  # type: ignore[arg-type]
     mesh = dataclasses.replace(mesh, vertices=frame.in_colmap(ws, mesh.vertices))  # WS/mesh is in the model frame: back to the cameras'
     rec = pycolmap.Reconstruction(str(ws.sparse_model_dir(0)))
-    views = load_views(ws.images_dir, rec, ws.masks_dir if ws.masks_dir.is_dir() else None)
+    views = workspace_views(ws, rec, mesh.vertices, cfg)  # the masks as the texture stage takes them
     t0 = time.perf_counter()
     model = texture_mesh(mesh.vertices, mesh.triangles, views, cfg)
     seconds = time.perf_counter() - t0
@@ -213,6 +235,7 @@ def main() -> None:
                     help="MeshConfig field (JSON value; repeatable): mesh each workspace again with it first (in place, "
                          "`sfm-face mesh --overwrite`; e.g. hull=false for the mesh before the silhouettes' step)")
     ap.add_argument("--json", type=Path, help="write the figures here")
+    ap.add_argument("--held-out", action="store_true", help="also texture from all views but one and render that one (per view)")
     ap.add_argument("--pair", type=Path, help="only write this PNG from the first workspace's WS/texture outputs: photo 2, the "
                     "textured model rendered from its camera, the atlas (docs/img/texture_pair.png)")
     ap.add_argument("-v", "--verbose", action="store_true")
@@ -246,6 +269,11 @@ def main() -> None:
                   f"unseen {100 * f['unseen_share']:.1f}%, grey {100 * f['grey_share']:.2f}%; atlas {f['texture_size']} px, "
                   f"fill {100 * f['atlas_fill']:.1f}%, {f['charts']} charts; seam jump {f['seam_jump_before']:.2f} -> "
                   f"{f['seam_jump_after']:.2f} (8-bit RGB); {f['faces']} faces in {f['seconds']:.2f} s", flush=True)
+            if args.held_out and run == 0:
+                f["psnr_held_out_db"] = held_out(root, cfg)
+                ho = " / ".join(f"{v:.2f}" for v in f["psnr_held_out_db"].values())
+                print(f"{name}: each view textured from the others only: PSNR {np.mean(list(f['psnr_held_out_db'].values())):.2f} dB "
+                      f"mean ({ho})", flush=True)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
 

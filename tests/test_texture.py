@@ -110,6 +110,53 @@ def test_unseen_faces_take_the_colour_around_them(gt_capture: Path) -> None:
     assert ((c_fill[back] >= lo) & (c_fill[back] <= hi)).all()
 
 
+def test_masks_that_miss_a_part_the_mesh_kept_leave_it_coloured(gt_capture: Path, tmp_path: Path) -> None:
+    """The subject stage's own masks can miss a part the dense and mesh stages kept (Spot's horns, coloured like the
+    wall). With such masks (``subject.json`` ``masks_source`` auto) the texture stage or's each mask with the wide parts
+    of the mesh's footprint beyond it, so the part takes the photos' colour, not its neighbours' (Spot seed 0: 28.2 ->
+    31.0 dB); masks the user gave are taken as they are. Here the masks miss the top quarter of the head in every view."""
+    import cv2
+    import pycolmap
+
+    from sfm_face.evaluate.masks import gt_silhouettes
+    from sfm_face.texture.stage import workspace_views
+    from sfm_face.workspace import Workspace
+
+    ws = Workspace(tmp_path / "ws").create()
+    shutil.copytree(gt_capture / "images", ws.images_dir)
+    ws.masks_dir.mkdir(parents=True, exist_ok=True)
+    rec = pycolmap.Reconstruction(str(gt_capture / "gt"))
+    mesh = read_mesh_ply(gt_capture / "gt" / "mesh_world.ply")
+    sil = gt_silhouettes(gt_capture / "gt")
+    missed, given_masks = {}, {}
+    for name, s in sil.items():
+        rows = np.flatnonzero(s.any(1))
+        m = s.copy()
+        m[: rows[0] + (rows[-1] - rows[0]) // 4] = False
+        cv2.imwrite(str(ws.masks_dir / f"{name}.png"), m.astype(np.uint8) * 255)
+        missed[name], given_masks[name] = s & ~m, m
+
+    def missed_psnr(views: list) -> float:
+        model = texture_mesh(mesh.vertices, mesh.triangles, views, TextureConfig(texture_size=1024))
+        out = []
+        for v in views:
+            img, hit = render_textured(model.vertices, model.triangles, model.corner_uvs, model.texture, v)
+            out.append(psnr(img, v.rgb, hit & missed[v.name]))
+        return min(out)
+
+    ws.write_json(ws.subject_path, {"masks_source": "given"})
+    given = workspace_views(ws, rec, mesh.vertices, TextureConfig())
+    assert all(np.array_equal(v.mask, given_masks[v.name]) for v in given)
+    ws.write_json(ws.subject_path, {"masks_source": "auto"})
+    auto = workspace_views(ws, rec, mesh.vertices, TextureConfig())
+    grown = {n: cv2.dilate(s.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0 for n, s in sil.items()}
+    for v in auto:
+        assert v.mask[missed[v.name]].mean() > 0.97, v.mask[missed[v.name]].mean()  # the part the mask missed is back
+        assert not (v.mask & ~grown[v.name]).any()  # and nothing beyond the subject's outline
+    a, g = missed_psnr(auto), missed_psnr(given)
+    assert a > 24.0 and a > g + 10.0, (a, g)  # measured: 25.7 and 9.7 dB (the missed part took its neighbours' colour)
+
+
 def test_mesh_nobody_sees(gt_capture: Path) -> None:
     views, mesh = _views_and_mesh(gt_capture)
     far = mesh.vertices + views[0].R[2] * -100.0  # behind every phone

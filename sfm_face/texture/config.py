@@ -35,6 +35,11 @@ class TextureConfig:
     cos_power: float = 1.0  # weight = cos(normal, ray)^p * (focal / depth)^2: p = 1 is seed 001's cosine weight;
     # cos * (f / d)^2 is the face's projected area per unit area, i.e. its resolution in that view
     min_cos: float = 0.1  # views seeing a face at more than acos(0.1) = 84 degrees are ignored (grazing, smeared)
+    mask_footprint: bool | None = None  # a view's mask or'ed with the wide parts of the mesh's footprint beyond it
+    # (surface.hull.silhouette, no margin: what the mesh stage's hull step kept beyond the masks, a horn the subject stage's
+    # masks missed) before a face outside the mask is taken as not seen there; None: only with the subject stage's own
+    # masks (subject.json masks_source auto), masks you give are taken as they are. Spot seed 0 with auto masks: the horns
+    # took no view's colour, 28.16 -> 30.9 dB (docs/surface.md "Masks that miss a horn")
     back_faces: bool = True  # a face no view sees from the front but one sees from behind (the inside of the mesh seen
     # through a hole where Poisson trimmed the near side) takes that view's colour, which is what the photo shows there;
     # False: such faces count as unseen. Spot: 17% of the faces were unseen, 8,018 of phone 1's 46,362 subject pixels

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -208,6 +209,27 @@ def texture_dir(workspace: Workspace) -> Path:
     return workspace.texture_dir
 
 
+def workspace_views(workspace: Workspace, rec: object, vertices_in_world: NDArray[np.float64], config: TextureConfig) -> list[TexView]:
+    """The registered images of ``rec`` with their masks (``WS/masks``) as the texture stage takes them.
+
+    With ``config.mask_footprint`` (None: when the masks are the subject stage's own, ``subject.json`` ``masks_source``
+    "auto"), each mask is or'ed with the wide parts of the footprint of the mesh's (N, 3) vertices beyond it
+    (:func:`sfm_face.surface.hull.silhouette`, no margin): the mesh stage kept there what the dense stage found beyond the
+    masks (a horn coloured like the wall), and a face outside a view's mask counts as not seen by it.
+
+    Raises:
+        InputError: an image or a mask missing, unreadable or of the wrong size.
+    """
+    from sfm_face.surface.hull import silhouette
+
+    views = load_views(workspace.images_dir, rec, workspace.masks_dir if workspace.masks_dir.is_dir() else None)
+    use = workspace.read_subject().get("masks_source") == "auto" if config.mask_footprint is None else config.mask_footprint
+    if not use or not len(vertices_in_world):
+        return views
+    return [v if v.mask is None else dataclasses.replace(v, mask=silhouette(v.camera, v.mask, vertices_in_world, margin_px=0.0).inside)
+            for v in views]
+
+
 def run(workspace: Workspace, config: TextureConfig, *, overwrite: bool = False, progress: Progress | None = None) -> StageResult:
     """Texture the workspace's mesh from its registered images.
 
@@ -258,9 +280,10 @@ def run(workspace: Workspace, config: TextureConfig, *, overwrite: bool = False,
         model_from_colmap = frame.Similarity.from_dict(orientation) if orientation else frame.Similarity.identity()
         metres_per_unit = 0.001 if orientation and orientation.get("units") == "mm" else None
         rec = workspace.read_sparse_model()
-        views = load_views(workspace.images_dir, rec, workspace.masks_dir if workspace.masks_dir.is_dir() else None)
+        vertices_in_colmap = model_from_colmap.inverse().apply(mesh.vertices)
+        views = workspace_views(workspace, rec, vertices_in_colmap, config)
         task.advance()
-        model_tex = texture_mesh(model_from_colmap.inverse().apply(mesh.vertices), mesh.triangles, views, config)
+        model_tex = texture_mesh(vertices_in_colmap, mesh.triangles, views, config)
         task.advance()
         vertices = model_from_colmap.apply(model_tex.vertices)  # back into the model frame
         keep, _ = edge_manifold_faces(vertices, model_tex.triangles)  # a no-op on the mesh stage's meshes; a simplified copy may need it
