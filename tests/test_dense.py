@@ -843,10 +843,37 @@ def test_protrusion_grows_the_surface_beyond_the_masks_on_the_surface_only() -> 
     np.testing.assert_array_equal(touching(cams, P, probe, cfg), [True, False, False])
 
 
+def test_protrusion_reach_follows_the_subjects_size_in_each_view() -> None:
+    """The protrusion's reach beyond a mask is ``protrusion_share`` of the square root of the mask's area: a subject
+    twice as large in a view (a phone filming at twice the resolution, or from half the distance) gets twice the reach
+    (at 960x540 the auto masks leave out 29 px of Spot's horns, at 1920x1080 54 px; the fixed 30 px reach of before
+    brought them back at the one size only). ``protrusion_px`` sets a fixed reach instead; a view without a mask gets none."""
+    import dataclasses
+
+    from sfm_face.dense.patches import Grid
+    from sfm_face.dense.pmvs import protrusion_reach_cells
+
+    base = plane_views()
+    sides = (40, 80)  # mask sides in pixels: 20 and 40 cells of 2 px
+    masks: list[np.ndarray | None] = []
+    for side in sides:
+        m = np.zeros((H, W), bool)
+        m[10:10 + side, 20:20 + side] = True
+        masks.append(m)
+    masks.append(None)
+    views = [dataclasses.replace(v, mask=m) for v, m in zip(base, masks, strict=True)]
+    cfg = DenseConfig(level=0, protrusion_share=0.25)
+    grid = Grid(views, cfg)
+    radii = protrusion_reach_cells(grid, cfg)
+    assert radii == [5, 10, 0], radii  # 0.25 x 20 cells, 0.25 x 40 cells: 10 and 20 px
+    fixed = dataclasses.replace(cfg, protrusion_px=12)
+    assert protrusion_reach_cells(Grid(views, fixed), fixed) == [6, 6, 0]
+
+
 def test_protrusion_options_out_of_range_are_config_errors() -> None:
     from sfm_face.errors import ConfigError
 
-    for bad in ({"protrusion_px": -1}, {"protrusion_waves": 0}, {"protrusion_gap_cells": 0.0}, {"zone_floor_margin": -0.1},
+    for bad in ({"protrusion_px": -1}, {"protrusion_waves": 0}, {"protrusion_share": -0.1}, {"protrusion_share": 1.5}, {"protrusion_gap_cells": 0.0}, {"zone_floor_margin": -0.1},
                 {"zone_floor_tilt_deg": 90.0}, {"zone_floor_min_patches": 2}, {"zone_floor_hypotheses": 0}):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             DenseConfig(**bad)

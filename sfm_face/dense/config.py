@@ -104,9 +104,12 @@ class DenseConfig:
     protrusion: bool | None = None  # after the final filters (and the rescue), expansion goes on beyond the masks, where they
     # left out a thin part of the subject coloured like the background (pmvs.protrude); None: with 2-image patches and the
     # subject stage's own masks (subject.json masks_source auto; masks you give are taken as they are)
-    protrusion_px: int = 30  # ... up to this many pixels beyond the (grown) masks (Spot seed 0: the horns, 577 of the 743 GT points
-    # outside the auto masks covered, completeness 89.3% -> 90.5%; 0: off)
-    protrusion_waves: int = 40  # ... in at most this many waves
+    protrusion_share: float = 0.13  # ... up to this share of the subject's size in each view beyond the (grown) masks, the size being
+    # the square root of the mask's area (Spot and the sample head at 960x540: 217-238 px, so 28-31 px; Spot seed 0: the horns,
+    # 577 of the 743 GT points outside the auto masks covered, completeness 89.3% -> 90.5%): a reach that follows the image's
+    # resolution and the subject's distance (at 1920x1080 the auto masks leave out 54 px of Spot's horns, 29 px at 960x540); 0: off
+    protrusion_px: int | None = None  # ... a fixed reach in pixels instead of the share (0: off; the rule before 2026-12-25: 30 px)
+    protrusion_waves: int | None = None  # ... in at most this many waves; None: 2.5 per cell of the largest reach (38 at 30 px, 2 px cells)
     protrusion_two_view: bool = False  # ... 2-image patches accepted there too (else `min_images`, 3; measured: Spot seed 0 90.8% vs
     # 90.5% completeness, but the sample head at 640x360 0.420% vs 0.410% accuracy, 97.3% vs 99.2% on the subject)
     protrusion_gap_cells: float = 2.0  # ... a new patch must lie within this many cell footprints of the patches already there, and
@@ -147,10 +150,12 @@ class DenseConfig:
             raise ConfigError(f"mask_margin_px={self.mask_margin_px}: must be >= 0; use 3")
         if self.expand_zone_px < 0:
             raise ConfigError(f"expand_zone_px={self.expand_zone_px}: must be >= 0 (0: off); use 0")
-        if not self.zone_floor_margin >= 0 or self.protrusion_px < 0 or self.protrusion_waves < 1 or not self.protrusion_gap_cells > 0:
-            raise ConfigError(f"zone_floor_margin={self.zone_floor_margin}, protrusion_px={self.protrusion_px}, protrusion_waves="
-                              f"{self.protrusion_waves}, protrusion_gap_cells={self.protrusion_gap_cells}: need a margin >= 0, pixels >= 0, "
-                              "waves >= 1 and a gap > 0; use 0.02, 30, 40 and 2")
+        if (not self.zone_floor_margin >= 0 or not 0 <= self.protrusion_share <= 1 or (self.protrusion_px is not None and self.protrusion_px < 0)
+                or (self.protrusion_waves is not None and self.protrusion_waves < 1) or not self.protrusion_gap_cells > 0):
+            raise ConfigError(f"zone_floor_margin={self.zone_floor_margin}, protrusion_share={self.protrusion_share}, protrusion_px="
+                              f"{self.protrusion_px}, protrusion_waves={self.protrusion_waves}, protrusion_gap_cells={self.protrusion_gap_cells}: "
+                              "need a margin >= 0, a share in [0, 1], pixels >= 0 or None, waves >= 1 or None and a gap > 0; "
+                              "use 0.02, 0.13, None, None and 2")
         if not 0 < self.zone_floor_tilt_deg < 90 or self.zone_floor_min_patches < 3 or self.zone_floor_hypotheses < 1:
             raise ConfigError(f"zone_floor_tilt_deg={self.zone_floor_tilt_deg}, zone_floor_min_patches={self.zone_floor_min_patches}, "
                               f"zone_floor_hypotheses={self.zone_floor_hypotheses}: need 0 < tilt < 90, >= 3 patches, >= 1 hypothesis; "

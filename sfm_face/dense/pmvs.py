@@ -545,7 +545,8 @@ def densify(views: list[View], points: NDArray[np.float64], tracks: list[NDArray
         stats.seconds["rescue"] = time.perf_counter() - tr
         stats.counts["rescue_pool"] = sum(len(q) for q in pool)
         stats.counts["rescue_added"] = added
-    if (cfg.protrusion if cfg.protrusion is not None else two_view) and cfg.protrusion_px > 0 and any(m is not None for m in grid.mask):
+    reach = cfg.protrusion_px > 0 if cfg.protrusion_px is not None else cfg.protrusion_share > 0
+    if (cfg.protrusion if cfg.protrusion is not None else two_view) and reach and any(m is not None for m in grid.mask):
         tr = time.perf_counter()
         P = protrude(views, cams, grid, P, cfg, two_view=two_view, stats=stats)
         stats.seconds["protrusion"] = time.perf_counter() - tr
@@ -660,6 +661,21 @@ def touching(cams: Cameras, P: Patches, Q: Patches, cfg: DenseConfig) -> NDArray
     return adj & (dist <= cfg.protrusion_gap_cells * foot)
 
 
+def protrusion_reach_cells(grid: Grid, cfg: DenseConfig) -> list[int]:
+    """How far (cells) the protrusion may go beyond each view's grown mask: ``protrusion_px`` when it is set, else
+    ``protrusion_share`` of the subject's size there, the square root of the mask's area (so the reach follows the
+    image's resolution and the subject's distance, as the parts a mask leaves out do). One radius per view; 0 where
+    the view has no mask or an empty one."""
+    radii = []
+    for m in grid.zone:
+        if cfg.protrusion_px is not None:
+            r = float(np.ceil(cfg.protrusion_px / grid.cs))
+        else:
+            r = 0.0 if m is None else float(np.ceil(cfg.protrusion_share * np.sqrt(np.count_nonzero(m))))  # mask area in cells
+        radii.append(int(r) if m is not None else 0)
+    return radii
+
+
 def protrude(views: list[View], cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, *, two_view: bool,
              stats: Stats) -> Patches:
     """Expansion beyond the masks after the final filters, kept where the surface supports it (``protrusion_px``).
@@ -667,7 +683,8 @@ def protrude(views: list[View], cams: Cameras, grid: Grid, P: Patches, cfg: Dens
     The masks leave out thin parts of the subject coloured like the background behind them (Spot's horns against the
     barn's planks: no view's GrabCut keeps them, so no view brings them back). Here, once the cloud is final,
     expansion waves (:func:`expand_candidates`, the last round's alpha1, ``min_images`` unless ``protrusion_two_view``)
-    propose only cells beyond the grown masks, up to ``protrusion_px`` pixels, and V(p) may reach as far. A new patch is kept when it continues the surface
+    propose only cells beyond the grown masks, up to :func:`protrusion_reach_cells` (``protrusion_share`` of the subject's
+    size in each view, or ``protrusion_px``), and V(p) may reach as far. A new patch is kept when it continues the surface
     already there (:func:`touching`): a horn grows out of the head, while the background seen past the outline,
     matched at a depth off the subject, is not n-adjacent to it (Spot seed 0: without this test 1059 of the cloud's
     points beyond the masks more than 2% of the diagonal off the GT surface, 96.2% on the subject). What does
@@ -678,12 +695,13 @@ def protrude(views: list[View], cams: Cameras, grid: Grid, P: Patches, cfg: Dens
     Returns:
         P with the new patches (also added to ``grid``).
     """
-    r = int(np.ceil(cfg.protrusion_px / grid.cs))
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    zone = [m if m is None else cv2.dilate(m.astype(np.uint8), k) > 0 for m in grid.zone]
+    radii = protrusion_reach_cells(grid, cfg)
+    zone = [m if m is None else cv2.dilate(m.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))) > 0
+            for m, r in zip(grid.zone, radii, strict=True)]
     ring = [z if z is None or m is None else z & ~m for z, m in zip(zone, grid.zone, strict=True)]
     if all(z is None for z in ring):
         return P
+    max_waves = cfg.protrusion_waves if cfg.protrusion_waves is not None else int(np.ceil(2.5 * max(radii)))
     old_zone, old_grow = grid.zone, grid.grow
     grid.zone, grid.grow = zone, ring
     for t in grid.tried:
@@ -691,7 +709,7 @@ def protrude(views: list[View], cams: Cameras, grid: Grid, P: Patches, cfg: Dens
     tau = cfg.ncc_after - cfg.ncc_relax_per_round * (cfg.rounds - 1)
     frontier, added, waves, start = P, 0, 0, len(P)
     try:
-        while len(frontier) and waves < cfg.protrusion_waves:
+        while len(frontier) and waves < max_waves:
             c, n, r_ = expand_candidates(cams, grid, frontier, cfg)
             if len(r_) == 0:
                 break
