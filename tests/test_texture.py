@@ -157,6 +157,33 @@ def test_masks_that_miss_a_part_the_mesh_kept_leave_it_coloured(gt_capture: Path
     assert a > 24.0 and a > g + 10.0, (a, g)  # measured: 25.7 and 9.7 dB (the missed part took its neighbours' colour)
 
 
+def test_bicubic_photo_reads_are_closer_between_pixels_and_do_not_overshoot() -> None:
+    """`sample_image(cubic=True)` (the blend's photo reads, `photo_sampling` cubic): on a smooth image (sines of 7 and 9
+    px periods) read between pixel centres it is closer to the continuous function than bilinear; across a step edge
+    (a silhouette against the backdrop) it stays within the 2x2 pixels around the point, where OpenCV's cubic alone
+    rings past them."""
+    import cv2
+
+    from sfm_face.texture.views import sample_image
+
+    h, w = 64, 64
+    yy, xx = np.mgrid[0:h, 0:w] + 0.5  # pixel centres in COLMAP coordinates
+    f = lambda x, y: 0.5 + 0.2 * np.sin(2 * np.pi * x / 9) + 0.2 * np.cos(2 * np.pi * y / 7)  # noqa: E731
+    img = f(xx, yy).astype(np.float32)[..., None]
+    uv = np.random.default_rng(0).uniform(8, 56, (2000, 2))
+    truth = f(uv[:, 0], uv[:, 1])
+    e_lin = np.abs(sample_image(img, uv)[:, 0] - truth).mean()
+    e_cub = np.abs(sample_image(img, uv, cubic=True)[:, 0] - truth).mean()
+    assert e_cub < 0.6 * e_lin, (e_cub, e_lin)  # measured: 0.0044 against 0.0099
+    step = np.zeros((h, w, 1), np.float32)
+    step[:, 32:] = 1.0
+    near = np.stack([np.random.default_rng(1).uniform(29.5, 34.5, 500), np.full(500, 20.3)], 1)
+    s = sample_image(step, near, cubic=True)
+    assert s.min() >= 0.0 and s.max() <= 1.0
+    raw = cv2.remap(step[..., 0], (near[:, :1] - 0.5).astype(np.float32), (near[:, 1:] - 0.5).astype(np.float32), cv2.INTER_CUBIC)
+    assert raw.min() < -0.01 and raw.max() > 1.01  # what the clamp takes out
+
+
 def test_mesh_nobody_sees(gt_capture: Path) -> None:
     views, mesh = _views_and_mesh(gt_capture)
     far = mesh.vertices + views[0].R[2] * -100.0  # behind every phone

@@ -4,9 +4,9 @@ that trades quality against seams, charts packed into the atlas, colour levellin
 Entry point :func:`run` (``sfm-face texture WS``) writes ``WS/texture/model.{obj,mtl,png,glb,ply}``; see docs/surface.md.
 """
 
-from sfm_face.texture.config import BlendMode, TextureConfig
+from sfm_face.texture.config import BlendMode, PhotoSampling, TextureConfig
 from sfm_face.texture.render import psnr, render_textured
 from sfm_face.texture.stage import TexturedModel, run, texture_dir, texture_mesh
 from sfm_face.texture.views import TexView, load_views
 
-__all__ = ["BlendMode", "TexView", "TextureConfig", "TexturedModel", "load_views", "psnr", "render_textured", "run", "texture_dir", "texture_mesh"]
+__all__ = ["BlendMode", "PhotoSampling", "TexView", "TextureConfig", "TexturedModel", "load_views", "psnr", "render_textured", "run", "texture_dir", "texture_mesh"]

@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 from sfm_face.errors import ReconstructionError
 from sfm_face.texture.atlas import rasterise_uvs
 from sfm_face.texture.charts import Layout, chart_ids, chart_shapes, chart_uvs, plan_layout
-from sfm_face.texture.config import BlendMode, TextureConfig
+from sfm_face.texture.config import BlendMode, PhotoSampling, TextureConfig
 from sfm_face.texture.labels import Labelling, candidates, edge_faces, label_faces, seam_weights
 from sfm_face.texture.level import global_levelling, make_nodes, seam_blending
 from sfm_face.texture.views import TexView, sample_image
@@ -330,7 +330,7 @@ def bake(vertices: NDArray[np.float64], triangles: NDArray[np.int64], views: lis
     t2 = time.perf_counter()
     # colours of the chart texels
     if config.mode == BlendMode.BLEND:
-        shade = _blend_shader(vertices, triangles, views, weights, gains)
+        shade = _blend_shader(vertices, triangles, views, weights, gains, cubic=config.photo_sampling == PhotoSampling.CUBIC)
     else:
         shade = _chart_shader(corner_px, labels, views, gains)
     raw = shade(tface, tbary)
@@ -432,9 +432,10 @@ def _chart_shader(corner_px: NDArray[np.float64], labels: NDArray[np.int64], vie
 
 
 def _blend_shader(vertices: NDArray[np.float64], triangles: NDArray[np.int64], views: list[TexView], weights: ViewWeights,
-                  gains: NDArray[np.float64]) -> Shader:
+                  gains: NDArray[np.float64], *, cubic: bool = False) -> Shader:
     """Colour at (face, barycentrics): every view that sees the face at that 3D point, weighted by the view weights
-    averaged onto the vertices and interpolated (smooth across faces: no seams)."""
+    averaged onto the vertices and interpolated (smooth across faces: no seams); each photo read bilinear, or bicubic
+    clamped with ``cubic`` (:func:`~sfm_face.texture.views.sample_image`)."""
     w = weights.weight
     face_w = w / np.maximum(w.max(1, keepdims=True), 1e-30)
     vert_w = np.zeros((len(vertices), w.shape[1]))
@@ -453,7 +454,7 @@ def _blend_shader(vertices: NDArray[np.float64], triangles: NDArray[np.int64], v
                 continue
             uv, _ = view.project(pts[idx])
             tw = np.maximum(np.einsum("nk,nk->n", bary[idx], vert_w[triangles[face[idx]], c]), 1e-6).astype(np.float32)
-            acc[idx] += sample_image(view.rgb, uv) * gains[c].astype(np.float32) * tw[:, None]
+            acc[idx] += sample_image(view.rgb, uv, cubic=cubic) * gains[c].astype(np.float32) * tw[:, None]
             wsum[idx] += tw
         return acc / np.maximum(wsum, 1e-30)[:, None]
 

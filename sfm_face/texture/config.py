@@ -15,6 +15,14 @@ class BlendMode(enum.StrEnum):
     BEST = "best"  # the single best view per face (the labelling without its seam term: more charts), levelled
 
 
+class PhotoSampling(enum.StrEnum):
+    """How a photo is read between its pixel centres when a texel takes its colour (BLEND mode)."""
+
+    LINEAR = "linear"  # bilinear (the 2x2 pixels around the point)
+    CUBIC = "cubic"  # bicubic (OpenCV's, the 4x4 pixels around the point), clamped to the range of the 2x2 pixels around it:
+    # a point sample of a textured surface is reconstructed more accurately between pixels, with no overshoot at an edge
+
+
 @dataclass(frozen=True, kw_only=True)
 class TextureConfig:
     """Everything `sfm-face texture` does (see docs/surface.md)."""
@@ -47,6 +55,9 @@ class TextureConfig:
     max_views_per_face: int = 4  # each face is coloured from at most this many views, those of the highest weight (the
     # sharpest, most frontal); 0: every view that sees it. Rig mode sees a face in ~30 images (48-image video run): all of
     # them blur it and took 130 of the stage's 166 s; 4 keeps every view of a 4-phone capture
+    photo_sampling: PhotoSampling = PhotoSampling.CUBIC  # how BLEND reads a photo at a texel's projection: CUBIC, bicubic
+    # clamped to the 2x2 pixels around it, against LINEAR's bilinear: held-out views (textured from the other 3, then
+    # re-rendered) +0.18 dB on the demo, the re-rendered views +0.2-0.6 dB (docs/surface.md, "The photos read bicubic")
     balance_exposure: bool = True  # per-image, per-channel gains from co-visible faces (least squares in log space)
     max_gain: float = 2.0  # gains are clipped to [1 / max_gain, max_gain]: a bad solve never blows an image up
     visibility_epsilon_rel: float = 1e-3  # a ray hitting within this fraction of the mesh diagonal before the face

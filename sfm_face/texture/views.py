@@ -53,8 +53,12 @@ class TexView(ImageOnCamera):
         return np.hstack([xy, np.ones((len(xy), 1))])
 
 
-def sample_image(img: NDArray[np.float32], uv: NDArray[np.float64]) -> NDArray[np.float32]:
-    """Bilinear lookup of an image at COLMAP coordinates (N, 2) -> (N, C); outside reads replicate the border."""
+def sample_image(img: NDArray[np.float32], uv: NDArray[np.float64], *, cubic: bool = False) -> NDArray[np.float32]:
+    """Lookup of an image at COLMAP coordinates (N, 2) -> (N, C); outside reads replicate the border.
+
+    Bilinear, or with ``cubic`` bicubic (OpenCV's kernel over the 4x4 pixels around the point) clamped per channel to
+    the range of the 2x2 pixels around it, so an edge (the subject's silhouette against the backdrop) never overshoots.
+    """
     n = len(uv)
     if n == 0:
         return np.zeros((0, img.shape[2] if img.ndim == 3 else 1), np.float32)
@@ -63,8 +67,17 @@ def sample_image(img: NDArray[np.float32], uv: NDArray[np.float64]) -> NDArray[n
     pad = rows * cols - n
     mx = np.pad((uv[:, 0] - 0.5).astype(np.float32), (0, pad)).reshape(rows, cols)
     my = np.pad((uv[:, 1] - 0.5).astype(np.float32), (0, pad)).reshape(rows, cols)
-    out = cv2.remap(img, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(rows * cols, -1)[:n]
+    out = cv2.remap(img, mx, my, interpolation=cv2.INTER_CUBIC if cubic else cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    out = out.reshape(rows * cols, -1)[:n]
+    if not cubic:
+        return out
+    h, w = img.shape[:2]
+    flat = img.reshape(h * w, -1)
+    x0 = np.clip(np.floor(mx.ravel()[:n]).astype(np.int64), 0, w - 1)
+    y0 = np.clip(np.floor(my.ravel()[:n]).astype(np.int64), 0, h - 1)
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    q = flat[np.stack([y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1])]  # (4, N, C)
+    return np.clip(out, q.min(0), q.max(0))
 
 
 def load_views(images_dir: Path, rec: object, masks_dir: Path | None = None) -> list[TexView]:
