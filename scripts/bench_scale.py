@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """Metric scale against the truth (issue 16, part 3): board, phone distance and `sfm-face measure` on Spot.
 
-    python scripts/bench_scale.py [--rows stills,videos,spot] [--seeds 0,1,2] [--out bench_scale] [--no-board-focal]
+    python scripts/bench_scale.py [--rows stills,videos,spot] [--seeds 0,1,2] [--out bench_scale] [--size 960x540]
+        [--no-board-focal]
 
 Rows (each run renders its own capture with ``seed``: the phones' heights and the sensor noise change):
 
@@ -22,6 +23,9 @@ Rows (each run renders its own capture with ``seed``: the phones' heights and th
 - ``spot_ring``: the same with 15 phones on a 280-degree arc (20 degrees apart), distance phone1-phone15, GT masks
   given (`--subject auto` wants sparse points every phone sees: none on a ring): a capture that sees the cow's extent
   on every axis, for the 1% bound on the box.
+
+``--size WxH`` sets the spot rows' image size (default 960x540, qHD; ``1920x1080`` is what the phones film, FHD video):
+the capture and workspace folders of another size get ``_WxH`` after the row's name (``spot_ring_1920x1080_0``).
 
 Truth: the true millimetres per unit of sparse/0 are the scale of the similarity from the estimated camera
 centres to the GT ones (Umeyama), times the scene's mm per unit (1000); in rig mode the similarity of each
@@ -50,6 +54,7 @@ from sfm_face.workspace import Workspace
 REPO = Path(__file__).resolve().parents[1]
 SPOT = REPO.parent / "shared" / "data" / "spot_cow" / "cow.obj"
 MM_PER_UNIT = 1000.0
+SPOT_SIZE = (960, 540)  # the spot rows' image size (--size)
 
 
 def truth_stills(ws: Workspace, gt_dir: Path) -> float:
@@ -217,7 +222,10 @@ def row_spot(out: Path, seed: int, *, phones: int = 4, arc: float = 90.0, name: 
     from sfm_face.synthetic.camera import PhoneRigConfig
     from sfm_face.synthetic.stills import StillsConfig, render_stills
 
-    cfg = StillsConfig(rig=PhoneRigConfig(width=960, height=540, num_phones=phones, arc_deg=arc, seed=seed), seed=seed)
+    width, height = SPOT_SIZE
+    cfg = StillsConfig(rig=PhoneRigConfig(width=width, height=height, num_phones=phones, arc_deg=arc, seed=seed), seed=seed)
+    size_tag = "" if SPOT_SIZE == (960, 540) else f"_{width}x{height}"
+    name = f"{name}{size_tag}"
     cap = out / f"{name}_{seed}"
     if not (cap / "gt" / "images.txt").exists():
         render_stills(SPOT, cap, cfg)
@@ -252,7 +260,7 @@ def row_spot(out: Path, seed: int, *, phones: int = 4, arc: float = 90.0, name: 
     v_gt = (s_gt * frame.in_colmap(ws, v) @ R_gt.T + t_gt) * MM_PER_UNIT
     box_gt_frame = v_gt.max(0) - v_gt.min(0)
     cov = fig["coverage"] or {}
-    return {"row": name, "seed": seed, "phones": phones, "arc_deg": arc, "given": "GT masks" if gt_masks else "nothing (auto masks)", "scale_err_pct": 100 * (mm / truth - 1), "frame": fig["frame"],
+    return {"row": name, "seed": seed, "size": [width, height], "phones": phones, "arc_deg": arc, "given": "GT masks" if gt_masks else "nothing (auto masks)", "scale_err_pct": 100 * (mm / truth - 1), "frame": fig["frame"],
             "box_mm": box.round(1).tolist(), "gt_box_mm": gt_box.round(1).tolist(), "seen_box_mm": seen_box.round(1).tolist(),
             "box_err_pct": (100 * (box / gt_box - 1)).round(2).tolist(), "box_vs_seen_pct": (100 * (box / seen_box - 1)).round(2).tolist(),
             "box_in_gt_frame_err_pct": (100 * (box_gt_frame / gt_box - 1)).round(2).tolist(),
@@ -284,10 +292,13 @@ def main() -> None:
     ap.add_argument("--rows", default="stills,videos,spot")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--out", type=Path, default=Path("bench_scale"))
+    ap.add_argument("--size", default="960x540", help="the spot rows' image size WxH (960x540: qHD; 1920x1080: a phone's FHD video)")
     ap.add_argument("--no-board-focal", action="store_true", help="the board does not fix the rig's focal length (the state before)")
     args = ap.parse_args()
-    global BOARD_FOCAL
+    global BOARD_FOCAL, SPOT_SIZE
     BOARD_FOCAL = not args.no_board_focal
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    SPOT_SIZE = (w, h)
     logging.basicConfig(level=logging.WARNING)
     args.out.mkdir(parents=True, exist_ok=True)
     results = []
