@@ -2,6 +2,7 @@
 """Benchmark the texture stage on captures with ground truth: the figures of issue 16, part 1.
 
     python scripts/bench_texture.py demo spot [--work /tmp/bench_texture] [--runs 3] [--set KEY=VALUE ...]
+    python scripts/bench_texture.py spot:1 spot:2 spot-auto:0 spot-auto:1 spot-auto:2   # other renders; nothing given
     python scripts/bench_texture.py WS [WS ...]          # workspaces that hold capture/gt, a mesh and sparse/0
     python scripts/bench_texture.py WS --pair docs/img/texture_pair.png   # photo 2 | textured model | atlas
     python scripts/bench_texture.py WS [WS ...] --mesh-set hull=false   # mesh the workspaces again with a MeshConfig setting first
@@ -9,8 +10,9 @@
 
 ``demo`` is the demo capture (`sfm-face demo`: the sample head, 4 phones 960x540, every stage to the mesh);
 ``spot`` is ../shared/data/spot_cow in the same rig (sparse, GT silhouettes as masks, dense, mesh: what
-``scripts/bench_dense.py WS --render cow.obj --gt-masks`` and ``sfm-face mesh WS`` make). Either is built once
-under ``--work`` and reused. On each, :func:`sfm_face.texture.texture_mesh` textures the workspace's mesh from its
+``scripts/bench_dense.py WS --render cow.obj --gt-masks`` and ``sfm-face mesh WS`` make); ``spot:SEED`` is that rig
+rendered with another seed (the phones' heights, the sensor noise) and ``spot-auto:SEED`` the same render with nothing
+given (`sfm-face run IMAGES --until mesh`: the subject stage's own masks). Each is built once under ``--work`` and reused. On each, :func:`sfm_face.texture.texture_mesh` textures the workspace's mesh from its
 registered images (the library form of ``sfm-face texture``) and the script prints:
 
 * PSNR (dB) of the textured mesh re-rendered from every input camera against that photo, inside the subject's
@@ -57,36 +59,45 @@ RIM_PX = 3.0  # the rim: silhouette pixels within this many pixels of its border
 
 
 def build(name: str, work: Path) -> Path:
-    """The workspace of a named capture under ``work`` (made once: capture, sparse, [masks,] dense, mesh)."""
+    """The workspace of a named capture under ``work`` (made once: capture, sparse, [masks,] dense, mesh).
+
+    ``demo``; ``spot`` (GT masks given) or ``spot:SEED`` (the same rig rendered with another seed: the phones' heights and
+    the sensor noise change; ``spot`` is ``spot:0``); ``spot-auto:SEED`` (that render with nothing given: `sfm-face run
+    IMAGES --until mesh`, the subject stage's own masks).
+    """
     from sfm_face import dense, sparse
     from sfm_face import surface as surface_stage
     from sfm_face.config import SparseConfig
     from sfm_face.evaluate.masks import write_gt_masks
 
-    root = work / name
+    base, _, seed_text = name.partition(":")
+    seed = int(seed_text or 0)
+    root = work / (name if not seed_text else f"{base}_{seed}")
     ws = Workspace(root)
     if (root / "mesh").is_dir() and latest_mesh(ws) is not None and (root / "capture" / "gt").is_dir():
         return root
     if name == "demo":
-        import dataclasses
-
         from sfm_face import demo
         from sfm_face.pipeline import Stage
 
         cfg = demo.DemoConfig()
         demo.run(ws, dataclasses.replace(cfg, pipeline=dataclasses.replace(cfg.pipeline, until=Stage.MESH)))
-    elif name == "spot":
+    elif base in ("spot", "spot-auto"):
+        from sfm_face import pipeline
         from sfm_face.synthetic.camera import PhoneRigConfig
         from sfm_face.synthetic.stills import StillsConfig, render_stills
 
         cap = render_stills(REPO.parent / "shared" / "data" / "spot_cow" / "cow.obj", root / "capture",
-                            StillsConfig(rig=PhoneRigConfig(width=960, height=540, num_phones=4)))
-        sparse.run(cap / "images", ws, SparseConfig())
-        write_gt_masks(ws, cap)
-        dense.run(ws, dense.DenseConfig())
-        surface_stage.run(ws, surface_stage.MeshConfig())
+                            StillsConfig(rig=PhoneRigConfig(width=960, height=540, num_phones=4, seed=seed), seed=seed))
+        if base == "spot-auto":
+            pipeline.run([cap / "images"], ws, dataclasses.replace(pipeline.PipelineConfig(), until=pipeline.Stage.MESH))
+        else:
+            sparse.run(cap / "images", ws, SparseConfig())
+            write_gt_masks(ws, cap)
+            dense.run(ws, dense.DenseConfig())
+            surface_stage.run(ws, surface_stage.MeshConfig())
     else:
-        raise SystemExit(f"{name}: not a workspace and not one of demo, spot")
+        raise SystemExit(f"{name}: not a workspace and not one of demo, spot, spot:SEED, spot-auto:SEED")
     return root
 
 
@@ -227,7 +238,7 @@ def _overrides(pairs: list[str], cls: type, flag: str) -> dict[str, Any]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("captures", nargs="+", help="demo, spot, or workspace folders")
+    ap.add_argument("captures", nargs="+", help="demo, spot, spot:SEED, spot-auto:SEED, or workspace folders")
     ap.add_argument("--work", type=Path, default=Path("/tmp/bench_texture"), help="where demo and spot are built")
     ap.add_argument("--runs", type=int, default=1, help="texture each capture this many times (times vary, figures not)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="TextureConfig field (JSON value; repeatable)")

@@ -340,6 +340,29 @@ def test_fill_holes_closes_small_loops_outward_and_leaves_the_open_side() -> Non
     assert fill_holes(mesh, 0)[1] == 0 and fill_holes(mesh, ring - 1)[1] == 0  # off, and a loop longer than the limit
 
 
+
+def test_fill_holes_closes_two_holes_that_touch_at_a_vertex() -> None:
+    """A 10 x 10 grid of unit squares with two 2 x 2 holes that share one corner vertex (two fans of faces meet there: the
+    density trimming leaves such pinches): each hole is walked on its own and closed by its own fan, at its own centre,
+    facing the grid's way; the grid's outer border (36 edges) stays open. (The walk of before took the two holes for one
+    figure-of-eight and closed neither: the demo's phone 1 looked through such a hole in the chin.)"""
+    from sfm_face.surface.poisson import Mesh, fill_holes
+
+    n = 11
+    x, y = np.meshgrid(np.arange(n, dtype=np.float64), np.arange(n, dtype=np.float64))
+    V = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], 1)
+    cells = [(i, j) for j in range(n - 1) for i in range(n - 1) if not ({i, j} <= {2, 3} or {i, j} <= {4, 5})]
+    T = np.array([t for i, j in cells for t in ([j * n + i, j * n + i + 1, (j + 1) * n + i + 1],
+                                                 [j * n + i, (j + 1) * n + i + 1, (j + 1) * n + i])], np.int64)
+    out, added = fill_holes(Mesh(vertices=V, triangles=T), 20)
+    assert added == 16 and len(out.vertices) == n * n + 2
+    assert sorted(map(tuple, out.vertices[n * n:, :2].tolist())) == [(3.0, 3.0), (5.0, 5.0)]  # one fan per hole, at its centre
+    new = out.vertices[out.triangles[len(T):]]
+    assert np.all(np.cross(new[:, 1] - new[:, 0], new[:, 2] - new[:, 0])[:, 2] > 0)  # +z, like the grid's faces
+    e = np.sort(np.concatenate([out.triangles[:, [0, 1]], out.triangles[:, [1, 2]], out.triangles[:, [2, 0]]]), 1)
+    _, c = np.unique(e, axis=0, return_counts=True)
+    assert (c == 1).sum() == 4 * (n - 1) and c.max() == 2  # only the outer border is open; every edge in at most 2 faces
+
 def _sphere_views(radius: float, n: int = 4, arc_deg: float = 90.0, distance: float = 6.0) -> list:
     """``n`` 320x240 cameras on a horizontal arc (centred on +z) looking at the origin, each with the exact silhouette of
     the sphere of ``radius`` at the origin (the pixels whose ray passes within ``radius`` of it)."""

@@ -317,16 +317,62 @@ def trim(
     return out, counts
 
 
+def _boundary_next(T: NDArray[np.int64], b: NDArray[np.int64], n: int) -> NDArray[np.int64]:
+    """(B,) for each boundary half-edge ``b[i] = (a, v)`` the index of the one the hole's boundary goes on with from ``v``.
+
+    A vertex with one boundary edge out has one choice. A *pinch* vertex (two fans of faces meet at it, two boundary
+    edges in and two out: two holes, or one hole and the open side, touch there) pairs each edge in with the edge out of
+    the *other* fan: going round a hole, the boundary leaves the vertex along the face fan it did not come in on (with one
+    fan the edge out is that fan's own). Vertices with three or more fans get -1 (the walk through them is left open).
+    """
+    out_deg = np.bincount(b[:, 0], minlength=n)
+    nxt = np.full(len(b), -1, np.int64)
+    one = out_deg[b[:, 1]] == 1
+    first_out = np.full(n, -1, np.int64)
+    first_out[b[::-1, 0]] = np.arange(len(b))[::-1]  # the (only or first) boundary half-edge out of each vertex
+    nxt[one] = first_out[b[one, 1]]
+    pinch = np.flatnonzero(out_deg == 2)
+    if pinch.size == 0:
+        return nxt
+    # the faces' half-edges: (u, v) -> face, and which edge of the face leaves v
+    he = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
+    near = np.flatnonzero(np.isin(he[:, 0], pinch) | np.isin(he[:, 1], pinch))  # the half-edges at a pinch vertex
+    face_of = {int(u) * n + int(v): int(f) for (u, v), f in zip(he[near].tolist(), (near % len(T)).tolist(), strict=True)}
+    b_index = {int(u) * n + int(v): i for i, (u, v) in enumerate(b.tolist())}
+    ins = {int(v): [] for v in pinch}
+    for i, (_, v) in enumerate(b.tolist()):
+        if v in ins:
+            ins[v].append(i)
+    for v, edges_in in ins.items():
+        if len(edges_in) != 2:
+            continue
+        fan_out = []
+        for i in edges_in:  # turn about v through the faces from this edge in to the boundary edge out of its fan
+            f = face_of[int(b[i, 0]) * n + v]
+            for _ in range(len(T)):
+                tri = T[f].tolist()
+                x = tri[(tri.index(v) + 1) % 3]  # the face's edge v -> x
+                g = face_of.get(x * n + v)
+                if g is None:
+                    break
+                f = g
+            fan_out.append(b_index.get(v * n + x, -1))
+        if fan_out[0] >= 0 and fan_out[1] >= 0 and fan_out[0] != fan_out[1]:
+            nxt[edges_in[0]], nxt[edges_in[1]] = fan_out[1], fan_out[0]
+    return nxt
+
+
 def fill_holes(mesh: Mesh, max_edges: int) -> tuple[Mesh, int]:
     """Close the holes whose boundary loop has at most ``max_edges`` edges, each with a fan around its centroid.
 
     The density trimming cuts holes where the dense cloud has no samples (a textureless patch of coat); a phone
     looking through one sees the inside of the far side, textured from another view: on the demo 686 of phone 1's
     subject pixels did, and closing them took its re-rendered PSNR from 28.5 to 30.3 dB (docs/surface.md, "Holes").
-    A loop is a connected set of boundary edges (an edge with one face) in which every vertex has two of them; its
-    new faces take the winding of the faces along it (each boundary half-edge ``a -> b`` gets the face
-    ``(b, a, centre)``), so the normals stay outward. The open side no phone sees is one loop far longer than any
-    hole and is left open. Vectorised (``scipy.sparse.csgraph`` on the boundary edges).
+    A loop is the walk along boundary edges (an edge with one face) round one hole (:func:`_boundary_next`: where two
+    holes, or a hole and the open side, touch at a vertex, each walk keeps to its own); its new faces take the winding
+    of the faces along it (each boundary half-edge ``a -> b`` gets the face ``(b, a, centre)``), so the normals stay
+    outward. The open side no phone sees is one loop far longer than any hole and is left open. Vectorised
+    (``scipy.sparse.csgraph`` on the walks) but for the few vertices where two holes touch.
 
     Args:
         mesh: the trimmed, edge-manifold mesh.
@@ -348,16 +394,14 @@ def fill_holes(mesh: Mesh, max_edges: int) -> tuple[Mesh, int]:
     b = he[~np.isin(rev, key)]  # boundary half-edges: their reverse is in no face
     if len(b) == 0:
         return mesh, 0
-    graph = coo_matrix((np.ones(len(b)), (b[:, 0], b[:, 1])), shape=(n, n))
-    _, comp = connected_components(graph, directed=False)
-    loop = comp[b[:, 0]]
+    nxt = _boundary_next(T, b, n)
+    ok = nxt >= 0
+    graph = coo_matrix((np.ones(int(ok.sum())), (np.flatnonzero(ok), nxt[ok])), shape=(len(b), len(b)))
+    _, loop = connected_components(graph, directed=False)  # each walk (a cycle of the successor map), or a broken one
     edges = np.bincount(loop)
-    out_deg = np.bincount(b[:, 0], minlength=n)
-    in_deg = np.bincount(b[:, 1], minlength=n)
-    simple = np.ones(len(edges), bool)  # every vertex of the loop with one boundary edge out and one in: a plain cycle
-    bad_v = (out_deg != 1) | (in_deg != 1)
-    simple[np.unique(loop[bad_v[b[:, 0]] | bad_v[b[:, 1]]])] = False
-    close = simple & (edges >= 3) & (edges <= max_edges)
+    closed = np.ones(len(edges), bool)  # a walk is a cycle when every edge of it has a successor in it
+    closed[np.unique(loop[~ok])] = False
+    close = closed & (edges >= 3) & (edges <= max_edges)
     pick = close[loop]
     if not pick.any():
         return mesh, 0
