@@ -9,8 +9,10 @@
     python scripts/bench_texture.py WS [WS ...] --held-out   # also each view textured from the other views only
 
 ``demo`` is the demo capture (`sfm-face demo`: the sample head, 4 phones 960x540, every stage to the mesh);
-``spot`` is ../shared/data/spot_cow in the same rig (sparse, GT silhouettes as masks, dense, mesh: what
-``scripts/bench_dense.py WS --render cow.obj --gt-masks`` and ``sfm-face mesh WS`` make); ``spot:SEED`` is that rig
+``spot`` is ../shared/data/spot_cow in the same rig with its GT silhouettes given as the user's masks (`sfm-face run
+IMAGES --subject masks:DIR --until mesh`: sparse, subject, the cameras refined on it, dense, mesh; before 2026-12-25 it
+was sparse, the masks put in ``WS/masks``, dense and mesh, which skipped the subject stage and the refinement: no
+product path does); ``spot:SEED`` is that rig
 rendered with another seed (the phones' heights, the sensor noise) and ``spot-auto:SEED`` the same render with nothing
 given (`sfm-face run IMAGES --until mesh`: the subject stage's own masks). Each is built once under ``--work`` and reused. On each, :func:`sfm_face.texture.texture_mesh` textures the workspace's mesh from its
 registered images (the library form of ``sfm-face texture``) and the script prints:
@@ -61,14 +63,11 @@ RIM_PX = 3.0  # the rim: silhouette pixels within this many pixels of its border
 def build(name: str, work: Path) -> Path:
     """The workspace of a named capture under ``work`` (made once: capture, sparse, [masks,] dense, mesh).
 
-    ``demo``; ``spot`` (GT masks given) or ``spot:SEED`` (the same rig rendered with another seed: the phones' heights and
-    the sensor noise change; ``spot`` is ``spot:0``); ``spot-auto:SEED`` (that render with nothing given: `sfm-face run
+    ``demo``; ``spot`` (GT masks given as the user's, ``--subject masks:DIR``) or ``spot:SEED`` (the same rig rendered
+    with another seed: the phones' heights and the sensor noise change; ``spot`` is ``spot:0``); ``spot-auto:SEED`` (that render with nothing given: `sfm-face run
     IMAGES --until mesh`, the subject stage's own masks).
     """
-    from sfm_face import dense, sparse
-    from sfm_face import surface as surface_stage
-    from sfm_face.config import SparseConfig
-    from sfm_face.evaluate.masks import write_gt_masks
+    from sfm_face.subject.config import SubjectConfig, SubjectMode
 
     base, _, seed_text = name.partition(":")
     seed = int(seed_text or 0)
@@ -89,13 +88,14 @@ def build(name: str, work: Path) -> Path:
 
         cap = render_stills(REPO.parent / "shared" / "data" / "spot_cow" / "cow.obj", root / "capture",
                             StillsConfig(rig=PhoneRigConfig(width=960, height=540, num_phones=4, seed=seed), seed=seed))
-        if base == "spot-auto":
-            pipeline.run([cap / "images"], ws, dataclasses.replace(pipeline.PipelineConfig(), until=pipeline.Stage.MESH))
-        else:
-            sparse.run(cap / "images", ws, SparseConfig())
-            write_gt_masks(ws, cap)
-            dense.run(ws, dense.DenseConfig())
-            surface_stage.run(ws, surface_stage.MeshConfig())
+        run_cfg = dataclasses.replace(pipeline.PipelineConfig(), until=pipeline.Stage.MESH)
+        if base == "spot":  # the GT silhouettes given as the user's masks: `sfm-face run IMAGES --subject masks:DIR`
+            masks = cap / "gt_masks"
+            masks.mkdir(exist_ok=True)
+            for image, hit in gt_silhouettes(cap / "gt").items():
+                cv2.imwrite(str(masks / f"{image}.png"), hit.astype(np.uint8) * 255)
+            run_cfg = dataclasses.replace(run_cfg, subject=SubjectConfig(mode=SubjectMode.MASKS, masks_dir=str(masks)))
+        pipeline.run([cap / "images"], ws, run_cfg)
     else:
         raise SystemExit(f"{name}: not a workspace and not one of demo, spot, spot:SEED, spot-auto:SEED")
     return root
