@@ -666,14 +666,10 @@ def protrusion_reach_cells(grid: Grid, cfg: DenseConfig) -> list[int]:
     ``protrusion_share`` of the subject's size there, the square root of the mask's area (so the reach follows the
     image's resolution and the subject's distance, as the parts a mask leaves out do). One radius per view; 0 where
     the view has no mask or an empty one."""
-    radii = []
-    for m in grid.zone:
-        if cfg.protrusion_px is not None:
-            r = float(np.ceil(cfg.protrusion_px / grid.cs))
-        else:
-            r = 0.0 if m is None else float(np.ceil(cfg.protrusion_share * np.sqrt(np.count_nonzero(m))))  # mask area in cells
-        radii.append(int(r) if m is not None else 0)
-    return radii
+    if cfg.protrusion_px is not None:
+        fixed = int(np.ceil(cfg.protrusion_px / grid.cs))
+        return [0 if m is None else fixed for m in grid.zone]
+    return [0 if m is None else int(np.ceil(cfg.protrusion_share * np.sqrt(np.count_nonzero(m)))) for m in grid.zone]  # area in cells
 
 
 def protrude(views: list[View], cams: Cameras, grid: Grid, P: Patches, cfg: DenseConfig, *, two_view: bool,

@@ -317,13 +317,15 @@ def trim(
     return out, counts
 
 
-def _boundary_next(T: NDArray[np.int64], b: NDArray[np.int64], n: int) -> NDArray[np.int64]:
+def _boundary_next(he: NDArray[np.int64], b: NDArray[np.int64], n: int) -> NDArray[np.int64]:
     """(B,) for each boundary half-edge ``b[i] = (a, v)`` the index of the one the hole's boundary goes on with from ``v``.
 
-    A vertex with one boundary edge out has one choice. A *pinch* vertex (two fans of faces meet at it, two boundary
-    edges in and two out: two holes, or one hole and the open side, touch there) pairs each edge in with the edge out of
-    the *other* fan: going round a hole, the boundary leaves the vertex along the face fan it did not come in on (with one
-    fan the edge out is that fan's own). Vertices with three or more fans get -1 (the walk through them is left open).
+    ``he`` (3F, 2) are the faces' half-edges as :func:`fill_holes` stacks them (edge k of face f at row k F + f), ``n``
+    the number of vertices. A vertex with one boundary edge out has one choice. A *pinch* vertex (two fans of faces
+    meet at it, two boundary edges in and two out: two holes, or one hole and the open side, touch there) pairs each edge
+    in with the edge out of the *other* fan: going round a hole, the boundary leaves the vertex along the face fan it did
+    not come in on (with one fan the edge out is that fan's own). Vertices with three or more fans get -1 (the walk
+    through them is left open).
     """
     out_deg = np.bincount(b[:, 0], minlength=n)
     nxt = np.full(len(b), -1, np.int64)
@@ -334,31 +336,30 @@ def _boundary_next(T: NDArray[np.int64], b: NDArray[np.int64], n: int) -> NDArra
     pinch = np.flatnonzero(out_deg == 2)
     if pinch.size == 0:
         return nxt
-    # the faces' half-edges: (u, v) -> face, and which edge of the face leaves v
-    he = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
-    near = np.flatnonzero(np.isin(he[:, 0], pinch) | np.isin(he[:, 1], pinch))  # the half-edges at a pinch vertex
-    face_of = {int(u) * n + int(v): int(f) for (u, v), f in zip(he[near].tolist(), (near % len(T)).tolist(), strict=True)}
-    b_index = {int(u) * n + int(v): i for i, (u, v) in enumerate(b.tolist())}
-    ins = {int(v): [] for v in pinch}
-    for i, (_, v) in enumerate(b.tolist()):
-        if v in ins:
-            ins[v].append(i)
-    for v, edges_in in ins.items():
-        if len(edges_in) != 2:
+    num_faces = len(he) // 3
+    near = np.flatnonzero(np.isin(he[:, 0], pinch) | np.isin(he[:, 1], pinch))  # the faces' half-edges at a pinch vertex
+    face_of = {u * n + v: f for (u, v), f in zip(he[near].tolist(), (near % num_faces).tolist(), strict=True)}
+    out_at = np.flatnonzero(np.isin(b[:, 0], pinch))  # the boundary half-edges out of a pinch vertex
+    b_index = {u * n + v: int(i) for (u, v), i in zip(b[out_at].tolist(), out_at.tolist(), strict=True)}
+    into = np.flatnonzero(np.isin(b[:, 1], pinch))  # ... and into one, grouped by that vertex
+    into = into[np.argsort(b[into, 1], kind="stable")]
+    for group in np.split(into, np.flatnonzero(np.diff(b[into, 1])) + 1):
+        if len(group) != 2:
             continue
+        v = int(b[group[0], 1])
         fan_out = []
-        for i in edges_in:  # turn about v through the faces from this edge in to the boundary edge out of its fan
+        for i in group.tolist():  # turn about v through the faces from this edge in to the boundary edge out of its fan
             f = face_of[int(b[i, 0]) * n + v]
-            for _ in range(len(T)):
-                tri = T[f].tolist()
-                x = tri[(tri.index(v) + 1) % 3]  # the face's edge v -> x
+            for _ in range(num_faces):
+                k = int(np.flatnonzero(he[[f, f + num_faces, f + 2 * num_faces], 0] == v)[0])
+                x = int(he[f + k * num_faces, 1])  # the face's edge v -> x
                 g = face_of.get(x * n + v)
                 if g is None:
                     break
                 f = g
             fan_out.append(b_index.get(v * n + x, -1))
         if fan_out[0] >= 0 and fan_out[1] >= 0 and fan_out[0] != fan_out[1]:
-            nxt[edges_in[0]], nxt[edges_in[1]] = fan_out[1], fan_out[0]
+            nxt[group[0]], nxt[group[1]] = fan_out[1], fan_out[0]
     return nxt
 
 
@@ -394,7 +395,7 @@ def fill_holes(mesh: Mesh, max_edges: int) -> tuple[Mesh, int]:
     b = he[~np.isin(rev, key)]  # boundary half-edges: their reverse is in no face
     if len(b) == 0:
         return mesh, 0
-    nxt = _boundary_next(T, b, n)
+    nxt = _boundary_next(he, b, n)
     ok = nxt >= 0
     graph = coo_matrix((np.ones(int(ok.sum())), (np.flatnonzero(ok), nxt[ok])), shape=(len(b), len(b)))
     _, loop = connected_components(graph, directed=False)  # each walk (a cycle of the successor map), or a broken one
