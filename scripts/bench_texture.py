@@ -51,8 +51,9 @@ from sfm_face.geometry import frame
 from sfm_face.surface import read_mesh_ply
 from sfm_face.surface.stage import latest_mesh
 from sfm_face.texture import TextureConfig, load_views, psnr, render_textured, texture_mesh
-from sfm_face.texture.bake import face_normals, raycasting_scene
+from sfm_face.texture.bake import raycasting_scene
 from sfm_face.texture.quality import atlas_fill, seam_jump
+from sfm_face.texture.render import render_view
 from sfm_face.texture.stage import workspace_views
 from sfm_face.workspace import Workspace
 
@@ -101,22 +102,6 @@ def build(name: str, work: Path) -> Path:
     return root
 
 
-def front_facing(scene: object, normals: np.ndarray, view: Any) -> np.ndarray:
-    """(H, W) pixels whose ray first hits a face from its front (a single-sided glTF viewer draws only those; the
-    others look into the mesh through a hole in it)."""
-    import open3d as o3d
-
-    d = view.pixel_rays_in_cam() @ view.R
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    rays = np.hstack([np.broadcast_to(view.centre, d.shape), d]).astype(np.float32)
-    hit = scene.cast_rays(o3d.core.Tensor(rays))  # type: ignore[attr-defined]
-    prim = hit["primitive_ids"].numpy().astype(np.int64)
-    ok = np.isfinite(hit["t_hit"].numpy())
-    out = np.zeros(len(d), bool)
-    out[ok] = np.einsum("ij,ij->i", normals[prim[ok]], d[ok]) < 0
-    return out.reshape(view.height, view.width)
-
-
 def held_out(root: Path, cfg: TextureConfig) -> dict[str, float]:
     """{view: PSNR (dB) of the mesh textured from every other view, rendered from this one} (mask as in :func:`figures`)."""
     import pycolmap
@@ -149,16 +134,16 @@ def figures(root: Path, cfg: TextureConfig) -> dict[str, Any]:
     sil = gt_silhouettes(root / "capture" / "gt")
     scene = raycasting_scene(model.vertices, model.triangles)
     per_view, front_view, back_share, rim_view, rim_sse = {}, {}, {}, {}, {}
-    normals, _ = face_normals(model.vertices, model.triangles)
     for v in views:
-        img, hit = render_textured(model.vertices, model.triangles, model.corner_uvs, model.texture, v, scene=scene)
+        r = render_view(model.vertices, model.triangles, model.corner_uvs, model.texture, v, scene=scene)
+        img, hit = r.image, r.hit
         per_view[v.name] = psnr(img, v.rgb, hit & sil[v.name])
         inner = cv2.distanceTransform(sil[v.name].astype(np.uint8), cv2.DIST_L2, 5)
         rim = hit & sil[v.name] & (inner <= RIM_PX)
         rim_view[v.name] = psnr(img, v.rgb, rim)
         sq = ((img - v.rgb) ** 2).sum(-1)
         rim_sse[v.name] = float(sq[rim].sum() / max(sq[hit & sil[v.name]].sum(), 1e-30))
-        front = front_facing(scene, normals, v) & hit & sil[v.name]
+        front = r.front & sil[v.name]
         front_view[v.name] = psnr(img, v.rgb, front)
         back_share[v.name] = 1.0 - front.sum() / max((hit & sil[v.name]).sum(), 1)
     fig = model.figures

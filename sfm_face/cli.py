@@ -1018,7 +1018,9 @@ def texture_cmd(
     console.print(
         f"[bold green]texture[/] {_e(out.path)}: {fig.get('faces_seen', '?')}/{fig.get('faces', '?')} faces seen by "
         f"{fig.get('views', '?')} views, {fig.get('charts', '?')} charts, atlas {100 * fig.get('atlas_fill', 0):.0f}% used, "
-        f"re-rendered PSNR {fig.get('psnr_mean_db', float('nan')):.1f} dB, {_took(out)}",
+        f"re-rendered PSNR {fig.get('psnr_mean_db', float('nan')):.1f} dB"
+        + (f"; the model covers {100 * fig['coverage_min']:.0f}% or more of each view's subject" if isinstance(fig.get("coverage_min"), float) else "")
+        + f", {_took(out)}",
         highlight=False,
     )
 

@@ -299,6 +299,16 @@ class _Report:
                 fig = viz.renders_figure([r for _, r in renders], [t for t, _ in renders])
                 parts.append(f"<p>textured mesh {_esc(self.art.textured.name)} (vertex colours of the atlas).</p>")
                 parts.append(_img(viz.figure_to_png(fig, dpi=80), "textured mesh"))
+            tex = self.stages.get("texture", {})
+            psnr, cover = tex.get("psnr_db", {}), tex.get("coverage", {})
+            if isinstance(psnr, dict) and psnr:
+                cov = cover if isinstance(cover, dict) else {}
+                rows = [[name, f"{db:.2f}", f"{100 * cov[name]:.1f}%" if isinstance(cov.get(name), int | float) else "-"]
+                        for name, db in psnr.items() if isinstance(db, int | float)]
+                parts.append("<p>The textured mesh re-rendered from its cameras against their photos, inside the subject's "
+                             "masks; coverage: the share of the subject's pixels where the mesh is seen from the front (the "
+                             "rest: surface no second phone filmed, seen through an opening or missing).</p>")
+                parts.append(_table(rows, ["view", "PSNR (dB)", "coverage"]))
         return "".join(parts)
 
     def view3d(self) -> str:

@@ -290,6 +290,35 @@ def _min_psnr(model: object, views: list) -> float:
     return min(out)
 
 
+def test_coverage_is_the_share_of_the_silhouette_the_mesh_shows_from_the_front(sphere_capture: Path) -> None:
+    """A cap of 30 deg cut from the sphere where the second view looks: that view sees the inside of the far side
+    through it (and the views beside it, obliquely); its coverage is 1 - the hole's share of the silhouette disc, (tan(cap) / tan(silhouette))^2 on the
+    axis (0.439 at distance 3), and it gets the warning; the whole sphere covers every silhouette."""
+    from sfm_face.texture.stage import rerender_psnr
+
+    views = []
+    for v in _sphere_views(sphere_capture):  # masks: the exact silhouettes of the unit sphere
+        d = v.pixel_rays_in_cam() @ v.R
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        b = d @ v.centre
+        views.append(replace(v, mask=(b * b - (v.centre @ v.centre - 1.0) > 0).reshape(v.height, v.width)))
+    vertices, triangles = _fine_sphere()
+    uvs, grey = np.full((len(triangles), 3, 2), 0.5), np.full((4, 4, 3), 0.5, np.float32)
+    whole = rerender_psnr(vertices, triangles, uvs, grey, views, 4, min_coverage=0.8)
+    assert set(whole["coverage"]) == {v.name for v in views} and whole["coverage_min"] > 0.99
+    assert "coverage_warnings" not in whole
+    axis = views[1].centre / np.linalg.norm(views[1].centre)
+    dist = float(np.linalg.norm(views[1].centre))
+    cap = np.radians(30.0)
+    holed = triangles[vertices[triangles].mean(1) @ axis < np.cos(cap)]
+    fig = rerender_psnr(vertices, holed, uvs[: len(holed)], grey, views, 4, min_coverage=0.8)
+    share = (np.sin(cap) / (dist - np.cos(cap))) ** 2 * (dist**2 - 1.0)
+    assert abs(fig["coverage"][views[1].name] - (1.0 - share)) < 0.01  # measured 0.5598 against 0.5608
+    # 40 deg away the hole is seen obliquely (0.753, 0.755); 80 deg away, at the far view's rim (0.975)
+    assert [w.split(":")[0] for w in fig["coverage_warnings"]] == [v.name for v in views[:3]]
+    assert 0.95 < fig["coverage"][views[3].name] < 1.0
+
+
 def test_atlas_grows_when_that_suffices(sphere_capture: Path) -> None:
     views = _sphere_views(sphere_capture)
     vertices, triangles = _fine_sphere()

@@ -89,6 +89,10 @@ class TextureConfig:
     # charts, 70% with 128-texel tiles (docs/surface.md); 0: whole charts
     psnr_views: int = 4  # report.json's psnr_db: the textured mesh re-rendered from this many views (evenly spread) against
     # their photos inside their subject masks, every other pixel (0.13 s per 960x540 view); 0: not measured
+    min_coverage: float = 0.8  # report.json's coverage: per view of those, the share of its subject-mask pixels whose ray
+    # meets the mesh from the front; a view under this share gets a warning (surface that view films and no second
+    # phone does, or a mask wider than the subject). Not tuned: a fifth of what a phone films; Spot's outer phones are at
+    # 91-95%, the others and the demo's at 96-100% (docs/surface.md); 0: no warning
     min_texel_scale: float = 1.0  # atlas texels per photo pixel that a chart must get at least: below it the atlas grows
     # by doublings up to max_texture_size (then the charts are scaled down to fit); above it the charts are scaled up
     # to fill the atlas (bilinear resampling of the photo)
@@ -105,3 +109,4 @@ class TextureConfig:
         check_value(self, "min_texel_scale", lo=0.01, hi=16.0, why="atlas texels per photo pixel")
         check_value(self, "chart_tile_texels", lo=0, integer=True, why="tile side the charts are cut into")
         check_value(self, "psnr_views", lo=0, integer=True, why="views the texture is re-rendered from for its PSNR")
+        check_value(self, "min_coverage", lo=0.0, hi=1.0, why="share of a view's subject pixels the mesh covers")

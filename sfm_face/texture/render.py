@@ -7,34 +7,21 @@ camera (``cam_from_img``); bilinear texture lookup (:func:`sfm_face.geometry.sam
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
 from sfm_face.geometry.sampling import sample_texture
-from sfm_face.texture.bake import raycasting_scene
+from sfm_face.texture.bake import face_normals, raycasting_scene
 from sfm_face.texture.views import TexView
 
 
-def render_textured(vertices: NDArray[np.float64], triangles: NDArray[np.int64], corner_uvs: NDArray[np.float64],
-                    texture: NDArray[np.float32], view: TexView, *, scene: object | None = None,
-                    stride: int = 1) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
-    """Render the mesh from ``view``.
-
-    Args:
-        vertices: (V, 3).
-        triangles: (F, 3).
-        corner_uvs: (F, 3, 2) OBJ UVs.
-        texture: (H, W, 3) float32 in [0, 1].
-        view: the camera.
-        scene: RaycastingScene of the mesh (built when None).
-        stride: render every ``stride``-th pixel of every ``stride``-th row only (the pixels ``[::stride, ::stride]``
-            of the full render, for a quicker PSNR).
-    Returns:
-        (H', W', 3) float32 image in [0, 1] (0 where nothing is hit) and the (H', W') hit mask; H' = ceil(H / stride).
-    """
+def _cast(view: TexView, scene: object, stride: int) -> tuple[NDArray[np.float64], dict[str, Any], tuple[int, int]]:
+    """The view's pixel rays ``[::stride, ::stride]``: (N, 3) unit world directions, Open3D's hits and (H', W')."""
     import open3d as o3d
 
-    scene = scene or raycasting_scene(vertices, triangles)
     d_cam = view.pixel_rays_in_cam()
     h, w = view.height, view.width
     if stride > 1:
@@ -45,7 +32,35 @@ def render_textured(vertices: NDArray[np.float64], triangles: NDArray[np.int64],
     rays = np.empty((len(d), 6), np.float32)
     rays[:, :3] = view.centre
     rays[:, 3:] = d
-    hit = scene.cast_rays(o3d.core.Tensor(rays))  # type: ignore[attr-defined]
+    return d, scene.cast_rays(o3d.core.Tensor(rays)), (h, w)  # type: ignore[attr-defined]
+
+
+@dataclass(frozen=True, kw_only=True)
+class Rendered:
+    """The textured mesh seen from one view (the pixels ``[::stride, ::stride]``, (H', W') = ceil((H, W) / stride))."""
+
+    image: NDArray[np.float32]  # (H', W', 3) in [0, 1], 0 where nothing is hit
+    hit: NDArray[np.bool_]  # (H', W') the ray meets the mesh
+    front: NDArray[np.bool_]  # (H', W') ... and its first face is met from the front (counter-clockwise = outside): what a
+    # single-sided viewer (glTF's default) draws; a hit from behind looks into the mesh through an opening in it
+
+
+def render_view(vertices: NDArray[np.float64], triangles: NDArray[np.int64], corner_uvs: NDArray[np.float64],
+                texture: NDArray[np.float32], view: TexView, *, scene: object | None = None, stride: int = 1) -> Rendered:
+    """Render the mesh from ``view``: colour, hits and front-facing hits.
+
+    Args:
+        vertices: (V, 3).
+        triangles: (F, 3).
+        corner_uvs: (F, 3, 2) OBJ UVs.
+        texture: (H, W, 3) float32 in [0, 1].
+        view: the camera.
+        scene: RaycastingScene of the mesh (built when None).
+        stride: render every ``stride``-th pixel of every ``stride``-th row only (the pixels ``[::stride, ::stride]``
+            of the full render, for a quicker PSNR).
+    """
+    scene = scene or raycasting_scene(vertices, triangles)
+    d, hit, (h, w) = _cast(view, scene, stride)
     prim = hit["primitive_ids"].numpy().astype(np.int64)
     ok = np.isfinite(hit["t_hit"].numpy())
     b = hit["primitive_uvs"].numpy().astype(np.float64)[ok]
@@ -53,7 +68,17 @@ def render_textured(vertices: NDArray[np.float64], triangles: NDArray[np.int64],
     uv = (1.0 - b[:, 0:1] - b[:, 1:2]) * c[:, 0] + b[:, 0:1] * c[:, 1] + b[:, 1:2] * c[:, 2]
     img = np.zeros((len(d), 3), np.float32)
     img[ok] = sample_texture(texture, uv)
-    return img.reshape(h, w, 3), ok.reshape(h, w)
+    front = np.zeros(len(d), bool)
+    front[ok] = np.einsum("ij,ij->i", face_normals(vertices, triangles[prim[ok]])[0], d[ok]) < 0
+    return Rendered(image=img.reshape(h, w, 3), hit=ok.reshape(h, w), front=front.reshape(h, w))
+
+
+def render_textured(vertices: NDArray[np.float64], triangles: NDArray[np.int64], corner_uvs: NDArray[np.float64],
+                    texture: NDArray[np.float32], view: TexView, *, scene: object | None = None,
+                    stride: int = 1) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+    """:func:`render_view`'s (H', W', 3) image and (H', W') hit mask."""
+    r = render_view(vertices, triangles, corner_uvs, texture, view, scene=scene, stride=stride)
+    return r.image, r.hit
 
 
 def psnr(a: NDArray[np.floating], b: NDArray[np.floating], mask: NDArray[np.bool_]) -> float:

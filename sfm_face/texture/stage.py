@@ -21,7 +21,7 @@ from sfm_face.texture.bake import bake, keep_best_views, raycasting_scene, view_
 from sfm_face.texture.config import BlendMode, TextureConfig
 from sfm_face.texture.export import vertex_colours_from_atlas, write_coloured_ply, write_obj
 from sfm_face.texture.quality import atlas_fill_of, border_edges, seam_jump
-from sfm_face.texture.render import psnr, render_textured
+from sfm_face.texture.render import psnr, render_view
 from sfm_face.texture.views import TexView, load_views
 from sfm_face.workspace import StageResult, Workspace, atomic_dir
 
@@ -173,7 +173,12 @@ def texture_mesh(vertices: NDArray[np.float64], triangles: NDArray[np.int64], vi
         "warnings": [f"the mesh's {faces_in} faces do not fit a {plan.size} px atlas: a simplified copy with {len(triangles)} faces "
                      "was textured (WS/mesh keeps them all; raise max_texture_size or lower --octree-depth)"] if plan.simplify else [],
     }
-    figures.update(rerender_psnr(vertices, triangles, baked.corner_uvs, baked.texture, views, config.psnr_views, scene))
+    rendered = rerender_psnr(vertices, triangles, baked.corner_uvs, baked.texture, views, config.psnr_views, scene,
+                             min_coverage=config.min_coverage)
+    for w in rendered.get("coverage_warnings", []):
+        logger.warning("texture: %s", w)
+    figures["warnings"] += rendered.pop("coverage_warnings", [])
+    figures.update(rendered)
     if size != config.texture_size:
         logger.info("texture: the charts need a %d px atlas for %.2f texels per photo pixel (texture_size %d)", size,
                     baked.layout.scale, config.texture_size)
@@ -182,26 +187,42 @@ def texture_mesh(vertices: NDArray[np.float64], triangles: NDArray[np.int64], vi
 
 
 def rerender_psnr(vertices: NDArray[np.float64], triangles: NDArray[np.int64], corner_uvs: NDArray[np.float64],
-                  texture: NDArray[np.float32], views: list[TexView], max_views: int, scene: object | None = None) -> dict[str, Any]:
+                  texture: NDArray[np.float32], views: list[TexView], max_views: int, scene: object | None = None,
+                  *, min_coverage: float = 0.0) -> dict[str, Any]:
     """The textured mesh re-rendered from up to ``max_views`` of the views (evenly spread) against their photos.
 
     PSNR (dB) inside the view's subject mask where the mesh is hit (every hit pixel when the view has no mask), on
     every other pixel of every other row (a quarter of the rays: within 0.15 dB of all pixels on the demo):
-    ``psnr_db`` per view, ``psnr_mean_db``, ``psnr_min_db``; nothing when ``max_views`` is 0.
+    ``psnr_db`` per view, ``psnr_mean_db``, ``psnr_min_db``; nothing when ``max_views`` is 0. ``coverage`` per view
+    with a mask: the share of its mask's pixels whose ray meets the mesh from the front (the PSNR does not see the rest:
+    pixels with no surface, or looking through an opening, whose colour is the inside of the far side), and
+    ``coverage_min``; a warning for each view under ``min_coverage``.
     """
     if max_views <= 0 or not views:
         return {}
     pick = np.unique(np.linspace(0, len(views) - 1, min(max_views, len(views))).round().astype(int))
     t0 = time.perf_counter()
-    per_view = {}
+    per_view, coverage, warnings = {}, {}, []
     for k in pick.tolist():
         v = views[k]
-        img, hit = render_textured(vertices, triangles, corner_uvs, texture, v, scene=scene, stride=2)
-        mask = hit & v.mask[::2, ::2] if v.mask is not None else hit
-        per_view[v.name] = round(psnr(img, v.rgb[::2, ::2], mask), 3)
+        r = render_view(vertices, triangles, corner_uvs, texture, v, scene=scene, stride=2)
+        subject = v.mask[::2, ::2] if v.mask is not None else None
+        per_view[v.name] = round(psnr(r.image, v.rgb[::2, ::2], r.hit & subject if subject is not None else r.hit), 3)
+        if subject is not None and subject.any():
+            coverage[v.name] = round(float(np.mean(r.front[subject])), 4)
+            if coverage[v.name] < min_coverage:
+                warnings.append(f"{v.name}: the model covers {100 * coverage[v.name]:.0f}% of the subject this view films "
+                                f"(under {100 * min_coverage:.0f}%); the rest is surface no second view films, or the "
+                                "mask is wider than the subject: add a phone that sees that side, or check WS/masks")
     vals = [x for x in per_view.values() if np.isfinite(x)]
-    return {"psnr_db": per_view, "psnr_mean_db": round(float(np.mean(vals)), 3) if vals else float("nan"),
-            "psnr_min_db": round(float(np.min(vals)), 3) if vals else float("nan"), "seconds_psnr": round(time.perf_counter() - t0, 3)}
+    out: dict[str, Any] = {"psnr_db": per_view, "psnr_mean_db": round(float(np.mean(vals)), 3) if vals else float("nan"),
+                           "psnr_min_db": round(float(np.min(vals)), 3) if vals else float("nan")}
+    if coverage:
+        out.update(coverage=coverage, coverage_min=min(coverage.values()))
+    if warnings:
+        out["coverage_warnings"] = warnings
+    out["seconds_psnr"] = round(time.perf_counter() - t0, 3)
+    return out
 
 
 def texture_dir(workspace: Workspace) -> Path:
