@@ -309,6 +309,12 @@ class _Report:
                              "masks; coverage: the share of the subject's pixels where the mesh is seen from the front (the "
                              "rest: surface no second phone filmed, seen through an opening or missing).</p>")
                 parts.append(_table(rows, ["view", "PSNR (dB)", "coverage"]))
+            sheet = self.art.textured.parent / "coverage.png"
+            if sheet.is_file():
+                parts.append("<p>Where the model lacks what each phone filmed (texture/coverage.png): red, the subject's "
+                             "pixels with no surface; yellow, pixels that look through an opening at the inside of the far "
+                             "side. A phone that films that part from another side closes it.</p>")
+                parts.append(_img(sheet.read_bytes(), "coverage"))
         return "".join(parts)
 
     def view3d(self) -> str:

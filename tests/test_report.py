@@ -56,7 +56,8 @@ def test_missing_stages_say_not_run(tmp_path: Path) -> None:
 
 
 def test_texture_psnr_and_coverage_per_view(tmp_path: Path) -> None:
-    """The texture stage's per-view PSNR and coverage are a table under the textured mesh, its coverage warning a warning."""
+    """The texture stage's per-view PSNR and coverage are a table under the textured mesh, with its coverage map, and its coverage
+    warning a warning."""
     import open3d as o3d
 
     ws = Workspace(tmp_path / "ws").create()
@@ -65,7 +66,11 @@ def test_texture_psnr_and_coverage_per_view(tmp_path: Path) -> None:
     warning = "phone1.png: the model covers 70% of the subject this view films (under 80%); ..."
     ws.update_report("texture", {"seconds": 1.0, "psnr_db": {"phone1.png": 29.5, "phone2.png": 31.25},
                                  "coverage": {"phone1.png": 0.7, "phone2.png": 0.995}, "warnings": [warning]})
+    import cv2
+
+    cv2.imwrite(str(ws.root / "texture" / "coverage.png"), np.full((20, 40, 3), 200, np.uint8))
     page = write_report(ws, render_size=64).read_text(encoding="utf-8")
+    assert page.split("Mesh and textured mesh")[1].count('<img alt="coverage"') == 1
     table = page.split("Mesh and textured mesh")[1].split("</table>")[0]
     assert "<td>phone1.png</td>" in table and ">29.50<" in table and ">70.0%<" in table and ">99.5%<" in table
     assert f"texture: {warning}" in page.split("Warnings (")[1]

@@ -294,7 +294,7 @@ def test_coverage_is_the_share_of_the_silhouette_the_mesh_shows_from_the_front(s
     """A cap of 30 deg cut from the sphere where the second view looks: that view sees the inside of the far side
     through it (and the views beside it, obliquely); its coverage is 1 - the hole's share of the silhouette disc, (tan(cap) / tan(silhouette))^2 on the
     axis (0.439 at distance 3), and it gets the warning; the whole sphere covers every silhouette."""
-    from sfm_face.texture.stage import rerender_psnr
+    from sfm_face.texture.stage import rerender_psnr, subject_window
 
     views = []
     for v in _sphere_views(sphere_capture):  # masks: the exact silhouettes of the unit sphere
@@ -304,19 +304,27 @@ def test_coverage_is_the_share_of_the_silhouette_the_mesh_shows_from_the_front(s
         views.append(replace(v, mask=(b * b - (v.centre @ v.centre - 1.0) > 0).reshape(v.height, v.width)))
     vertices, triangles = _fine_sphere()
     uvs, grey = np.full((len(triangles), 3, 2), 0.5), np.full((4, 4, 3), 0.5, np.float32)
-    whole = rerender_psnr(vertices, triangles, uvs, grey, views, 4, min_coverage=0.8)
+    whole, maps = rerender_psnr(vertices, triangles, uvs, grey, views, 4, min_coverage=0.8)
     assert set(whole["coverage"]) == {v.name for v in views} and whole["coverage_min"] > 0.99
     assert "coverage_warnings" not in whole
     axis = views[1].centre / np.linalg.norm(views[1].centre)
     dist = float(np.linalg.norm(views[1].centre))
     cap = np.radians(30.0)
     holed = triangles[vertices[triangles].mean(1) @ axis < np.cos(cap)]
-    fig = rerender_psnr(vertices, holed, uvs[: len(holed)], grey, views, 4, min_coverage=0.8)
+    fig, maps = rerender_psnr(vertices, holed, uvs[: len(holed)], grey, views, 4, min_coverage=0.8)
     share = (np.sin(cap) / (dist - np.cos(cap))) ** 2 * (dist**2 - 1.0)
     assert abs(fig["coverage"][views[1].name] - (1.0 - share)) < 0.01  # measured 0.5598 against 0.5608
     # 40 deg away the hole is seen obliquely (0.753, 0.755); 80 deg away, at the far view's rim (0.975)
     assert [w.split(":")[0] for w in fig["coverage_warnings"]] == [v.name for v in views[:3]]
     assert 0.95 < fig["coverage"][views[3].name] < 1.0
+    # the map: inside the subject, the pixels it tints (the photo under 70% yellow or red) are the uncovered ones
+    rows, cols = subject_window(views[1].mask[::2, ::2])
+    subject, img = views[1].mask[::2, ::2][rows, cols], maps[views[1].name]
+    photo = np.round(np.clip(views[1].rgb[::2, ::2][rows, cols] * 255.0, 0, 255)).astype(np.uint8)
+    assert img.shape == photo.shape and img.dtype == np.uint8
+    tinted = np.any(img != photo, axis=-1) & subject
+    assert abs(tinted.sum() / subject.sum() - (1.0 - fig["coverage"][views[1].name])) < 0.005
+    assert np.all(img[tinted][:, 0] >= 0.7 * 230)  # red or yellow
 
 
 def test_atlas_grows_when_that_suffices(sphere_capture: Path) -> None:
@@ -544,6 +552,13 @@ def test_end_to_end_demo(demo_sparse: Path, tmp_path: Path) -> None:
     assert fig["mode"] == "blend" and fig["faces_grey_share"] == 0.0 and fig["charts"] > 1
     assert fig["atlas_fill"] > 0.6  # measured 65.7%, 13 charts
     assert fig["psnr_mean_db"] > 17.0  # inside the auto masks; measured 21.5 dB on this mesh of 508 sparse points (chart: 20.1)
+    # the coverage of the 4 phones (960x540, every other pixel) and their maps, 2 x 2 tiles
+    assert len(fig["coverage"]) == 4 and 0.0 < fig["coverage_min"] == min(fig["coverage"].values()) <= 1.0
+    assert [w.split(":")[0] for w in fig["warnings"] if "covers" in w] == [k for k, c in fig["coverage"].items() if c < 0.8]
+    import cv2
+
+    sheet = cv2.imread(str(obj.parent / "coverage.png"))  # the windows about the subject, 300 px high under a label
+    assert sheet.shape[0] in (322, 2 * 322 + 6) and 400 < sheet.shape[1] <= 1000
     before = obj.read_bytes()
     runner = CliRunner()
     res = runner.invoke(app, ["mesh", str(ws.root), "--octree-depth", "8"])

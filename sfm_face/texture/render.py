@@ -44,6 +44,10 @@ class Rendered:
     front: NDArray[np.bool_]  # (H', W') ... and its first face is met from the front (counter-clockwise = outside): what a
     # single-sided viewer (glTF's default) draws; a hit from behind looks into the mesh through an opening in it
 
+    def window(self, rows: slice, cols: slice) -> Rendered:
+        """The same render, cut to ``rows`` and ``cols`` of its pixels."""
+        return Rendered(image=self.image[rows, cols], hit=self.hit[rows, cols], front=self.front[rows, cols])
+
 
 def render_view(vertices: NDArray[np.float64], triangles: NDArray[np.int64], corner_uvs: NDArray[np.float64],
                 texture: NDArray[np.float32], view: TexView, *, scene: object | None = None, stride: int = 1) -> Rendered:

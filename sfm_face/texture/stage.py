@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +21,7 @@ from sfm_face.texture.bake import bake, keep_best_views, raycasting_scene, view_
 from sfm_face.texture.config import BlendMode, TextureConfig
 from sfm_face.texture.export import vertex_colours_from_atlas, write_coloured_ply, write_obj
 from sfm_face.texture.quality import atlas_fill_of, border_edges, seam_jump
-from sfm_face.texture.render import psnr, render_view
+from sfm_face.texture.render import Rendered, psnr, render_view
 from sfm_face.texture.views import TexView, load_views
 from sfm_face.workspace import StageResult, Workspace, atomic_dir
 
@@ -45,6 +45,9 @@ class TexturedModel:
     texture: NDArray[np.float32]  # (S, S, 3) RGB in [0, 1]
     vertex_colours: NDArray[np.float64]  # (V, 3) in [0, 1]
     figures: dict[str, Any]  # counts (faces_in, faces, simplified, texture_size chosen), gains, seconds
+    coverage_maps: dict[str, NDArray[np.uint8]] = field(default_factory=dict)  # view -> (h, w, 3) RGB: its photo
+    # (every other pixel, around the subject: subject_window) with the subject's pixels the mesh does not show from the
+    # front tinted (rerender_psnr)
 
 
 def simplified_copy(vertices: NDArray[np.float64], triangles: NDArray[np.int64], max_faces: int) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
@@ -173,8 +176,8 @@ def texture_mesh(vertices: NDArray[np.float64], triangles: NDArray[np.int64], vi
         "warnings": [f"the mesh's {faces_in} faces do not fit a {plan.size} px atlas: a simplified copy with {len(triangles)} faces "
                      "was textured (WS/mesh keeps them all; raise max_texture_size or lower --octree-depth)"] if plan.simplify else [],
     }
-    rendered = rerender_psnr(vertices, triangles, baked.corner_uvs, baked.texture, views, config.psnr_views, scene,
-                             min_coverage=config.min_coverage)
+    rendered, maps = rerender_psnr(vertices, triangles, baked.corner_uvs, baked.texture, views, config.psnr_views, scene,
+                                   min_coverage=config.min_coverage)
     for w in rendered.get("coverage_warnings", []):
         logger.warning("texture: %s", w)
     figures["warnings"] += rendered.pop("coverage_warnings", [])
@@ -183,12 +186,12 @@ def texture_mesh(vertices: NDArray[np.float64], triangles: NDArray[np.int64], vi
         logger.info("texture: the charts need a %d px atlas for %.2f texels per photo pixel (texture_size %d)", size,
                     baked.layout.scale, config.texture_size)
     return TexturedModel(vertices=vertices, triangles=triangles, corner_uvs=baked.corner_uvs, texture=baked.texture,
-                         vertex_colours=vcol, figures=figures)
+                         vertex_colours=vcol, figures=figures, coverage_maps=maps)
 
 
 def rerender_psnr(vertices: NDArray[np.float64], triangles: NDArray[np.int64], corner_uvs: NDArray[np.float64],
                   texture: NDArray[np.float32], views: list[TexView], max_views: int, scene: object | None = None,
-                  *, min_coverage: float = 0.0) -> dict[str, Any]:
+                  *, min_coverage: float = 0.0) -> tuple[dict[str, Any], dict[str, NDArray[np.uint8]]]:
     """The textured mesh re-rendered from up to ``max_views`` of the views (evenly spread) against their photos.
 
     PSNR (dB) inside the view's subject mask where the mesh is hit (every hit pixel when the view has no mask), on
@@ -196,13 +199,14 @@ def rerender_psnr(vertices: NDArray[np.float64], triangles: NDArray[np.int64], c
     ``psnr_db`` per view, ``psnr_mean_db``, ``psnr_min_db``; nothing when ``max_views`` is 0. ``coverage`` per view
     with a mask: the share of its mask's pixels whose ray meets the mesh from the front (the PSNR does not see the rest:
     pixels with no surface, or looking through an opening, whose colour is the inside of the far side), and
-    ``coverage_min``; a warning for each view under ``min_coverage``.
+    ``coverage_min``; a warning for each view under ``min_coverage``. Also returns each such view's coverage map
+    (:func:`coverage_map`) in the window :func:`subject_window` of its mask.
     """
     if max_views <= 0 or not views:
-        return {}
+        return {}, {}
     pick = np.unique(np.linspace(0, len(views) - 1, min(max_views, len(views))).round().astype(int))
     t0 = time.perf_counter()
-    per_view, coverage, warnings = {}, {}, []
+    per_view, coverage, warnings, maps = {}, {}, [], {}
     for k in pick.tolist():
         v = views[k]
         r = render_view(vertices, triangles, corner_uvs, texture, v, scene=scene, stride=2)
@@ -210,6 +214,8 @@ def rerender_psnr(vertices: NDArray[np.float64], triangles: NDArray[np.int64], c
         per_view[v.name] = round(psnr(r.image, v.rgb[::2, ::2], r.hit & subject if subject is not None else r.hit), 3)
         if subject is not None and subject.any():
             coverage[v.name] = round(float(np.mean(r.front[subject])), 4)
+            rows, cols = subject_window(subject)
+            maps[v.name] = coverage_map(v.rgb[::2, ::2][rows, cols], subject[rows, cols], r.window(rows, cols))
             if coverage[v.name] < min_coverage:
                 warnings.append(f"{v.name}: the model covers {100 * coverage[v.name]:.0f}% of the subject this view films "
                                 f"(under {100 * min_coverage:.0f}%); the rest is surface no second view films, or the "
@@ -222,7 +228,63 @@ def rerender_psnr(vertices: NDArray[np.float64], triangles: NDArray[np.int64], c
     if warnings:
         out["coverage_warnings"] = warnings
     out["seconds_psnr"] = round(time.perf_counter() - t0, 3)
-    return out
+    return out, maps
+
+
+#: RGB of the subject's pixels where the mesh has no surface, and where it is seen from behind (through an opening)
+NO_SURFACE_RGB, THROUGH_RGB = (230, 30, 30), (255, 200, 0)
+
+
+def subject_window(mask: NDArray[np.bool_], *, margin: float = 0.15) -> tuple[slice, slice]:
+    """Rows and columns of the (H, W) ``mask``'s bounding box grown by ``margin`` of its size on each side (in the image)."""
+    r, c = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    dr, dc = int(margin * (r[-1] - r[0] + 1)) + 4, int(margin * (c[-1] - c[0] + 1)) + 4
+    return (slice(max(r[0] - dr, 0), min(r[-1] + 1 + dr, mask.shape[0])), slice(max(c[0] - dc, 0), min(c[-1] + 1 + dc, mask.shape[1])))
+
+
+def coverage_map(rgb: NDArray[np.float32], subject: NDArray[np.bool_], rendered: Rendered) -> NDArray[np.uint8]:
+    """(H, W, 3) uint8: the photo ``rgb`` (H, W, 3) in [0, 1], dimmed outside the ``subject`` mask (H, W), with the
+    subject's pixels where ``rendered`` (the same pixels) meets no face in :data:`NO_SURFACE_RGB` and those where it meets
+    one from behind in :data:`THROUGH_RGB` (70% over the photo)."""
+    out = np.clip(rgb * 255.0, 0, 255)
+    out[~subject] *= 0.4
+    for sel, colour in ((subject & ~rendered.hit, NO_SURFACE_RGB), (subject & rendered.hit & ~rendered.front, THROUGH_RGB)):
+        out[sel] = 0.3 * out[sel] + 0.7 * np.asarray(colour, np.float64)
+    return out.round().astype(np.uint8)
+
+
+def coverage_sheet(maps: dict[str, NDArray[np.uint8]], coverage: dict[str, float], *, tile_height: int = 300,
+                   max_width: int = 1000, gap: int = 6) -> NDArray[np.uint8]:
+    """The coverage maps side by side, each scaled to ``tile_height`` (at most ``max_width`` wide) under a label with its
+    view's name and coverage, in rows at most ``max_width`` wide: (H, W, 3) uint8 RGB on black."""
+    import cv2
+
+    strip = 22
+    tiles = []
+    for name, img in maps.items():
+        scale = min(tile_height / img.shape[0], max_width / img.shape[1])
+        size = (max(round(img.shape[1] * scale), 1), max(round(img.shape[0] * scale), 1))
+        t = np.zeros((size[1] + strip, size[0], 3), np.uint8)
+        t[strip:] = cv2.resize(img, size, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+        label = f"{name}: {100 * coverage.get(name, float('nan')):.1f}%"
+        cv2.putText(t, label, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+        tiles.append(t)
+    rows: list[list[NDArray[np.uint8]]] = [[]]
+    for t in tiles:  # left to right, a new row when the next tile would pass max_width
+        if rows[-1] and sum(u.shape[1] + gap for u in rows[-1]) + t.shape[1] > max_width:
+            rows.append([])
+        rows[-1].append(t)
+    width = max(sum(u.shape[1] for u in row) + gap * (len(row) - 1) for row in rows)
+    heights = [max(u.shape[0] for u in row) for row in rows]
+    sheet = np.zeros((sum(heights) + gap * (len(rows) - 1), width, 3), np.uint8)
+    y = 0
+    for row, h in zip(rows, heights, strict=True):
+        x = 0
+        for t in row:
+            sheet[y:y + t.shape[0], x:x + t.shape[1]] = t
+            x += t.shape[1] + gap
+        y += h + gap
+    return sheet
 
 
 def texture_dir(workspace: Workspace) -> Path:
@@ -259,8 +321,8 @@ def run(workspace: Workspace, config: TextureConfig, *, overwrite: bool = False,
     when the mesh needs it; a mesh too large even for that is textured as a simplified copy (see
     :func:`texture_mesh`; the mesh file is left as it is). Unseen faces take the colour of the seen surface around them (``fill_unseen``), else ``fill_rgb``.
     Writes ``WS/texture/model.obj`` + ``.mtl`` + ``.png`` (with ``vn`` normals), ``model.glb`` (binary glTF 2.0,
-    the same atlas) and ``model.ply`` (vertex colours) into a temporary folder that replaces ``WS/texture`` only
-    on success. The mesh is in the model frame of ``WS/orientation.json`` (what `sfm-face mesh` writes; a mesh
+    the same atlas), ``model.ply`` (vertex colours) and ``coverage.png`` (:func:`coverage_sheet`, when the PSNR views
+    have masks) into a temporary folder that replaces ``WS/texture`` only on success. The mesh is in the model frame of ``WS/orientation.json`` (what `sfm-face mesh` writes; a mesh
     of your own must be in that frame too, or in COLMAP's when there is no orientation.json): its vertices are
     brought into COLMAP's frame to be projected, and the outputs are written in the model frame, edge-manifold
     (:func:`sfm_face.surface.stage.edge_manifold_faces`). Resumable by config hash and the mesh's, the
@@ -316,6 +378,12 @@ def run(workspace: Workspace, config: TextureConfig, *, overwrite: bool = False,
             write_glb(tmp / "model.glb", vertices, triangles, corner_uvs, model_tex.texture, normals=normals, png=png,
                       metres_per_unit=metres_per_unit)
             write_coloured_ply(tmp / "model.ply", vertices, triangles, model_tex.vertex_colours)
+            if model_tex.coverage_maps:  # the subject's pixels the model lacks, per view (report.html shows it)
+                import cv2
+
+                sheet = coverage_sheet(model_tex.coverage_maps, model_tex.figures.get("coverage", {}))
+                if not cv2.imwrite(str(tmp / "coverage.png"), sheet[:, :, ::-1]):
+                    raise InputError(f"{out_dir / 'coverage.png'}: cannot write; check that the folder is writable and the disk not full")
         task.advance()
     figures = {"seconds": round(time.perf_counter() - t0, 3), "mesh": workspace.rel(mesh_file), **model_tex.figures,
                "faces_written": int(keep.sum()), "faces_removed_non_manifold": int((~keep).sum()), "frame": {"units": (orientation or {}).get("units", "colmap"), **model_from_colmap.as_dict()}}
