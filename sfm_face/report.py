@@ -35,7 +35,7 @@ logger = logging.getLogger(__name__)
 REPORT_NAME = "report.html"
 
 #: Triangles of the textured mesh drawn in the 3D view (vertex clustering, ``viz.display_mesh``): about 0.6 MB of
-#: the page, next to plotly.js's 4.8 MB; the demo's report is 6.2 MB with it (docs/index.md).
+#: the page, next to plotly.js's 4.8 MB; the demo's report is 6.8 MB with it (docs/index.md).
 VIEW3D_MAX_TRIANGLES = 20000
 
 #: The id of the 3D view's section: ``report.html#view3d`` opens the page there.

@@ -42,7 +42,7 @@ def test_report_is_self_contained_and_complete(demo_report: Path) -> None:
     assert page.count("<section") > 10 and page.index('id="view3d"') < page.index("Inputs and sync offsets")
     assert page.count("plotly.js v") == 1 and '"type":"mesh3d"' in view and "Plotly.newPlot" in view
     assert "model.ply: 3480 triangles, 3480 drawn" in view  # the fixture's sphere (resolution 30: 3,480 faces)
-    assert demo_report.stat().st_size < 15e6  # measured 5.8 MB (plotly.js 4.8 MB of it); the demo's report 6.2 MB
+    assert demo_report.stat().st_size < 15e6  # measured 5.8 MB (plotly.js 4.8 MB of it); the demo's report 6.8 MB (with texture/coverage.png, 0.5 MB)
 
 
 def test_missing_stages_say_not_run(tmp_path: Path) -> None:
