@@ -8,31 +8,13 @@ camera (``cam_from_img``); bilinear texture lookup (:func:`sfm_face.geometry.sam
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from sfm_face.geometry.sampling import sample_texture
-from sfm_face.texture.bake import face_normals, raycasting_scene
+from sfm_face.texture.bake import raycasting_scene
 from sfm_face.texture.views import TexView
-
-
-def _cast(view: TexView, scene: object, stride: int) -> tuple[NDArray[np.float64], dict[str, Any], tuple[int, int]]:
-    """The view's pixel rays ``[::stride, ::stride]``: (N, 3) unit world directions, Open3D's hits and (H', W')."""
-    import open3d as o3d
-
-    d_cam = view.pixel_rays_in_cam()
-    h, w = view.height, view.width
-    if stride > 1:
-        d_cam = d_cam.reshape(h, w, 3)[::stride, ::stride].reshape(-1, 3)
-        h, w = -(-h // stride), -(-w // stride)
-    d = d_cam @ view.R  # world_from_cam rotation is R^T
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    rays = np.empty((len(d), 6), np.float32)
-    rays[:, :3] = view.centre
-    rays[:, 3:] = d
-    return d, scene.cast_rays(o3d.core.Tensor(rays)), (h, w)  # type: ignore[attr-defined]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -63,8 +45,20 @@ def render_view(vertices: NDArray[np.float64], triangles: NDArray[np.int64], cor
         stride: render every ``stride``-th pixel of every ``stride``-th row only (the pixels ``[::stride, ::stride]``
             of the full render, for a quicker PSNR).
     """
+    import open3d as o3d
+
     scene = scene or raycasting_scene(vertices, triangles)
-    d, hit, (h, w) = _cast(view, scene, stride)
+    d_cam = view.pixel_rays_in_cam()
+    h, w = view.height, view.width
+    if stride > 1:
+        d_cam = d_cam.reshape(h, w, 3)[::stride, ::stride].reshape(-1, 3)
+        h, w = -(-h // stride), -(-w // stride)
+    d = d_cam @ view.R  # world_from_cam rotation is R^T
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    rays = np.empty((len(d), 6), np.float32)
+    rays[:, :3] = view.centre
+    rays[:, 3:] = d
+    hit = scene.cast_rays(o3d.core.Tensor(rays))  # type: ignore[attr-defined]
     prim = hit["primitive_ids"].numpy().astype(np.int64)
     ok = np.isfinite(hit["t_hit"].numpy())
     b = hit["primitive_uvs"].numpy().astype(np.float64)[ok]
@@ -73,7 +67,7 @@ def render_view(vertices: NDArray[np.float64], triangles: NDArray[np.int64], cor
     img = np.zeros((len(d), 3), np.float32)
     img[ok] = sample_texture(texture, uv)
     front = np.zeros(len(d), bool)
-    front[ok] = np.einsum("ij,ij->i", face_normals(vertices, triangles[prim[ok]])[0], d[ok]) < 0
+    front[ok] = np.einsum("ij,ij->i", hit["primitive_normals"].numpy()[ok], d[ok]) < 0  # the face's winding normal
     return Rendered(image=img.reshape(h, w, 3), hit=ok.reshape(h, w), front=front.reshape(h, w))
 
 

@@ -210,12 +210,12 @@ def rerender_psnr(vertices: NDArray[np.float64], triangles: NDArray[np.int64], c
     for k in pick.tolist():
         v = views[k]
         r = render_view(vertices, triangles, corner_uvs, texture, v, scene=scene, stride=2)
-        subject = v.mask[::2, ::2] if v.mask is not None else None
-        per_view[v.name] = round(psnr(r.image, v.rgb[::2, ::2], r.hit & subject if subject is not None else r.hit), 3)
+        photo, subject = v.rgb[::2, ::2], v.mask[::2, ::2] if v.mask is not None else None
+        per_view[v.name] = round(psnr(r.image, photo, r.hit & subject if subject is not None else r.hit), 3)
         if subject is not None and subject.any():
             coverage[v.name] = round(float(np.mean(r.front[subject])), 4)
             rows, cols = subject_window(subject)
-            maps[v.name] = coverage_map(v.rgb[::2, ::2][rows, cols], subject[rows, cols], r.window(rows, cols))
+            maps[v.name] = coverage_map(photo[rows, cols], subject[rows, cols], r.window(rows, cols))
             if coverage[v.name] < min_coverage:
                 warnings.append(f"{v.name}: the model covers {100 * coverage[v.name]:.0f}% of the subject this view films "
                                 f"(under {100 * min_coverage:.0f}%); the rest is surface no second view films, or the "
